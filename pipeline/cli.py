@@ -1,0 +1,180 @@
+"""The ``urbanmodel`` command line.
+
+    urbanmodel run INPUT... --out DIR [--config FILE] [--grid N | --division-size M]
+                   [--halo M] [--scheduler ADDR] [--workers K] [--seed S]
+    urbanmodel demo --out DIR [--points N] [...the run options]
+    urbanmodel info INPUT...
+
+Configuration precedence: defaults < TOML file (``--config``) < flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .config import JobConfig, load_config
+from .errors import BlockFailedError, ConfigError, UrbanModelError
+
+__all__ = ["main"]
+
+
+def _add_job_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--config", type=Path, help="TOML config file (see configs/default.toml)")
+    p.add_argument("--grid", type=int, metavar="N", help="N x N divisions (thesis: 100..400)")
+    p.add_argument(
+        "--division-size",
+        type=float,
+        metavar="M",
+        help="division side in metres (instead of --grid)",
+    )
+    p.add_argument(
+        "--block", type=int, metavar="B", help="block side in divisions (one Dask task per block)"
+    )
+    p.add_argument("--halo", type=float, metavar="M", help="halo width in metres")
+    p.add_argument("--scheduler", metavar="ADDR", help="existing Dask scheduler, tcp://HOST:PORT")
+    p.add_argument(
+        "--workers", type=int, metavar="K", help="local worker processes (0 = one per core)"
+    )
+    p.add_argument("--seed", type=int, help="job seed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="urbanmodel",
+        description="Tiled 3-D urban modelling of terrestrial LIDAR scans (after Lim, 2011).",
+    )
+    sub = ap.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run the job on registered scans")
+    run.add_argument("inputs", nargs="+", type=Path, help="LAS/LAZ, ASCII or Oakland files")
+    _add_job_options(run)
+    demo = sub.add_parser(
+        "demo", help="generate the embedded synthetic city block and run the job"
+    )
+    demo.add_argument(
+        "--points", type=int, default=1_000_000, help="points to simulate (default 1 M)"
+    )
+    demo.add_argument(
+        "--pedestrians", action="store_true", help="add pedestrians moving between two scans"
+    )
+    _add_job_options(demo)
+    info = sub.add_parser("info", help="points, bounds, fields and CRS of inputs")
+    info.add_argument("inputs", nargs="+", type=Path)
+    info.add_argument("--json", action="store_true", help="print JSON")
+    return ap
+
+
+def _config(args: argparse.Namespace) -> JobConfig:
+    over: dict[str, Any] = {
+        "grid.divisions": args.grid,
+        "grid.division_size": args.division_size,
+        "grid.block": args.block,
+        "grid.halo": args.halo,
+        "graph.scheduler": args.scheduler,
+        "graph.workers": args.workers,
+        "seed": args.seed,
+    }
+    if args.no_progress:
+        over["graph.progress"] = False
+    if args.no_recording:
+        over["recording.enabled"] = False
+    return load_config(args.config, over)
+
+
+def _say(msg: str) -> None:
+    print(f"urbanmodel: {msg}", file=sys.stderr, flush=True)
+
+
+def _summary(report: dict[str, Any], out: Path) -> None:
+    t = report["timings"]
+    _say(
+        f"done: {report['points_out']} points in {t['total']:.1f} s "
+        f"({report['throughput_points_per_s'] / 1e6:.2f} M points/s); outputs in {out}"
+    )
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .job import run_job
+
+    cfg = _config(args)
+    report = run_job(args.inputs, args.out, cfg, log=_say)
+    _summary(report, args.out)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .job import run_job
+    from .simulate import SceneConfig, simulate_city_block, write_scans_las
+
+    cfg = _config(args)
+    scene = SceneConfig(n_points=args.points, pedestrians=args.pedestrians, seed=cfg.seed)
+    _say(f"demo: simulating a city block of ~{args.points} points (seed {cfg.seed})")
+    scan = simulate_city_block(scene)
+    inputs = write_scans_las(scan, Path(args.out) / "input")
+    report = run_job(inputs, args.out, cfg, log=_say)
+    _summary(report, args.out)
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from .io.readers import open_source
+
+    rows = []
+    for p in args.inputs:
+        s = open_source(p)
+        if s.info.count is None:  # ASCII: count by streaming
+            import numpy as np
+
+            n, mins, maxs = 0, np.full(3, np.inf), np.full(3, -np.inf)
+            for ch in s.chunks(1_000_000):
+                n += len(ch)
+                mins = np.minimum(mins, ch.xyz.min(axis=0))
+                maxs = np.maximum(maxs, ch.xyz.max(axis=0))
+            s.info.count, s.info.mins, s.info.maxs = n, mins, maxs
+        rows.append(s.info.to_dict())
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    for r in rows:
+        print(f"{r['path']}")
+        print(
+            f"  format     {r['kind']}"
+            + (
+                f" (LAS {r['version']}, point format {r['point_format']})"
+                if r["kind"] == "las"
+                else ""
+            )
+        )
+        print(f"  points     {r['count']}")
+        print(f"  bounds     min {r['mins']}  max {r['maxs']}")
+        print(f"  fields     {', '.join(r['dimensions'])}")
+        print(f"  scales     {r['scales']}  offsets {r['offsets']}")
+        crs = r["crs_wkt"]
+        print(f"  crs        {crs[:100] + '...' if crs and len(crs) > 100 else crs}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return {"run": cmd_run, "demo": cmd_demo, "info": cmd_info}[args.command](args)
+    except ConfigError as exc:
+        print(f"urbanmodel: config error: {exc}", file=sys.stderr)
+        return 2
+    except BlockFailedError as exc:
+        print(f"urbanmodel: {exc}", file=sys.stderr)
+        return 3
+    except UrbanModelError as exc:
+        print(f"urbanmodel: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

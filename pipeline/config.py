@@ -1,0 +1,362 @@
+"""Job configuration: frozen, validated dataclasses, TOML in and out.
+
+Precedence is defaults < TOML file < command-line flags; the result is validated
+once, then frozen and recorded in the store and the report. Every key of
+``configs/default.toml`` is a field here, and a test keeps the two in step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Self
+
+from .errors import ConfigError
+
+__all__ = [
+    "GraphConfig",
+    "GridConfig",
+    "IngestConfig",
+    "JobConfig",
+    "OutputConfig",
+    "RecordingConfig",
+    "load_config",
+]
+
+
+def _check_int(section: str, name: str, value: Any, lo: int, hi: int | None = None) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"[{section}] {name} = {value!r} must be an integer")
+    if value < lo or (hi is not None and value > hi):
+        rng = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+        raise ConfigError(f"[{section}] {name} = {value!r} is out of range; valid: {rng}")
+
+
+def _check_float(
+    section: str,
+    name: str,
+    value: Any,
+    lo: float,
+    hi: float | None = None,
+    *,
+    open_lo: bool = False,
+) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"[{section}] {name} = {value!r} must be a number")
+    v = float(value)
+    bad = (v <= lo if open_lo else v < lo) or (hi is not None and v > hi) or v != v
+    if bad:
+        left = f"> {lo}" if open_lo else f">= {lo}"
+        rng = f"{left} and <= {hi}" if hi is not None else left
+        raise ConfigError(f"[{section}] {name} = {value!r} is out of range; valid: {rng}")
+
+
+class _Section:
+    """Mixin: dict round trip with unknown-key checking."""
+
+    SECTION = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in fields(self):  # type: ignore[arg-type]
+            v = getattr(self, f.name)
+            if v is None:
+                continue  # TOML has no null: absent means "not set"
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Self:
+        names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+        unknown = set(d) - names
+        if unknown:
+            raise ConfigError(
+                f"[{cls.SECTION}] unknown key(s) {sorted(unknown)}; valid keys: {sorted(names)}"
+            )
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class GridConfig(_Section):
+    """The division grid (thesis 5.5: 100x100 .. 400x400 divisions).
+
+    divisions : int, 1..4096, default 400
+        N of the N x N grid over the job's xy bounding box.
+    division_size : float or None, metres, > 0
+        Alternative to ``divisions``: side of a square division.
+    block : int, 1..1024, default 16
+        Block side in divisions; one Dask task and one zarr writer per block.
+    halo : float, metres, 0..1000, default 2.0
+        Width of the border of neighbouring points each block task reads.
+    """
+
+    SECTION = "grid"
+    divisions: int = 400
+    division_size: float | None = None
+    block: int = 16
+    halo: float = 2.0
+
+    def __post_init__(self) -> None:
+        _check_int(self.SECTION, "divisions", self.divisions, 1, 4096)
+        if self.division_size is not None:
+            _check_float(self.SECTION, "division_size", self.division_size, 0.0, open_lo=True)
+        _check_int(self.SECTION, "block", self.block, 1, 1024)
+        _check_float(self.SECTION, "halo", self.halo, 0.0, 1000.0)
+
+
+@dataclass(frozen=True)
+class IngestConfig(_Section):
+    """Streaming ingest into the zarr store.
+
+    chunk_points : int, points, 10_000..100_000_000, default 2_000_000
+        Points read per chunk: bounds the ingest's memory, not the scan size.
+    zarr_chunk : int, points, 4096..16_777_216, default 1_048_576
+        Length of a zarr chunk of the flat point arrays.
+    ascii_columns : tuple of str or None
+        Column names of ASCII exports (x y z r g b intensity label, ``skip``
+        for a column to ignore); None infers them from a header row or the
+        column count (3: xyz, 4: +intensity, 6: +rgb, 7: +rgb intensity,
+        8: +rgb intensity label).
+    ascii_scale : float, metres, 1e-6..1, default 0.001
+        Coordinate resolution of the LAS frame given to ASCII inputs.
+    """
+
+    SECTION = "ingest"
+    chunk_points: int = 2_000_000
+    zarr_chunk: int = 1_048_576
+    ascii_columns: tuple[str, ...] | None = None
+    ascii_scale: float = 0.001
+
+    def __post_init__(self) -> None:
+        _check_int(self.SECTION, "chunk_points", self.chunk_points, 10_000, 100_000_000)
+        _check_int(self.SECTION, "zarr_chunk", self.zarr_chunk, 4096, 16_777_216)
+        _check_float(self.SECTION, "ascii_scale", self.ascii_scale, 1e-6, 1.0)
+        if self.ascii_columns is not None:
+            from .io.readers import ASCII_FIELDS
+
+            cols = tuple(str(c).lower() for c in self.ascii_columns)
+            bad = [c for c in cols if c not in ASCII_FIELDS]
+            if bad or not {"x", "y", "z"} <= set(cols):
+                raise ConfigError(
+                    f"[ingest] ascii_columns = {list(self.ascii_columns)!r}: needs x, y, z and "
+                    f"only names from {sorted(ASCII_FIELDS)}"
+                )
+            object.__setattr__(self, "ascii_columns", cols)
+
+
+@dataclass(frozen=True)
+class GraphConfig(_Section):
+    """The Dask graph.
+
+    scheduler : str or None
+        Address of an existing scheduler (``tcp://HOST:PORT``); None starts a
+        ``distributed.LocalCluster`` sized to the machine.
+    workers : int, 0..1024, default 0
+        Local worker processes; 0 = one per core.
+    threads_per_worker : int, 1..64, default 1
+    memory_limit : str, default "auto"
+        Per-worker memory limit of the local cluster (dask syntax, "4GiB").
+    retries : int, 0..10, default 1
+        Times a failed block task is retried before it is recorded as failed.
+    stages : tuple of str
+        Stage chain run on every block, in order (see ``pipeline.stages``).
+    progress : bool, default True
+        Print a progress bar on the terminal.
+    """
+
+    SECTION = "graph"
+    scheduler: str | None = None
+    workers: int = 0
+    threads_per_worker: int = 1
+    memory_limit: str = "auto"
+    retries: int = 1
+    stages: tuple[str, ...] = ("division_stats", "normalised_rgb")
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.scheduler is not None and not isinstance(self.scheduler, str):
+            raise ConfigError(f"[graph] scheduler = {self.scheduler!r} must be an address string")
+        if self.scheduler is not None and "://" not in self.scheduler:
+            raise ConfigError(
+                f"[graph] scheduler = {self.scheduler!r} must look like tcp://HOST:PORT"
+            )
+        _check_int(self.SECTION, "workers", self.workers, 0, 1024)
+        _check_int(self.SECTION, "threads_per_worker", self.threads_per_worker, 1, 64)
+        _check_int(self.SECTION, "retries", self.retries, 0, 10)
+        if not isinstance(self.memory_limit, str):
+            raise ConfigError(f"[graph] memory_limit = {self.memory_limit!r} must be a string")
+        if not isinstance(self.progress, bool):
+            raise ConfigError(f"[graph] progress = {self.progress!r} must be true or false")
+        from .stages import STAGES
+
+        stages = tuple(self.stages)
+        unknown = [s for s in stages if s not in STAGES]
+        if unknown:
+            raise ConfigError(
+                f"[graph] stages: unknown stage(s) {unknown}; valid: {sorted(STAGES)}"
+            )
+        object.__setattr__(self, "stages", stages)
+
+
+@dataclass(frozen=True)
+class OutputConfig(_Section):
+    """Output files.
+
+    laz : bool, default True
+        ``points.laz`` (compressed); False writes ``points.las``.
+    write_chunk : int, points, 10_000..100_000_000, default 2_000_000
+        Points assembled and written per chunk (bounds the writer's memory).
+    """
+
+    SECTION = "output"
+    laz: bool = True
+    write_chunk: int = 2_000_000
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.laz, bool):
+            raise ConfigError(f"[output] laz = {self.laz!r} must be true or false")
+        _check_int(self.SECTION, "write_chunk", self.write_chunk, 10_000, 100_000_000)
+
+
+@dataclass(frozen=True)
+class RecordingConfig(_Section):
+    """The rerun recording (``recording.rrd``).
+
+    enabled : bool, default True
+    point_budget : int, points, 0..10_000_000, default 200_000
+        Points shown (uniform random decimation with the job seed).
+    grid_every : int, 1..4096, default 0 (auto)
+        Draw every n-th division line; 0 picks n so that at most ~100 lines show.
+    """
+
+    SECTION = "recording"
+    enabled: bool = True
+    point_budget: int = 200_000
+    grid_every: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"[recording] enabled = {self.enabled!r} must be true or false")
+        _check_int(self.SECTION, "point_budget", self.point_budget, 0, 10_000_000)
+        _check_int(self.SECTION, "grid_every", self.grid_every, 0, 4096)
+
+
+_SECTIONS: dict[str, type[_Section]] = {
+    "grid": GridConfig,
+    "ingest": IngestConfig,
+    "graph": GraphConfig,
+    "output": OutputConfig,
+    "recording": RecordingConfig,
+}
+
+
+@dataclass(frozen=True)
+class JobConfig:
+    """The whole job's configuration.
+
+    seed : int, 0..2**63-1, default 0
+        Job seed; per-block seeds derive from it and the block id.
+    """
+
+    seed: int = 0
+    grid: GridConfig = field(default_factory=GridConfig)
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
+
+    def __post_init__(self) -> None:
+        _check_int("job", "seed", self.seed, 0, 2**63 - 1)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"seed": self.seed}
+        for name in _SECTIONS:
+            out[name] = getattr(self, name).to_dict()
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> JobConfig:
+        valid = {"seed", *_SECTIONS}
+        unknown = set(d) - valid
+        if unknown:
+            raise ConfigError(
+                f"unknown config section(s) {sorted(unknown)}; valid: {sorted(valid)}"
+            )
+        kw: dict[str, Any] = {}
+        if "seed" in d:
+            kw["seed"] = d["seed"]
+        for name, sec in _SECTIONS.items():
+            if name in d:
+                if not isinstance(d[name], Mapping):
+                    raise ConfigError(f"config [{name}] must be a table, got {d[name]!r}")
+                kw[name] = sec.from_dict(d[name])
+        return cls(**kw)
+
+    def replace(self, **overrides: Any) -> JobConfig:
+        """A copy with dotted overrides, e.g. ``replace(**{"grid.halo": 1.0})``."""
+        d = self.to_dict()
+        for key, value in overrides.items():
+            if value is None:
+                continue
+            parts = key.split(".")
+            tgt = d
+            for p in parts[:-1]:
+                tgt = tgt.setdefault(p, {})
+            tgt[parts[-1]] = value
+        return JobConfig.from_dict(d)
+
+    def to_toml(self) -> str:
+        """The configuration as TOML text (round-trips through ``load_config``)."""
+        lines = [f"seed = {self.seed}", ""]
+        for name in _SECTIONS:
+            lines.append(f"[{name}]")
+            for k, v in getattr(self, name).to_dict().items():
+                lines.append(f"{k} = {_toml_value(v)}")
+            lines.append("")
+        return "\n".join(lines)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None, overrides: Mapping[str, Any] | None = None
+) -> JobConfig:
+    """Defaults < TOML file < overrides (dotted keys such as ``"grid.halo"``)."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file {p} does not exist")
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config file {p} is not valid TOML: {exc}") from exc
+    try:
+        cfg = JobConfig.from_dict(data)
+    except TypeError as exc:  # wrong types inside dataclass construction
+        raise ConfigError(f"config {path or '(defaults)'}: {exc}") from exc
+    if overrides:
+        cfg = cfg.replace(**dict(overrides))
+    return cfg
+
+
+def as_plain(obj: Any) -> Any:
+    """Dataclass -> plain dict (for JSON reports)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    return obj

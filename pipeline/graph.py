@@ -1,0 +1,314 @@
+"""The Dask graph: one task per block of divisions, with a halo.
+
+A task gets the store path and a block id, never arrays (large graphs choke the
+scheduler); it reads its block's points plus every point within ``halo`` metres
+of the block (from the neighbouring blocks), runs the stage chain over all of
+them and keeps the results of its own (core) points. The block's group in the
+store is written by that task alone, its ``state`` attribute last, so a block
+is either done or not, and a re-run skips the done ones (resume, as lidR's
+catalog engine does). Seeds are derived from the job seed and the block id.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import resource
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .config import JobConfig
+from .errors import BlockFailedError, JobError, StageError
+from .stages import BlockContext, Stage, check_chain, empty_context, run_chain
+from .store import TileStore
+from .tiling import Grid
+
+__all__ = ["BlockResult", "GraphResult", "read_block", "run_block", "run_graph"]
+
+FAIL_ENV = "URBANMODEL_FAIL_BLOCKS"  # testing hook: comma-separated block ids that raise
+
+
+@dataclass
+class BlockResult:
+    block: int
+    seconds: float
+    points: int
+    halo_points: int
+    stage_seconds: dict[str, float]
+    max_rss_kb: int
+    start: float = 0.0
+
+
+@dataclass
+class GraphResult:
+    done: list[BlockResult] = field(default_factory=list)
+    skipped_blocks: list[int] = field(default_factory=list)  # already done (resume)
+    failed: dict[int, str] = field(default_factory=dict)
+    skipped_stages: dict[str, str] = field(default_factory=dict)
+    stages: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    chain: str = ""
+
+
+def chain_fingerprint(store: TileStore, config: JobConfig, stages: Sequence[Stage]) -> str:
+    key = {
+        "store": store.attrs.get("fingerprint"),
+        "stages": [s.name for s in stages],
+        "halo": config.grid.halo,
+        "seed": config.seed,
+    }
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------ reading
+def _division_ids(offsets: np.ndarray, first: int, last: int) -> np.ndarray:
+    counts = np.diff(offsets[first : last + 1])
+    return np.repeat(np.arange(first, last, dtype=np.int64), counts)
+
+
+def read_block(
+    store: TileStore,
+    block: int,
+    *,
+    halo: float,
+    fields: Sequence[str],
+    offsets: np.ndarray | None = None,
+) -> tuple[dict[str, np.ndarray], int]:
+    """A block's points (core first) plus its halo; returns (fields, n_core).
+
+    The halo is the square band of width ``halo`` around the block's core
+    area; it is read only from the divisions that can hold such points.
+    """
+    grid = store.grid
+    off = store.offsets() if offsets is None else offsets
+    first, last = grid.block_divisions(block)
+    a, b = int(off[first]), int(off[last])
+    parts: dict[str, list[np.ndarray]] = {k: [store.read_range(k, a, b)] for k in fields}
+    parts["division"] = [_division_ids(off, first, last)]
+    n_core = b - a
+    if halo > 0:
+        xmin, ymin, xmax, ymax = grid.block_bounds(block)
+        ex = (xmin - halo, ymin - halo, xmax + halo, ymax + halo)
+        cx0, cy0 = grid.division_cells(np.array([ex[0]]), np.array([ex[1]]))
+        cx1, cy1 = grid.division_cells(np.array([ex[2]]), np.array([ex[3]]))
+        for nb in grid.blocks_touching(ex):
+            if nb == block:
+                continue
+            ix0, iy0, ix1, iy1 = grid.block_cells(int(nb))
+            lo_x, hi_x = max(ix0, int(cx0[0])), min(ix1 - 1, int(cx1[0]))
+            lo_y, hi_y = max(iy0, int(cy0[0])), min(iy1 - 1, int(cy1[0]))
+            if lo_x > hi_x or lo_y > hi_y:
+                continue
+            d0 = int(grid.ordinal(np.array([lo_x]), np.array([lo_y]))[0])
+            d1 = int(grid.ordinal(np.array([hi_x]), np.array([hi_y]))[0]) + 1
+            s, e = int(off[d0]), int(off[d1])
+            if e <= s:
+                continue
+            xyz = store.read_range("xyz", s, e)
+            m = (
+                (xyz[:, 0] >= ex[0])
+                & (xyz[:, 0] <= ex[2])
+                & (xyz[:, 1] >= ex[1])
+                & (xyz[:, 1] <= ex[3])
+            )
+            if not m.any():
+                continue
+            for k in fields:
+                parts[k].append(xyz[m] if k == "xyz" else store.read_range(k, s, e)[m])
+            parts["division"].append(_division_ids(off, d0, d1)[m])
+    out = {k: np.concatenate(v) if len(v) > 1 else v[0] for k, v in parts.items()}
+    core = np.zeros(out["xyz"].shape[0], dtype=bool)
+    core[:n_core] = True
+    out["core"] = core
+    return out, n_core
+
+
+# -------------------------------------------------------------------- task
+def run_block(
+    block: int,
+    store_path: str,
+    stage_names: Sequence[str],
+    halo: float,
+    seed: int,
+    chain: str,
+) -> BlockResult:
+    """The Dask task: read a block with its halo, run the chain, write results."""
+    t0 = time.perf_counter()
+    start = time.time()
+    fail = os.environ.get(FAIL_ENV, "")
+    if fail and str(block) in fail.split(","):
+        raise RuntimeError(f"injected failure in block {block} ({FAIL_ENV})")
+    store = TileStore.open(store_path, mode="r+")
+    fields = [f for f in store.fields if f in ("xyz", "rgb", "intensity", "label")]
+    data, n_core = read_block(store, block, halo=halo, fields=fields)
+    stages, _ = check_chain(stage_names, store.fields)
+    ctx = BlockContext(
+        block=block,
+        grid=store.grid,
+        n_core=n_core,
+        fields=data,
+        rng=np.random.default_rng([seed, block]),
+    )
+    stage_seconds: dict[str, float] = {}
+    out: dict[str, np.ndarray] = {}
+    for st in stages:
+        ts = time.perf_counter()
+        out.update(run_chain([st], ctx))
+        stage_seconds[st.name] = round(time.perf_counter() - ts, 6)
+    seconds = time.perf_counter() - t0
+    res = BlockResult(
+        block=block,
+        seconds=seconds,
+        points=n_core,
+        halo_points=int(data["xyz"].shape[0] - n_core),
+        stage_seconds=stage_seconds,
+        max_rss_kb=int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss),
+        start=start,
+    )
+    store.write_block(
+        block,
+        out,
+        {
+            "state": "done",
+            "chain": chain,
+            "seconds": round(seconds, 6),
+            "points": n_core,
+            "halo_points": res.halo_points,
+            "stage_seconds": stage_seconds,
+        },
+    )
+    return res
+
+
+# ------------------------------------------------------------------ driver
+class _Progress:
+    def __init__(self, total: int, enabled: bool, stream: Any = None) -> None:
+        self.total = total
+        self.enabled = enabled and total > 0
+        self.stream = stream or sys.stderr
+        self.n = 0
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+
+    def step(self, failed: int) -> None:
+        self.n += 1
+        now = time.perf_counter()
+        if not self.enabled or (now - self.last < 0.5 and self.n < self.total):
+            return
+        self.last = now
+        frac = self.n / self.total
+        bar = "#" * int(30 * frac)
+        rate = self.n / max(now - self.t0, 1e-9)
+        eta = (self.total - self.n) / rate if rate > 0 else 0.0
+        msg = f"\rblocks [{bar:<30}] {self.n}/{self.total} {rate:5.1f}/s eta {eta:5.0f}s" + (
+            f" failed {failed}" if failed else ""
+        )
+        self.stream.write(msg)
+        if self.n == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def plan_blocks(store: TileStore) -> list[int]:
+    """Blocks that hold at least one point (empty blocks need no task)."""
+    grid = store.grid
+    off = store.offsets()
+    ids = []
+    for b in range(grid.n_blocks):
+        f, last = grid.block_divisions(b)
+        if off[last] > off[f]:
+            ids.append(b)
+    return ids
+
+
+def run_graph(
+    store: TileStore,
+    config: JobConfig,
+    client: Any,
+    *,
+    log: Callable[[str], None] | None = None,
+) -> GraphResult:
+    """Run the stage chain over every non-empty block not already done."""
+    say = log or (lambda _m: None)
+    t0 = time.perf_counter()
+    stages, skipped = check_chain(config.graph.stages, store.fields)
+    for name, why in skipped.items():
+        say(f"stage {name}: skipped ({why})")
+    # the dry run: a chain that fails on an empty block is a bug, fail before submitting
+    try:
+        run_chain(stages, empty_context(store.grid, store.fields))
+    except Exception as exc:
+        raise StageError(
+            f"stage chain {[s.name for s in stages]} fails on an empty block: {exc}"
+        ) from exc
+    chain = chain_fingerprint(store, config, stages)
+    res = GraphResult(skipped_stages=skipped, stages=[s.name for s in stages], chain=chain)
+    states = store.block_states()
+    todo = []
+    for b in plan_blocks(store):
+        st = states.get(b)
+        if st and st.get("state") == "done" and st.get("chain") == chain:
+            res.skipped_blocks.append(b)
+        else:
+            todo.append(b)
+    if res.skipped_blocks:
+        say(f"resume: {len(res.skipped_blocks)} blocks already done, {len(todo)} to run")
+    names = tuple(s.name for s in stages)
+    progress = _Progress(len(todo), config.graph.progress)
+    if todo:
+        from distributed import as_completed
+
+        futures = client.map(
+            run_block,
+            todo,
+            store_path=str(store.path),
+            stage_names=names,
+            halo=config.grid.halo,
+            seed=config.seed,
+            chain=chain,
+            key=[f"block-{chain}-{b}" for b in todo],
+            retries=config.graph.retries,
+            pure=False,
+        )
+        by_key = {f.key: b for f, b in zip(futures, todo, strict=True)}
+        for fut in as_completed(futures):
+            b = by_key[fut.key]
+            if fut.status == "error":
+                error = fut.exception()
+                tb = "".join(traceback.format_exception(type(error), error, error.__traceback__))
+                err = f"{type(error).__name__}: {error}"
+                res.failed[b] = err
+                store.mark_block_failed(b, err + "\n" + tb[-4000:])
+            else:
+                res.done.append(fut.result())
+            fut.release()
+            progress.step(len(res.failed))
+    res.done.sort(key=lambda r: r.block)
+    res.seconds = time.perf_counter() - t0
+    if res.failed and not res.done and not res.skipped_blocks:
+        first = min(res.failed)
+        raise JobError(f"every block failed; block {first}: {res.failed[first]}")
+    return res
+
+
+def raise_for_failures(res: GraphResult, store_path: Any) -> None:
+    if res.failed:
+        ids = sorted(res.failed)
+        shown = ", ".join(str(i) for i in ids[:20]) + (" ..." if len(ids) > 20 else "")
+        raise BlockFailedError(
+            f"{len(ids)} block(s) failed: {shown}; first error: {res.failed[ids[0]]}. "
+            f"The errors are recorded in {store_path}; fix the cause and re-run the same "
+            "command to resume (done blocks are skipped).",
+            res.failed,
+        )
+
+
+def block_grid(grid: Grid) -> tuple[int, int]:
+    return grid.nbx, grid.nby

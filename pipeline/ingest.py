@@ -1,0 +1,368 @@
+"""Streaming ingest of registered scans into ``tiles.zarr`` (thesis 5.5, divisions).
+
+Two passes over the inputs, memory bounded by ``[ingest] chunk_points`` and the
+shard length, never by the scan:
+
+1. *histogram*: the grid comes from the inputs' bounds (LAS headers; ASCII files
+   are first parsed once into a binary staging file, which also gives their
+   bounds); each chunk's division ordinals are counted.
+2. *scatter*: each point's final position is ``offsets[division] + its rank in
+   the division`` (a stable rank, so points keep input order inside a
+   division); records are appended to one spill file per output shard, then
+   every shard is assembled in memory and written whole, so zarr never
+   rewrites a shard.
+
+Every input point is stored exactly once, with its source file and index in it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import shutil
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import JobConfig
+from .errors import InputError
+from .io.readers import PointChunk, Source, SourceInfo, open_source
+from .store import TileStore
+from .tiling import Grid, make_grid
+
+__all__ = ["IngestResult", "ingest", "open_sources", "sources_fingerprint"]
+
+
+@dataclass
+class IngestResult:
+    store: TileStore
+    reused: bool
+    seconds: float
+    points: int
+
+
+def open_sources(paths: Sequence[str | os.PathLike[str]], config: JobConfig) -> list[Source]:
+    """Open and check every input before any point is read."""
+    if not paths:
+        raise InputError("no input files given; pass one or more LAS/LAZ/ASCII scans")
+    sources = [
+        open_source(
+            p, ascii_columns=config.ingest.ascii_columns, ascii_scale=config.ingest.ascii_scale
+        )
+        for p in paths
+    ]
+    crs = {s.info.crs_wkt for s in sources if s.info.kind == "las" and s.info.crs_wkt}
+    if len(crs) > 1:
+        names = ", ".join(f"{s.info.path.name}" for s in sources)
+        raise InputError(
+            f"inputs {names} carry {len(crs)} different CRSs; registered scans of one job "
+            "must share a CRS (reproject them first)"
+        )
+    if len(sources) > 65535:
+        raise InputError(f"{len(sources)} inputs given; at most 65535 files form one job")
+    return sources
+
+
+def sources_fingerprint(sources: Sequence[Source]) -> list[dict[str, Any]]:
+    out = []
+    for s in sources:
+        st = s.info.path.stat()
+        out.append(
+            {"path": str(s.info.path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+        )
+    return out
+
+
+def _fingerprint(sources: Sequence[Source], config: JobConfig) -> str:
+    key = {
+        "sources": sources_fingerprint(sources),
+        "grid": {k: v for k, v in config.grid.to_dict().items() if k != "halo"},
+        "ingest": config.ingest.to_dict(),
+    }
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+
+
+# ------------------------------------------------------------------ staging
+class _StagedAscii(Source):
+    """An ASCII source parsed once into a binary file, re-read cheaply."""
+
+    def __init__(self, src: Source, path: Path, chunk_points: int) -> None:
+        info = src.info
+        dt = _stage_dtype(info)
+        mins = np.full(3, np.inf)
+        maxs = np.full(3, -np.inf)
+        n = 0
+        with open(path, "wb") as fh:
+            for ch in src.chunks(chunk_points):
+                rec = np.empty(len(ch), dtype=dt)
+                rec["xyz"] = ch.xyz
+                if ch.rgb is not None:
+                    rec["rgb"] = ch.rgb
+                if ch.intensity is not None:
+                    rec["intensity"] = ch.intensity
+                if ch.label is not None:
+                    rec["label"] = ch.label
+                rec.tofile(fh)
+                mins = np.minimum(mins, ch.xyz.min(axis=0))
+                maxs = np.maximum(maxs, ch.xyz.max(axis=0))
+                n += len(ch)
+        info.count = n
+        info.mins, info.maxs = mins, maxs
+        # a LAS frame for the ASCII points: offset at the floor of the minimum
+        info.offsets = np.floor(mins)
+        super().__init__(info)
+        self._path = path
+        self._dtype = dt
+
+    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
+        mm = np.memmap(self._path, dtype=self._dtype, mode="r")
+        for s in range(0, mm.shape[0], chunk_points):
+            r = np.array(mm[s : s + chunk_points])
+            yield PointChunk(
+                s,
+                np.ascontiguousarray(r["xyz"]),
+                r["rgb"] if self.info.has_rgb else None,
+                r["intensity"] if self.info.has_intensity else None,
+                r["label"] if self.info.has_label else None,
+            )
+        del mm
+
+
+def _stage_dtype(info: SourceInfo) -> np.dtype:
+    f: list[tuple[Any, ...]] = [("xyz", "<f8", (3,))]
+    if info.has_rgb:
+        f.append(("rgb", "<u2", (3,)))
+    if info.has_intensity:
+        f.append(("intensity", "<u2"))
+    if info.has_label:
+        f.append(("label", "<i4"))
+    return np.dtype(f)
+
+
+# ------------------------------------------------------------------- ingest
+def _fields(sources: Sequence[Source]) -> list[str]:
+    fields = ["xyz"]
+    if all(s.info.has_rgb for s in sources):
+        fields.append("rgb")
+    if all(s.info.has_intensity for s in sources):
+        fields.append("intensity")
+    if any(s.info.has_label for s in sources):
+        fields.append("label")
+    fields += ["source", "index"]
+    return fields
+
+
+def _spill_dtype(fields: Sequence[str]) -> np.dtype:
+    from .store import POINT_FIELDS
+
+    spec: list[tuple[Any, ...]] = [("pos", "<i8")]
+    for name in fields:
+        dtype, tail = POINT_FIELDS[name]
+        spec.append(
+            (name, np.dtype(dtype).newbyteorder("<").str, tail)
+            if tail
+            else (name, np.dtype(dtype).newbyteorder("<").str)
+        )
+    return np.dtype(spec)
+
+
+def _histogram(
+    sources: Sequence[Source], grid: Grid, chunk: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    counts = np.zeros(grid.n_divisions, dtype=np.int64)
+    mins = np.full(3, np.inf)
+    maxs = np.full(3, -np.inf)
+    for s in sources:
+        n = 0
+        for ch in s.chunks(chunk):
+            d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
+            counts += np.bincount(d, minlength=grid.n_divisions)
+            mins = np.minimum(mins, ch.xyz.min(axis=0))
+            maxs = np.maximum(maxs, ch.xyz.max(axis=0))
+            n += len(ch)
+        if n == 0:
+            raise InputError(f"{s.info.path}: no points; an input needs at least one")
+    return counts, mins, maxs
+
+
+def _grid_for(config: JobConfig, mins: np.ndarray, maxs: np.ndarray) -> Grid:
+    g = config.grid
+    return make_grid(
+        (mins[0], mins[1], maxs[0], maxs[1]),
+        divisions=g.divisions,
+        division_size=g.division_size,
+        block=g.block,
+    )
+
+
+def ingest(
+    paths: Sequence[str | os.PathLike[str]],
+    store_path: str | os.PathLike[str],
+    config: JobConfig,
+    *,
+    sources: Sequence[Source] | None = None,
+    log: Any = None,
+) -> IngestResult:
+    """Tile the inputs into ``store_path`` (reusing a complete store of the same job).
+
+    Parameters
+    ----------
+    paths : sequence of path
+        Registered scans forming one job, in output order.
+    store_path : path
+        Where ``tiles.zarr`` goes.
+    config : JobConfig
+        Grid and ingest settings.
+    sources : sequence of Source, optional
+        Already opened sources (from :func:`open_sources`).
+    """
+    t0 = time.perf_counter()
+    say = log or (lambda *_: None)
+    srcs = list(sources) if sources is not None else open_sources(paths, config)
+    fp = _fingerprint(srcs, config)
+    store_path = Path(store_path)
+    if (store_path / "zarr.json").is_file():
+        try:
+            old = TileStore.open(store_path, mode="r+")
+            if old.complete and old.attrs.get("fingerprint") == fp:
+                say(f"ingest: reusing complete store {store_path}")
+                return IngestResult(old, True, time.perf_counter() - t0, old.n_points)
+        except Exception:
+            pass  # an unreadable or foreign store is rebuilt below
+    chunk = config.ingest.chunk_points
+    tmp = store_path.parent / (store_path.name + ".staging")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        staged: list[Source] = []
+        for i, s in enumerate(srcs):
+            if s.info.kind == "las":
+                staged.append(s)
+            else:
+                say(f"ingest: parsing {s.info.path.name}")
+                staged.append(_StagedAscii(s, tmp / f"source_{i:05d}.bin", chunk))
+        mins = np.min([np.asarray(s.info.mins) for s in staged], axis=0)
+        maxs = np.max([np.asarray(s.info.maxs) for s in staged], axis=0)
+        grid = _grid_for(config, mins, maxs)
+        counts, amins, amaxs = _histogram(staged, grid, chunk)
+        if np.any(amins[:2] < mins[:2] - 0.5 * grid.dx) or np.any(
+            amaxs[:2] > maxs[:2] + 0.5 * grid.dx
+        ):
+            # header bounds were wrong: build the grid from the true bounds
+            grid = _grid_for(config, amins, amaxs)
+            counts, amins, amaxs = _histogram(staged, grid, chunk)
+        n_total = int(counts.sum())
+        offsets = np.zeros(grid.n_divisions + 1, dtype=np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        fields = _fields(staged)
+        attrs = {
+            "fingerprint": fp,
+            "sources": [s.info.to_dict() for s in staged],
+            "source_counts": [int(s.info.count or 0) for s in staged],
+            "config": config.to_dict(),
+            "bounds": {"mins": amins.tolist(), "maxs": amaxs.tolist()},
+            "crs_wkt": next((s.info.crs_wkt for s in staged if s.info.crs_wkt), None),
+        }
+        store = TileStore.create(
+            store_path,
+            grid=grid,
+            n_points=n_total,
+            fields=fields,
+            shard_points=config.ingest.zarr_chunk,
+            attrs=attrs,
+        )
+        store.write_offsets(offsets)
+        shard = int(store.attrs["shard_points"])
+        _scatter(staged, grid, offsets, store, fields, shard, chunk, tmp)
+        stats = {
+            "points": n_total,
+            "seconds": round(time.perf_counter() - t0, 3),
+            "nonempty_divisions": int(np.count_nonzero(counts)),
+            "max_division_points": int(counts.max(initial=0)),
+        }
+        store.mark_complete(stats)
+        return IngestResult(store, False, time.perf_counter() - t0, n_total)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _scatter(
+    sources: Sequence[Source],
+    grid: Grid,
+    offsets: np.ndarray,
+    store: TileStore,
+    fields: Sequence[str],
+    shard: int,
+    chunk: int,
+    tmp: Path,
+) -> None:
+    n_total = int(offsets[-1])
+    n_buckets = max(1, -(-n_total // shard))
+    dt = _spill_dtype(fields)
+    cursor = offsets[:-1].copy()
+    handles: dict[int, Any] = {}
+    try:
+        for si, s in enumerate(sources):
+            for ch in s.chunks(chunk):
+                n = len(ch)
+                d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
+                order = np.argsort(d, kind="stable")
+                sd = d[order]
+                run_start = np.flatnonzero(np.r_[True, sd[1:] != sd[:-1]])
+                run_len = np.diff(np.r_[run_start, n])
+                rank = np.arange(n) - np.repeat(run_start, run_len)
+                pos = np.empty(n, dtype=np.int64)
+                pos[order] = cursor[sd] + rank
+                cursor += np.bincount(d, minlength=grid.n_divisions)
+                rec = np.empty(n, dtype=dt)
+                rec["pos"] = pos
+                rec["xyz"] = ch.xyz
+                if "rgb" in fields:
+                    rec["rgb"] = ch.rgb
+                if "intensity" in fields:
+                    rec["intensity"] = ch.intensity
+                if "label" in fields:
+                    rec["label"] = ch.label if ch.label is not None else -1
+                rec["source"] = si
+                rec["index"] = ch.start + np.arange(n)
+                bucket = pos // shard
+                border = np.argsort(bucket, kind="stable")
+                rec = rec[border]
+                bs = bucket[border]
+                cuts = np.flatnonzero(np.r_[True, bs[1:] != bs[:-1], True])
+                for a, b in itertools.pairwise(cuts):
+                    k = int(bs[a])
+                    fh = handles.get(k)
+                    if fh is None:
+                        fh = handles[k] = open(tmp / f"bucket_{k:06d}.bin", "ab")
+                    rec[a:b].tofile(fh)
+                    if len(handles) > 256:  # bound open files
+                        for h in handles.values():
+                            h.close()
+                        handles.clear()
+    finally:
+        for h in handles.values():
+            h.close()
+    if not np.array_equal(cursor, offsets[1:]):
+        raise InputError(
+            "the inputs changed while they were read (point counts of the two passes differ)"
+        )
+    for k in range(n_buckets):
+        lo = k * shard
+        hi = min(n_total, lo + shard)
+        p = tmp / f"bucket_{k:06d}.bin"
+        rec = np.fromfile(p, dtype=dt)
+        p.unlink()
+        if rec.shape[0] != hi - lo:
+            raise InputError(f"internal: shard {k} got {rec.shape[0]} points, expected {hi - lo}")
+        out = np.empty(hi - lo, dtype=dt)
+        out[rec["pos"] - lo] = rec
+        for name in fields:
+            store.write_range(name, lo, np.ascontiguousarray(out[name]))

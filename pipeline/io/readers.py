@@ -1,0 +1,501 @@
+"""Streaming readers of registered scans: LAS/LAZ 1.2-1.4, ASCII exports, Oakland.
+
+Every reader yields :class:`PointChunk` objects of at most ``chunk_points`` points,
+in file order, so a 50 M point file is never loaded whole. Each source reports a
+:class:`SourceInfo` (count, bounds, fields, scales/offsets, CRS and VLRs) before
+any point is read, as PDAL stages check their inputs before work.
+
+Formats
+-------
+* LAS/LAZ (laspy + lazrs): xyz, RGB and intensity when the point format has
+  them, classification as the ground-truth label.
+* ASCII (the RiSCAN PRO export the thesis used, thesis 2.2): one point per line,
+  ``x y z [r g b] [intensity] [label]`` separated by white space, commas or
+  semicolons; ``#`` and ``//`` lines are comments; a first row of column names
+  is read as the header. Columns are inferred from the count unless given.
+* Oakland 3-D (``.xyz_label_conf``): ``x y z label confidence`` with ``#``
+  header lines; the label is the fine Oakland code.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = [
+    "ASCII_FIELDS",
+    "PointChunk",
+    "Source",
+    "SourceInfo",
+    "open_source",
+]
+
+ASCII_FIELDS = frozenset({"x", "y", "z", "r", "g", "b", "intensity", "label", "skip"})
+LAS_SUFFIXES = {".las", ".laz"}
+_ASCII_BY_COUNT: dict[int, tuple[str, ...]] = {
+    3: ("x", "y", "z"),
+    4: ("x", "y", "z", "intensity"),
+    6: ("x", "y", "z", "r", "g", "b"),
+    7: ("x", "y", "z", "r", "g", "b", "intensity"),
+    8: ("x", "y", "z", "r", "g", "b", "intensity", "label"),
+}
+_HEADER_ALIASES = {
+    "x": "x", "y": "y", "z": "z",
+    "r": "r", "red": "r", "g": "g", "green": "g", "b": "b", "blue": "b",
+    "i": "intensity", "intensity": "intensity", "reflectance": "intensity", "amplitude": "intensity",
+    "label": "label", "class": "label", "classification": "label", "label_id": "label",
+}  # fmt: skip
+
+
+@dataclass
+class PointChunk:
+    """A run of consecutive points of one source.
+
+    Attributes
+    ----------
+    start : int
+        Index in the source of the first point.
+    xyz : (n, 3) float64
+        Coordinates in the source frame (metres or the file's unit).
+    rgb : (n, 3) uint16 or None
+        Colour, LAS convention (0..65535).
+    intensity : (n,) uint16 or None
+    label : (n,) int32 or None
+        Ground-truth code (LAS classification or an ASCII label column).
+    record : laspy point record or None
+        The raw LAS records, so writers can copy every original dimension.
+    """
+
+    start: int
+    xyz: np.ndarray
+    rgb: np.ndarray | None = None
+    intensity: np.ndarray | None = None
+    label: np.ndarray | None = None
+    record: Any = None
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+
+@dataclass
+class SourceInfo:
+    """What a source holds, known before its points are read."""
+
+    path: Path
+    kind: str  # "las", "ascii" or "oakland"
+    count: int | None
+    mins: np.ndarray | None
+    maxs: np.ndarray | None
+    has_rgb: bool
+    has_intensity: bool
+    has_label: bool
+    scales: np.ndarray
+    offsets: np.ndarray
+    point_format: int | None = None
+    version: str | None = None
+    crs_wkt: str | None = None
+    columns: tuple[str, ...] | None = None
+    dimensions: tuple[str, ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "path": str(self.path),
+            "kind": self.kind,
+            "count": self.count,
+            "mins": None if self.mins is None else [float(v) for v in self.mins],
+            "maxs": None if self.maxs is None else [float(v) for v in self.maxs],
+            "has_rgb": self.has_rgb,
+            "has_intensity": self.has_intensity,
+            "has_label": self.has_label,
+            "scales": [float(v) for v in self.scales],
+            "offsets": [float(v) for v in self.offsets],
+            "point_format": self.point_format,
+            "version": self.version,
+            "crs_wkt": self.crs_wkt,
+            "columns": None if self.columns is None else list(self.columns),
+            "dimensions": list(self.dimensions),
+        }
+
+
+class Source:
+    """A readable input file; :meth:`chunks` streams its points."""
+
+    def __init__(self, info: SourceInfo) -> None:
+        self.info = info
+
+    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _check_finite(self, chunk: PointChunk) -> None:
+        ok = np.isfinite(chunk.xyz).all(axis=1)
+        if not ok.all():
+            bad = int(np.flatnonzero(~ok)[0])
+            raise InputError(
+                f"{self.info.path}: point {chunk.start + bad} has non-finite coordinates "
+                f"{chunk.xyz[bad].tolist()}; every x, y, z must be a finite number"
+            )
+
+
+# --------------------------------------------------------------------- LAS/LAZ
+class LasSource(Source):
+    def __init__(self, path: Path) -> None:
+        import laspy
+
+        try:
+            with laspy.open(path) as reader:
+                header = reader.header
+        except Exception as exc:  # laspy raises several types for corrupt headers
+            raise InputError(f"{path}: not a readable LAS/LAZ file ({exc})") from exc
+        dims = tuple(header.point_format.dimension_names)
+        crs_wkt = None
+        try:
+            crs = header.parse_crs()
+            if crs is not None:
+                crs_wkt = crs.to_wkt()
+        except Exception:  # pyproj missing or unparsable CRS: keep the VLRs only
+            crs_wkt = None
+        if crs_wkt is None:
+            for v in list(header.vlrs) + list(getattr(header, "evlrs", None) or []):
+                if getattr(v, "record_id", None) == 2112:  # OGC WKT VLR
+                    raw = getattr(v, "string", None)
+                    if raw is None:
+                        raw = bytes(v.record_data_bytes()).decode("utf-8", "replace")
+                    crs_wkt = str(raw).rstrip("\x00")
+                    break
+        info = SourceInfo(
+            path=path,
+            kind="las",
+            count=int(header.point_count),
+            mins=np.asarray(header.mins, dtype=np.float64),
+            maxs=np.asarray(header.maxs, dtype=np.float64),
+            has_rgb="red" in dims,
+            has_intensity="intensity" in dims,
+            has_label="classification" in dims,
+            scales=np.asarray(header.scales, dtype=np.float64),
+            offsets=np.asarray(header.offsets, dtype=np.float64),
+            point_format=int(header.point_format.id),
+            version=str(header.version),
+            crs_wkt=crs_wkt,
+            dimensions=dims,
+        )
+        super().__init__(info)
+        if info.count == 0:
+            raise InputError(f"{path}: the LAS header says 0 points; an input needs at least one")
+        size = path.stat().st_size
+        need = header.offset_to_point_data
+        if path.suffix.lower() == ".las":
+            need += header.point_count * header.point_format.size
+            if size < need:
+                raise InputError(
+                    f"{path}: truncated LAS file: {size} bytes but the header's "
+                    f"{header.point_count} points need {need} bytes"
+                )
+
+    def header(self) -> Any:
+        import laspy
+
+        with laspy.open(self.info.path) as reader:
+            return reader.header
+
+    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
+        import laspy
+
+        start = 0
+        try:
+            with laspy.open(self.info.path) as reader:
+                for pts in reader.chunk_iterator(chunk_points):
+                    n = len(pts)
+                    if n == 0:
+                        break
+                    xyz = np.empty((n, 3), dtype=np.float64)
+                    xyz[:, 0] = pts.x
+                    xyz[:, 1] = pts.y
+                    xyz[:, 2] = pts.z
+                    rgb = None
+                    if self.info.has_rgb:
+                        rgb = np.stack(
+                            [np.asarray(pts.red), np.asarray(pts.green), np.asarray(pts.blue)],
+                            axis=1,
+                        ).astype(np.uint16, copy=False)
+                    inten = (
+                        np.asarray(pts.intensity, dtype=np.uint16)
+                        if self.info.has_intensity
+                        else None
+                    )
+                    lab = (
+                        np.asarray(pts.classification, dtype=np.int32)
+                        if self.info.has_label
+                        else None
+                    )
+                    chunk = PointChunk(start, xyz, rgb, inten, lab, record=pts)
+                    self._check_finite(chunk)
+                    yield chunk
+                    start += n
+        except InputError:
+            raise
+        except Exception as exc:
+            raise InputError(
+                f"{self.info.path}: failed reading points after point {start} ({exc}); "
+                "the file is corrupt or truncated"
+            ) from exc
+        if start != self.info.count:
+            raise InputError(
+                f"{self.info.path}: read {start} points but the header says {self.info.count}; "
+                "the file is truncated or its header is wrong"
+            )
+
+
+# ----------------------------------------------------------------------- ASCII
+_SPLIT = re.compile(r"[\s,;]+")
+
+
+def _looks_numeric(tok: str) -> bool:
+    try:
+        float(tok)
+    except ValueError:
+        return False
+    return True
+
+
+class AsciiSource(Source):
+    """ASCII export (RiSCAN PRO style) or Oakland ``.xyz_label_conf``."""
+
+    BLOCK_BYTES = 32 * 1024 * 1024
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        columns: tuple[str, ...] | None = None,
+        scale: float = 0.001,
+        oakland: bool = False,
+    ) -> None:
+        if path.stat().st_size == 0:
+            raise InputError(f"{path}: the file is empty; an input needs at least one point")
+        header_cols: tuple[str, ...] | None = None
+        first_data: str | None = None
+        skip_lines = 0
+        with open(path, "rb") as fh:
+            for raw in fh:
+                line = raw.decode("utf-8", "replace").strip()
+                if not line:
+                    skip_lines += 1
+                    continue
+                if line.startswith(("#", "//", "%")):
+                    body = line.lstrip("#/% ").strip()
+                    toks = [t for t in _SPLIT.split(body) if t]
+                    if toks and all(t.lower() in _HEADER_ALIASES for t in toks):
+                        header_cols = tuple(_HEADER_ALIASES[t.lower()] for t in toks)
+                    skip_lines += 1
+                    continue
+                toks = [t for t in _SPLIT.split(line) if t]
+                if toks and not all(_looks_numeric(t) for t in toks):
+                    # a bare header row of names
+                    names = [t.lower() for t in toks]
+                    header_cols = tuple(_HEADER_ALIASES.get(t, "skip") for t in names)
+                    skip_lines += 1
+                    continue
+                first_data = line
+                break
+        if first_data is None:
+            raise InputError(f"{path}: no data lines found (only comments or blank lines)")
+        ncols = len([t for t in _SPLIT.split(first_data) if t])
+        if oakland:
+            cols: tuple[str, ...] = ("x", "y", "z", "label", "skip")
+            if ncols != 5:
+                raise InputError(
+                    f"{path}: Oakland .xyz_label_conf lines have 5 columns "
+                    f"(x y z label confidence), found {ncols}: {first_data[:80]!r}"
+                )
+        elif columns is not None:
+            cols = tuple(columns)
+        elif header_cols is not None and len(header_cols) == ncols:
+            cols = header_cols
+        elif ncols in _ASCII_BY_COUNT:
+            cols = _ASCII_BY_COUNT[ncols]
+        else:
+            raise InputError(
+                f"{path}: cannot infer the meaning of {ncols} columns "
+                f"(line {first_data[:80]!r}); known counts are {sorted(_ASCII_BY_COUNT)} "
+                "(x y z [r g b] [intensity] [label]) - set [ingest] ascii_columns"
+            )
+        if len(cols) != ncols:
+            raise InputError(
+                f"{path}: ascii_columns names {len(cols)} columns but lines have {ncols}"
+            )
+        if not {"x", "y", "z"} <= set(cols):
+            raise InputError(f"{path}: columns {cols} lack one of x, y, z")
+        self.columns = cols
+        self.ncols = ncols
+        self.skip_lines = skip_lines
+        rgb = all(c in cols for c in ("r", "g", "b"))
+        info = SourceInfo(
+            path=path,
+            kind="oakland" if oakland else "ascii",
+            count=None,
+            mins=None,
+            maxs=None,
+            has_rgb=rgb,
+            has_intensity="intensity" in cols,
+            has_label="label" in cols,
+            scales=np.full(3, float(scale)),
+            offsets=np.zeros(3),
+            columns=cols,
+            dimensions=tuple(c for c in cols if c != "skip"),
+        )
+        super().__init__(info)
+
+    def _parse(self, text: bytes, line0: int) -> np.ndarray:
+        """Parse a run of whole lines into an (n, ncols) float64 array."""
+        if b"#" in text or b"//" in text or b"%" in text:
+            lines = [
+                ln for ln in text.split(b"\n") if not ln.lstrip().startswith((b"#", b"//", b"%"))
+            ]
+            text = b"\n".join(lines)
+        t = text.replace(b",", b" ").replace(b";", b" ").replace(b"\t", b" ")
+        n_lines = sum(1 for ln in t.split(b"\n") if ln.strip())
+        vals = np.fromstring(t.decode("ascii", "replace"), dtype=np.float64, sep=" ")
+        if vals.size != n_lines * self.ncols:
+            self._locate_bad_line(t, line0)
+        return vals.reshape(-1, self.ncols)
+
+    def _locate_bad_line(self, text: bytes, line0: int) -> None:
+        for i, ln in enumerate(text.split(b"\n")):
+            s = ln.decode("utf-8", "replace").strip()
+            if not s:
+                continue
+            toks = s.split()
+            if len(toks) != self.ncols or not all(_looks_numeric(t) for t in toks):
+                raise InputError(
+                    f"{self.info.path}: line {line0 + i + 1} {s[:80]!r} does not have "
+                    f"{self.ncols} numeric columns ({' '.join(self.columns)})"
+                )
+        raise InputError(f"{self.info.path}: unparsable data after line {line0}")
+
+    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
+        cols = self.columns
+        ci = {c: i for i, c in enumerate(cols)}
+        start = 0
+        line_no = 0
+        pending: list[np.ndarray] = []
+        pending_n = 0
+
+        def emit(a: np.ndarray, s: int) -> PointChunk:
+            xyz = np.ascontiguousarray(a[:, [ci["x"], ci["y"], ci["z"]]])
+            rgb = None
+            if self.info.has_rgb:
+                rgb = self._colour(a[:, [ci["r"], ci["g"], ci["b"]]], s)
+            inten = None
+            if self.info.has_intensity:
+                inten = self._to_uint16(a[:, ci["intensity"]], "intensity", s)
+            lab = None
+            if self.info.has_label:
+                lv = a[:, ci["label"]]
+                if not np.all(np.isfinite(lv)) or np.any(lv != np.round(lv)):
+                    raise InputError(f"{self.info.path}: label column must hold integers")
+                lab = lv.astype(np.int32)
+            chunk = PointChunk(s, xyz, rgb, inten, lab)
+            self._check_finite(chunk)
+            return chunk
+
+        with open(self.info.path, "rb") as fh:
+            for _ in range(self.skip_lines):
+                fh.readline()
+                line_no += 1
+            carry = b""
+            while True:
+                block = fh.read(self.BLOCK_BYTES)
+                if not block:
+                    text, carry = carry, b""
+                else:
+                    buf = carry + block
+                    cut = buf.rfind(b"\n")
+                    if cut < 0:
+                        carry = buf
+                        continue
+                    text, carry = buf[: cut + 1], buf[cut + 1 :]
+                if text.strip():
+                    arr = self._parse(text, line_no)
+                    line_no += text.count(b"\n")
+                    pending.append(arr)
+                    pending_n += arr.shape[0]
+                    while pending_n >= chunk_points:
+                        allp = np.concatenate(pending) if len(pending) > 1 else pending[0]
+                        yield emit(allp[:chunk_points], start)
+                        start += chunk_points
+                        rest = allp[chunk_points:]
+                        pending, pending_n = ([rest], rest.shape[0]) if rest.size else ([], 0)
+                if not block:
+                    break
+        if pending_n:
+            allp = np.concatenate(pending) if len(pending) > 1 else pending[0]
+            yield emit(allp, start)
+            start += pending_n
+        if start == 0:
+            raise InputError(f"{self.info.path}: no points found")
+
+    def _colour(self, a: np.ndarray, s: int) -> np.ndarray:
+        """RGB columns -> uint16 LAS convention; 0..255 inputs are scaled by 257."""
+        if not np.all(np.isfinite(a)) or a.min(initial=0) < 0 or a.max(initial=0) > 65535:
+            raise InputError(
+                f"{self.info.path}: RGB values near point {s} must be in 0..255 or 0..65535"
+            )
+        if self.info.extra.get("rgb8") is None:
+            self.info.extra["rgb8"] = bool(a.max(initial=0) <= 255)
+        return (a * (257 if self.info.extra["rgb8"] else 1)).astype(np.uint16)
+
+    def _to_uint16(self, v: np.ndarray, name: str, s: int) -> np.ndarray:
+        if not np.all(np.isfinite(v)):
+            raise InputError(f"{self.info.path}: {name} near point {s} is not finite")
+        if v.min(initial=0) < 0:
+            v = v - v.min()
+        if v.max(initial=0) > 65535:
+            raise InputError(f"{self.info.path}: {name} values must fit 0..65535")
+        return np.round(v).astype(np.uint16)
+
+
+def open_source(
+    path: str | os.PathLike[str],
+    *,
+    ascii_columns: tuple[str, ...] | None = None,
+    ascii_scale: float = 0.001,
+) -> Source:
+    """Open an input file, checking it before any point is read.
+
+    Raises
+    ------
+    InputError
+        Missing, empty, truncated or unrecognised files, with the path and the
+        reason.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: input file does not exist")
+    if not p.is_file():
+        raise InputError(f"{p}: input is not a regular file")
+    if p.stat().st_size == 0:
+        raise InputError(f"{p}: the file is empty; an input needs at least one point")
+    suffix = p.suffix.lower()
+    if suffix in LAS_SUFFIXES:
+        return LasSource(p)
+    if p.name.endswith(".xyz_label_conf"):
+        return AsciiSource(p, scale=ascii_scale, oakland=True)
+    if suffix in {".txt", ".xyz", ".asc", ".csv", ".pts", ".ascii"}:
+        return AsciiSource(p, columns=ascii_columns, scale=ascii_scale)
+    with open(p, "rb") as fh:
+        magic = fh.read(4)
+    if magic == b"LASF":
+        return LasSource(p)
+    raise InputError(
+        f"{p}: unknown input format {suffix!r}; valid: .las, .laz, .xyz_label_conf (Oakland) "
+        "or an ASCII export (.txt, .xyz, .asc, .csv, .pts)"
+    )

@@ -1,0 +1,294 @@
+"""Outputs of a job: ``points.laz`` in input order, merged division tables, report.
+
+``points.laz`` holds every input point exactly once, in input order (several
+inputs concatenated in the order given), in the frame (scales, offsets) and CRS
+(VLRs) of the first LAS input, as LAS 1.4 point format 6/7 so that the thesis
+class codes (trunk = 64) fit. Original dimensions are copied from the input
+records; the job's results are the classification and extra dimensions. The
+input classification (ground truth, when present) is kept as the extra
+dimension ``truth``.
+
+Writing is streamed: block results are spilled into one file per output window
+(``[output] write_chunk`` points of one source), then each window is assembled
+and written while its source is read again, so memory is bounded by the window.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import itertools
+import os
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .classes import UNCLASSIFIED
+from .errors import InputError
+from .io.readers import Source
+from .stages import Stage
+from .store import TileStore
+
+__all__ = ["LazDim", "merge_divisions", "write_points"]
+
+WKT_RECORD_ID = 2112
+
+
+@dataclass(frozen=True)
+class LazDim:
+    """A per-point result written to ``points.laz``."""
+
+    name: str
+    dtype: str
+    fill: float | int
+
+
+def laz_dims(stages: Sequence[Stage]) -> list[LazDim]:
+    dims: list[LazDim] = []
+    for st in stages:
+        for name, dtype in st.laz_dims:
+            kind = np.dtype(dtype).kind
+            fill: float | int = -1 if kind == "i" else (0 if kind == "u" else float("nan"))
+            if name == "classification":
+                fill = UNCLASSIFIED
+            dims.append(LazDim(name, dtype, fill))
+    return dims
+
+
+# ----------------------------------------------------------------- divisions
+def merge_divisions(
+    store: TileStore, stages: Sequence[Stage], blocks: Sequence[int]
+) -> dict[str, int]:
+    """Gather per-division block outputs into ``divisions/<name>`` arrays."""
+    import zarr
+
+    grid = store.grid
+    names = [n for st in stages for n in st.division_outputs]
+    if not names:
+        return {}
+    merged: dict[str, np.ndarray] = {}
+    for b in blocks:
+        f, last = grid.block_divisions(b)
+        for n in names:
+            a = store.read_block(b, n)
+            if n not in merged:
+                fill = np.nan if a.dtype.kind == "f" else 0
+                merged[n] = np.full((grid.n_divisions, *a.shape[1:]), fill, dtype=a.dtype)
+            merged[n][f:last] = a
+    g = zarr.open_group(str(store.path), mode="r+")
+    for n, a in merged.items():
+        short = n.removeprefix("division_")
+        g.create_array(
+            f"divisions/{short}",
+            shape=a.shape,
+            dtype=a.dtype,
+            chunks=(min(a.shape[0], 1 << 18), *a.shape[1:]),
+            overwrite=True,
+        )[...] = a
+    return {n: int(a.shape[0]) for n, a in merged.items()}
+
+
+# -------------------------------------------------------------------- header
+def _output_header(sources: Sequence[Source], store: TileStore, dims: Sequence[LazDim]) -> Any:
+    import laspy
+
+    las = [s for s in sources if s.info.kind == "las"]
+    has_rgb = "rgb" in store.fields
+    hdr = laspy.LasHeader(point_format=7 if has_rgb else 6, version="1.4")
+    extra: list[tuple[str, np.dtype]] = []
+    if las:
+        ref = las[0]
+        src_hdr = ref.header()  # type: ignore[attr-defined]
+        hdr.scales = np.asarray(src_hdr.scales)
+        hdr.offsets = np.asarray(src_hdr.offsets)
+        vlrs = [v for v in src_hdr.vlrs if type(v).__name__ != "ExtraBytesVlr"]
+        hdr.vlrs.extend(vlrs)
+        if any(getattr(v, "record_id", None) == WKT_RECORD_ID for v in vlrs):
+            hdr.global_encoding.wkt = True
+        hdr.system_identifier = src_hdr.system_identifier
+        date = src_hdr.creation_date
+        for name in src_hdr.point_format.extra_dimension_names:
+            extra.append((name, src_hdr.point_format.dimension_by_name(name).dtype))
+    else:
+        sc = float(sources[0].info.scales[0])
+        hdr.scales = np.full(3, sc)
+        mins = np.asarray(store.attrs["bounds"]["mins"], dtype=np.float64)
+        hdr.offsets = np.floor(mins)
+        date = None
+    if date is None:
+        mtime = os.stat(sources[0].info.path).st_mtime
+        date = _dt.datetime.fromtimestamp(mtime, tz=_dt.UTC).date()
+    hdr.creation_date = date
+    hdr.generating_software = "urbanmodel"
+    names = {n for n, _ in extra}
+    params = [laspy.ExtraBytesParams(name=n, type=t) for n, t in extra]
+    if "label" in store.fields and "truth" not in names:
+        params.append(laspy.ExtraBytesParams(name="truth", type=np.int32))
+    for d in dims:
+        if d.name != "classification" and d.name not in names:
+            params.append(laspy.ExtraBytesParams(name=d.name, type=np.dtype(d.dtype)))
+    if params:
+        hdr.add_extra_dims(params)
+    return hdr
+
+
+# ------------------------------------------------------------------ writing
+def _spill_dtype(dims: Sequence[LazDim]) -> np.dtype:
+    return np.dtype([("i", "<i8")] + [(d.name, np.dtype(d.dtype).str) for d in dims])
+
+
+def write_points(
+    path: str | os.PathLike[str],
+    store: TileStore,
+    sources: Sequence[Source],
+    stages: Sequence[Stage],
+    blocks: Sequence[int],
+    *,
+    window: int,
+    laz: bool = True,
+) -> int:
+    """Write ``points.laz``; returns the number of points written.
+
+    The file is written under a temporary name and renamed at the end, so a
+    crash never leaves a file that looks complete.
+    """
+    import laspy
+
+    dims = laz_dims(stages)
+    out = Path(path)
+    tmp_dir = out.parent / (out.name + ".spill")
+    if tmp_dir.exists():
+        shutil.rmtree(tmp_dir)
+    tmp_dir.mkdir(parents=True)
+    counts = [int(c) for c in store.attrs["source_counts"]]
+    dt = _spill_dtype(dims)
+    grid = store.grid
+    off = store.offsets()
+    try:
+        # 1. spill block results keyed by (source, window)
+        handles: dict[tuple[int, int], Any] = {}
+        try:
+            for b in blocks:
+                if not dims:
+                    break
+                f, last = grid.block_divisions(b)
+                a, e = int(off[f]), int(off[last])
+                src = store.read_range("source", a, e).astype(np.int64)
+                idx = store.read_range("index", a, e)
+                rec = np.empty(e - a, dtype=dt)
+                rec["i"] = idx
+                for d in dims:
+                    rec[d.name] = store.read_block(b, d.name)
+                key = src * (1 << 40) + idx // window
+                order = np.argsort(key, kind="stable")
+                key, rec = key[order], rec[order]
+                cuts = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
+                for lo, hi in itertools.pairwise(cuts):
+                    k = (int(key[lo] >> 40), int(key[lo] & ((1 << 40) - 1)))
+                    fh = handles.get(k)
+                    if fh is None:
+                        fh = handles[k] = open(tmp_dir / f"w_{k[0]:05d}_{k[1]:06d}.bin", "ab")
+                    rec[lo:hi].tofile(fh)
+                    if len(handles) > 256:
+                        for h in handles.values():
+                            h.close()
+                        handles.clear()
+        finally:
+            for h in handles.values():
+                h.close()
+        # 2. assemble each window while re-reading its source
+        hdr = _output_header(sources, store, dims)
+        part = out.parent / (out.name + ".part")
+        written = 0
+        backend = laspy.LazBackend.LazrsParallel if laz else None
+        with laspy.open(
+            part, mode="w", header=hdr, do_compress=laz, laz_backend=backend
+        ) as writer:
+            for si, s in enumerate(sources):
+                n_src = 0
+                for ch in s.chunks(window):
+                    if ch.start % window:
+                        raise InputError(f"{s.info.path}: reader chunks are not window-aligned")
+                    wk = ch.start // window
+                    rec = laspy.ScaleAwarePointRecord.zeros(len(ch), header=hdr)
+                    _copy_input(rec, ch, s, hdr)
+                    if "truth" in rec.point_format.extra_dimension_names:
+                        rec["truth"] = ch.label if ch.label is not None else -1
+                    res = _window_results(tmp_dir, si, wk, len(ch), window, dt, dims)
+                    for d in dims:
+                        if d.name == "classification":
+                            rec["classification"] = res[d.name]
+                        else:
+                            rec[d.name] = res[d.name]
+                    if not any(d.name == "classification" for d in dims):
+                        rec["classification"] = np.full(len(ch), UNCLASSIFIED, dtype=np.uint8)
+                    writer.write_points(rec)
+                    n_src += len(ch)
+                if n_src != counts[si]:
+                    raise InputError(
+                        f"{s.info.path}: {n_src} points now but {counts[si]} at ingest; "
+                        "an input changed during the job - re-run it"
+                    )
+                written += n_src
+        os.replace(part, out)
+        return written
+    except BaseException:
+        (out.parent / (out.name + ".part")).unlink(missing_ok=True)
+        raise
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+def _window_results(
+    tmp_dir: Path, si: int, k: int, n: int, window: int, dt: np.dtype, dims: Sequence[LazDim]
+) -> dict[str, np.ndarray]:
+    """Results of source ``si``'s window ``k`` (points k*window .. k*window+n)."""
+    res = {d.name: np.full(n, d.fill, dtype=np.dtype(d.dtype)) for d in dims}
+    if not dims:
+        return res
+    p = tmp_dir / f"w_{si:05d}_{k:06d}.bin"
+    if not p.exists():
+        return res
+    rec = np.fromfile(p, dtype=dt)
+    p.unlink()
+    local = rec["i"] - k * window
+    if local.size and (local.min() < 0 or local.max() >= n):
+        raise InputError(f"internal: window {k} of source {si} holds indices outside it")
+    for d in dims:
+        res[d.name][local] = rec[d.name]
+    return res
+
+
+def _copy_input(rec: Any, ch: Any, src: Source, hdr: Any) -> None:
+    """Copy a chunk's original dimensions into the output record."""
+    same_frame = (
+        src.info.kind == "las"
+        and np.array_equal(np.asarray(src.info.scales), np.asarray(hdr.scales))
+        and np.array_equal(np.asarray(src.info.offsets), np.asarray(hdr.offsets))
+    )
+    if same_frame and ch.record is not None:
+        rec["X"] = ch.record["X"]
+        rec["Y"] = ch.record["Y"]
+        rec["Z"] = ch.record["Z"]
+    else:
+        rec.x = ch.xyz[:, 0]
+        rec.y = ch.xyz[:, 1]
+        rec.z = ch.xyz[:, 2]
+    if ch.record is not None:
+        in_dims = set(ch.record.point_format.dimension_names)
+        skip = {"X", "Y", "Z", "classification"}
+        for name in rec.point_format.dimension_names:
+            if name in in_dims and name not in skip:
+                rec[name] = ch.record[name]
+        if "scan_angle_rank" in in_dims and "scan_angle" in rec.point_format.dimension_names:
+            rec["scan_angle"] = np.round(np.asarray(ch.record["scan_angle_rank"]) / 0.006).astype(
+                np.int16
+            )
+    else:
+        if ch.rgb is not None and "red" in rec.point_format.dimension_names:
+            rec["red"], rec["green"], rec["blue"] = ch.rgb[:, 0], ch.rgb[:, 1], ch.rgb[:, 2]
+        if ch.intensity is not None:
+            rec["intensity"] = ch.intensity

@@ -1,0 +1,243 @@
+"""The zarr (v3) layout of a job: ``tiles.zarr``.
+
+::
+
+    tiles.zarr/                     attrs: format, grid, sources, config, fingerprint,
+                                           fields, n_points, ingest (complete flag + stats)
+      offsets        (nx*ny + 1,)   int64  CSR index: division d holds points
+                                           offsets[d]:offsets[d+1] (block-major ordinals,
+                                           see pipeline.tiling)
+      points/xyz     (N, 3) float64 coordinates in the input frame
+      points/rgb     (N, 3) uint16  (when every input has colour)
+      points/intensity (N,) uint16  (when every input has intensity)
+      points/label   (N,)  int32    ground-truth code, -1 none (when any input has one)
+      points/source  (N,)  uint16   index of the input file
+      points/index   (N,)  int64    index of the point inside its input file
+      blocks/<bid>/                 one group per block, written only by its task;
+                                    attrs: state ("done" / "failed"), error, seconds,
+                                    points, halo_points; arrays: per-point results
+                                    (length = the block's own points) and per-division
+                                    results (length = the block's divisions)
+
+Point arrays are sharded so that a block read decodes only the inner chunks it
+needs; they are written once, by the ingest, in whole shards. A block's results
+live in the block's own group, so no two tasks ever write into one shard.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+import zarr
+import zarr.codecs
+
+from .errors import StoreError
+from .tiling import Grid
+
+__all__ = ["FORMAT", "TileStore"]
+
+FORMAT = "urbanmodel.tiles/1"
+POINT_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "xyz": ("float64", (3,)),
+    "rgb": ("uint16", (3,)),
+    "intensity": ("uint16", ()),
+    "label": ("int32", ()),
+    "source": ("uint16", ()),
+    "index": ("int64", ()),
+}
+INNER_CHUNK = 8192
+
+
+def _compressor() -> zarr.codecs.BloscCodec:
+    return zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+
+
+def block_key(block: int) -> str:
+    return f"blocks/{int(block):06d}"
+
+
+class TileStore:
+    """Typed access to ``tiles.zarr``: create, read ranges, per-block results."""
+
+    def __init__(self, path: str | os.PathLike[str], group: zarr.Group) -> None:
+        self.path = Path(path)
+        self.group = group
+
+    # ------------------------------------------------------------- lifecycle
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        grid: Grid,
+        n_points: int,
+        fields: Iterable[str],
+        shard_points: int,
+        attrs: dict[str, Any],
+    ) -> TileStore:
+        """A new, empty store (an existing one at ``path`` is removed)."""
+        p = Path(path)
+        if p.exists():
+            shutil.rmtree(p)
+        g = zarr.open_group(str(p), mode="w", zarr_format=3)
+        fields = list(fields)
+        inner = min(INNER_CHUNK, shard_points)
+        shard = max(inner, (shard_points // inner) * inner)
+        for name in fields:
+            dtype, tail = POINT_FIELDS[name]
+            shape = (max(n_points, 0), *tail)
+            g.create_array(
+                f"points/{name}",
+                shape=shape,
+                dtype=dtype,
+                chunks=(inner, *tail),
+                shards=(shard, *tail),
+                compressors=_compressor(),
+                fill_value=-1 if name == "label" else 0,
+            )
+        g.create_array(
+            "offsets",
+            shape=(grid.n_divisions + 1,),
+            dtype="int64",
+            chunks=(min(grid.n_divisions + 1, 1 << 20),),
+            compressors=_compressor(),
+        )
+        g.create_group("blocks")
+        base = {
+            "format": FORMAT,
+            "grid": grid.to_dict(),
+            "fields": fields,
+            "n_points": int(n_points),
+            "shard_points": int(shard),
+            "ingest": {"complete": False},
+        }
+        base.update(attrs)
+        g.attrs.update(cast(dict[str, Any], base))
+        return cls(p, g)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str], *, mode: str = "r") -> TileStore:
+        p = Path(path)
+        if not (p / "zarr.json").is_file():
+            raise StoreError(f"{p}: not a tiles.zarr store (no zarr.json)")
+        try:
+            g = zarr.open_group(str(p), mode=mode)  # type: ignore[arg-type]
+        except Exception as exc:
+            raise StoreError(f"{p}: cannot open the zarr store ({exc})") from exc
+        fmt = g.attrs.get("format")
+        if fmt != FORMAT:
+            raise StoreError(f"{p}: store format {fmt!r}, expected {FORMAT!r}; re-run the ingest")
+        return cls(p, g)
+
+    # ------------------------------------------------------------ attributes
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return dict(self.group.attrs)
+
+    def _arr(self, key: str) -> zarr.Array:
+        a = self.group[key]
+        if not isinstance(a, zarr.Array):
+            raise StoreError(f"{self.path}: {key} is not an array; the store is damaged")
+        return a
+
+    @property
+    def grid(self) -> Grid:
+        return Grid.from_dict(self.attrs["grid"])
+
+    @property
+    def fields(self) -> list[str]:
+        return list(self.attrs["fields"])
+
+    @property
+    def n_points(self) -> int:
+        return int(self.attrs["n_points"])
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.attrs.get("ingest", {}).get("complete", False))
+
+    def mark_complete(self, stats: dict[str, Any]) -> None:
+        self.group.attrs["ingest"] = {"complete": True, **stats}
+
+    # ------------------------------------------------------------------ data
+    def offsets(self) -> np.ndarray:
+        return np.asarray(self._arr("offsets")[:], dtype=np.int64)
+
+    def write_offsets(self, offsets: np.ndarray) -> None:
+        self._arr("offsets")[:] = offsets
+
+    def points_array(self, name: str) -> zarr.Array:
+        return self._arr(f"points/{name}")
+
+    def read_range(self, name: str, start: int, stop: int) -> np.ndarray:
+        return np.asarray(self.points_array(name)[start:stop])
+
+    def write_range(self, name: str, start: int, data: np.ndarray) -> None:
+        self.points_array(name)[start : start + data.shape[0]] = data
+
+    # ------------------------------------------------------------- per block
+    def block_state(self, block: int) -> dict[str, Any] | None:
+        """The block's state dict, or None when it never ran."""
+        p = self.path / block_key(block) / "zarr.json"
+        if not p.is_file():
+            return None
+        meta = json.loads(p.read_text())
+        attrs = meta.get("attributes", {})
+        return attrs if "state" in attrs else None
+
+    def block_states(self) -> dict[int, dict[str, Any]]:
+        out: dict[int, dict[str, Any]] = {}
+        root = self.path / "blocks"
+        if not root.is_dir():
+            return out
+        for d in root.iterdir():
+            if d.name.isdigit():
+                st = self.block_state(int(d.name))
+                if st is not None:
+                    out[int(d.name)] = st
+        return out
+
+    def write_block(
+        self,
+        block: int,
+        arrays: dict[str, np.ndarray],
+        state: dict[str, Any],
+    ) -> None:
+        """Write a block's results then its state (the ``done`` marker last)."""
+        key = block_key(block)
+        g = zarr.open_group(str(self.path / key), mode="w", zarr_format=3)
+        for name, a in arrays.items():
+            a = np.ascontiguousarray(a)
+            chunk = (max(1, min(a.shape[0], 1 << 18)), *a.shape[1:]) if a.ndim else ()
+            g.create_array(
+                name,
+                shape=a.shape,
+                dtype=a.dtype,
+                chunks=chunk if a.shape[0] else (1, *a.shape[1:]),
+                compressors=_compressor(),
+            )[...] = a
+        g.attrs.update(state)
+
+    def mark_block_failed(self, block: int, error: str) -> None:
+        key = block_key(block)
+        g = zarr.open_group(str(self.path / key), mode="a", zarr_format=3)
+        g.attrs.update({"state": "failed", "error": error})
+
+    def read_block(self, block: int, name: str) -> np.ndarray:
+        return np.asarray(self._arr(f"{block_key(block)}/{name}")[...])
+
+    def block_arrays(self, block: int) -> list[str]:
+        g = self.group[block_key(block)]
+        return sorted(g.array_keys())  # type: ignore[union-attr]
+
+    def clear_blocks(self) -> None:
+        root = self.path / "blocks"
+        if root.exists():
+            shutil.rmtree(root)
+        self.group.create_group("blocks", overwrite=True)
