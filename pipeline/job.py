@@ -179,10 +179,12 @@ def run_job(
 
     if config.recording.enabled:
         t = time.perf_counter()
-        from .report_recording import write_job_recording
+        from .observe import write_job_recording
 
-        write_job_recording(out / "recording.rrd", store, config, gres)
+        report_rec = write_job_recording(out / "recording.rrd", store, config, gres)
         timings["recording"] = time.perf_counter() - t
+    else:
+        report_rec = {}
 
     timings["total"] = time.perf_counter() - t_job
     report["state"] = "done"
@@ -192,6 +194,7 @@ def run_job(
         "store": "tiles.zarr",
         "recording": "recording.rrd" if config.recording.enabled else None,
     }
+    report["recording"] = report_rec
     report["timings"] = {k: round(v, 4) for k, v in timings.items()}
     report["throughput_points_per_s"] = round(points_in / max(timings["total"], 1e-9), 1)
     worker_rss = max((r.max_rss_kb for r in gres.done), default=0)

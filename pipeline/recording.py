@@ -395,7 +395,8 @@ class Recording:
         self._check_open()
         _check_entity(entity)
         pts = np.asarray(xyz)
-        if pts.ndim != 2 or pts.shape[1] != 3 or not np.issubdtype(pts.dtype, np.number):
+        real = np.issubdtype(pts.dtype, np.integer) or np.issubdtype(pts.dtype, np.floating)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not real:
             raise ValueError(
                 f"{entity}: xyz has shape {pts.shape} and dtype {pts.dtype}; "
                 "expected a real (N, 3) array"

@@ -1,0 +1,87 @@
+"""Shared fixtures: data paths, tiny LAS writers, one Dask cluster per session."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+AERIAL = SHARED / "aerial_lidar_samples"
+OAKLAND = SHARED / "oakland3d"
+
+
+def need(path: Path) -> Path:
+    """Skip (with the reason) when a shared data file is absent."""
+    if not path.exists():
+        pytest.skip(f"shared data {path} is absent (expected beside the repo in ../shared/data)")
+    return path
+
+
+def write_las(
+    path: Path,
+    xyz: np.ndarray,
+    *,
+    rgb: np.ndarray | None = None,
+    classification: np.ndarray | None = None,
+    scale: float = 0.001,
+    point_format: int = 7,
+    version: str = "1.4",
+) -> Path:
+    import laspy
+
+    hdr = laspy.LasHeader(point_format=point_format, version=version)
+    hdr.scales = np.full(3, scale)
+    hdr.offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
+    las = laspy.LasData(hdr)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if rgb is not None:
+        las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    if classification is not None:
+        las.classification = classification
+    las.write(str(path))
+    return path
+
+
+@pytest.fixture(scope="session")
+def dask_client():
+    """One in-process-free LocalCluster (2 worker processes) for the session."""
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        silence_logs=logging.CRITICAL,
+    )
+    client = Client(cluster)
+    yield client
+    client.close()
+    cluster.close()
+
+
+@pytest.fixture
+def thread_client():
+    """An in-process cluster (threads), so monkeypatched state reaches the tasks."""
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(
+        n_workers=1,
+        threads_per_worker=2,
+        processes=False,
+        dashboard_address=None,
+        silence_logs=logging.CRITICAL,
+    )
+    client = Client(cluster)
+    yield client
+    client.close()
+    cluster.close()
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
