@@ -82,7 +82,7 @@ def dask_client(config: JobConfig, log: Callable[[str], None]) -> Iterator[Any]:
         threads_per_worker=g.threads_per_worker,
         processes=True,
         memory_limit=g.memory_limit,
-        dashboard_address=None,
+        dashboard_address=":0",
         silence_logs=logging.ERROR,
     )
     client = Client(cluster)

@@ -68,6 +68,7 @@ class TileStore:
     def __init__(self, path: str | os.PathLike[str], group: zarr.Group) -> None:
         self.path = Path(path)
         self.group = group
+        self._arrays: dict[str, zarr.Array] = {}
 
     # ------------------------------------------------------------- lifecycle
     @classmethod
@@ -141,9 +142,14 @@ class TileStore:
         return dict(self.group.attrs)
 
     def _arr(self, key: str) -> zarr.Array:
+        cached = self._arrays.get(key)
+        if cached is not None:
+            return cached
         a = self.group[key]
         if not isinstance(a, zarr.Array):
             raise StoreError(f"{self.path}: {key} is not an array; the store is damaged")
+        if key.startswith("points/") or key == "offsets":
+            self._arrays[key] = a  # immutable after ingest
         return a
 
     @property

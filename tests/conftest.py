@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -55,7 +56,7 @@ def dask_client():
         n_workers=2,
         threads_per_worker=1,
         processes=True,
-        dashboard_address=None,
+        dashboard_address=":0",
         silence_logs=logging.CRITICAL,
     )
     client = Client(cluster)
@@ -64,22 +65,24 @@ def dask_client():
     cluster.close()
 
 
-@pytest.fixture
-def thread_client():
-    """An in-process cluster (threads), so monkeypatched state reaches the tasks."""
+@contextmanager
+def local_client(n_workers: int = 2):
+    """A fresh LocalCluster: its worker processes inherit the current environment."""
     from distributed import Client, LocalCluster
 
     cluster = LocalCluster(
-        n_workers=1,
-        threads_per_worker=2,
-        processes=False,
-        dashboard_address=None,
+        n_workers=n_workers,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=":0",
         silence_logs=logging.CRITICAL,
     )
     client = Client(cluster)
-    yield client
-    client.close()
-    cluster.close()
+    try:
+        yield client
+    finally:
+        client.close()
+        cluster.close()
 
 
 @pytest.fixture

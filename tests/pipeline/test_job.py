@@ -1,0 +1,229 @@
+"""End-to-end jobs: round trips on real files, resume, determinism, bad input."""
+
+import json
+import shutil
+
+import laspy
+import numpy as np
+import pytest
+from conftest import AERIAL, OAKLAND, local_client, need, write_las
+
+from pipeline.config import JobConfig
+from pipeline.errors import BlockFailedError, InputError
+from pipeline.graph import FAIL_ENV
+from pipeline.job import run_job
+from pipeline.recording import read_points, read_recording
+from pipeline.store import TileStore
+from workers.colour import normalised_rgb
+
+
+def _cfg(**kw):
+    base = {"grid.divisions": 40, "grid.block": 8, "grid.halo": 1.0, "graph.progress": False}
+    base.update(kw)
+    return JobConfig().replace(**base)
+
+
+def _vlr_bytes(header):
+    return sorted(
+        (v.record_id, v.user_id.rstrip("\x00"), bytes(v.record_data_bytes()))
+        for v in header.vlrs
+        if type(v).__name__ != "ExtraBytesVlr"
+    )
+
+
+@pytest.mark.parametrize(
+    "name", ["autzen_trim.laz", "sample_c.las", "file_with_both_wkt_and_geotiff_vlrs.las"]
+)
+def test_las_laz_round_trip_real_files(tmp_path, dask_client, name):
+    src = need(AERIAL / name)
+    report = run_job([src], tmp_path, _cfg(), client=dask_client, log=lambda m: None)
+    inp = laspy.read(src)
+    out = laspy.read(tmp_path / "points.laz")
+    assert report["points_in"] == report["points_out"] == len(inp.points) == len(out.points)
+    # same frame, so the integer coordinates are identical, in input order
+    assert np.array_equal(out.header.scales, inp.header.scales)
+    assert np.array_equal(out.header.offsets, inp.header.offsets)
+    for d in ("X", "Y", "Z", "intensity", "gps_time", "return_number"):
+        if d in inp.point_format.dimension_names:
+            np.testing.assert_array_equal(np.asarray(out[d]), np.asarray(inp[d]), err_msg=d)
+    if "red" in inp.point_format.dimension_names:
+        for d in ("red", "green", "blue"):
+            np.testing.assert_array_equal(np.asarray(out[d]), np.asarray(inp[d]))
+    # the CRS travels with the VLRs (and the WKT bit for LAS 1.4)
+    assert _vlr_bytes(out.header) == _vlr_bytes(inp.header)
+    if any(v.record_id == 2112 for v in inp.header.vlrs):
+        assert out.header.global_encoding.wkt
+    # ground truth kept, no classifier yet: ASPRS 1
+    np.testing.assert_array_equal(np.asarray(out["truth"]), np.asarray(inp.classification))
+    assert np.all(np.asarray(out.classification) == 1)
+    assert out.header.version.minor == 4 and out.header.point_format.id in (6, 7)
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["state"] == "done" and rep["stages"]["ingest"]["points_out"] == len(inp.points)
+    assert TileStore.open(tmp_path / "tiles.zarr").complete
+
+
+@pytest.mark.parametrize("block", ["oakland_part3_am", "oakland_part2_ac"])
+def test_oakland_round_trip(tmp_path, dask_client, block):
+    src = need(OAKLAND / f"{block}.xyz_label_conf")
+    data = np.loadtxt(src, comments="#")
+    report = run_job([src], tmp_path, _cfg(), client=dask_client, log=lambda m: None)
+    out = laspy.read(tmp_path / "points.laz")
+    assert report["points_in"] == report["points_out"] == data.shape[0] == len(out.points)
+    xyz = np.c_[out.x, out.y, out.z]
+    assert np.abs(xyz - data[:, :3]).max() <= 0.0005 + 1e-9  # ascii_scale = 1 mm
+    np.testing.assert_array_equal(np.asarray(out["truth"]), data[:, 3].astype(int))
+    assert "normalised_rgb" in report["stages"] and "skipped" in report["stages"]["normalised_rgb"]
+
+
+def test_several_inputs_keep_order_and_halo_results_are_core_only(tmp_path, dask_client, rng):
+    parts = []
+    for i in range(3):
+        xyz = np.round(rng.uniform(0, 50, (4000, 3)) + [i * 20, 0, 0], 3)
+        rgb = rng.integers(0, 65535, (4000, 3)).astype(np.uint16)
+        parts.append((write_las(tmp_path / f"s{i}.las", xyz, rgb=rgb), xyz, rgb))
+    out_dir = tmp_path / "out"
+    run_job([p for p, _, _ in parts], out_dir, _cfg(), client=dask_client, log=lambda m: None)
+    out = laspy.read(out_dir / "points.laz")
+    xyz_all = np.concatenate([x for _, x, _ in parts])
+    np.testing.assert_allclose(np.c_[out.x, out.y, out.z], xyz_all, atol=1e-9)
+    # per-block results hold exactly the block's own points (never the halo)
+    store = TileStore.open(out_dir / "tiles.zarr")
+    grid, off = store.grid, store.offsets()
+    for b in store.block_states():
+        f, last = grid.block_divisions(b)
+        nrgb = store.read_block(b, "nrgb")
+        core_rgb = store.read_range("rgb", int(off[f]), int(off[last]))
+        np.testing.assert_array_equal(nrgb, normalised_rgb(core_rgb))
+    # merged division statistics count every point once
+    import zarr
+
+    g = zarr.open_group(str(out_dir / "tiles.zarr"), mode="r")
+    counts = np.asarray(g["divisions/count"][:])
+    np.testing.assert_array_equal(counts, np.diff(off))
+    assert counts.sum() == len(xyz_all)
+
+
+def test_resume_after_failed_blocks_gives_the_uninterrupted_output(
+    tmp_path, dask_client, monkeypatch, rng
+):
+    xyz = np.round(rng.uniform(0, 100, (20_000, 3)), 3)
+    src = write_las(tmp_path / "scan.las", xyz, rgb=rng.integers(0, 65535, (20_000, 3)))
+    cfg = _cfg(**{"graph.retries": 0})
+    clean = tmp_path / "clean"
+    run_job([src], clean, cfg, client=dask_client, log=lambda m: None)
+
+    run_dir = tmp_path / "resumed"
+    monkeypatch.setenv(FAIL_ENV, "3,7,12")
+    with (
+        local_client() as failing,  # its workers see the injected failures
+        pytest.raises(BlockFailedError, match=r"3 block\(s\) failed: 3, 7, 12") as ei,
+    ):
+        run_job([src], run_dir, cfg, client=failing, log=lambda m: None)
+    assert sorted(ei.value.failed) == [3, 7, 12]
+    rep = json.loads((run_dir / "report.json").read_text())
+    assert rep["state"] == "failed" and sorted(rep["failed_blocks"]) == ["12", "3", "7"]
+    assert not (run_dir / "points.laz").exists()  # nothing half-written looks complete
+    states = TileStore.open(run_dir / "tiles.zarr").block_states()
+    assert states[7]["state"] == "failed" and "injected failure" in states[7]["error"]
+    n_done = sum(1 for s in states.values() if s["state"] == "done")
+
+    monkeypatch.delenv(FAIL_ENV)
+    rep2 = run_job([src], run_dir, cfg, client=dask_client, log=lambda m: None)
+    assert rep2["blocks"]["resumed"] == n_done and rep2["blocks"]["run"] == 3
+    assert rep2["stages"]["ingest"]["reused"] is True
+    assert (run_dir / "points.laz").read_bytes() == (clean / "points.laz").read_bytes()
+
+
+def test_same_config_and_seed_is_byte_identical(tmp_path, dask_client, rng):
+    xyz = np.round(rng.uniform(0, 30, (8000, 3)), 3)
+    src = write_las(tmp_path / "scan.las", xyz, rgb=rng.integers(0, 65535, (8000, 3)))
+    reps = []
+    for name in ("a", "b"):
+        reps.append(
+            run_job([src], tmp_path / name, _cfg(), client=dask_client, log=lambda m: None)
+        )
+    assert (tmp_path / "a" / "points.laz").read_bytes() == (
+        tmp_path / "b" / "points.laz"
+    ).read_bytes()
+    for key in ("points_in", "points_out", "blocks", "grid"):
+        assert reps[0][key] == reps[1][key]
+    assert reps[0]["stages"]["ingest"]["points_out"] == reps[1]["stages"]["ingest"]["points_out"]
+
+
+def test_recording_holds_points_and_grid(tmp_path, dask_client, rng):
+    xyz = np.round(rng.uniform(0, 30, (5000, 3)) + [500_000, 4_000_000, 10], 3)
+    src = write_las(
+        tmp_path / "scan.las",
+        xyz,
+        rgb=rng.integers(0, 65535, (5000, 3)),
+        classification=rng.choice([2, 5, 6, 11, 64], 5000),
+    )
+    cfg = _cfg(**{"recording.point_budget": 1000})
+    rep = run_job([src], tmp_path / "o", cfg, client=dask_client, log=lambda m: None)
+    ents = read_recording(tmp_path / "o" / "recording.rrd")
+    assert ents["world/points"]["Points3D:positions"] == 1000 == rep["recording"]["points"]
+    assert ents["world/truth"]["Points3D:class_ids"] == 1000
+    assert ents["world/grid"]["LineStrips3D:strips"] > 0
+    assert ents["world/grid/blocks"]["LineStrips3D:strips"] > 0
+    assert ents["blocks/seconds"]["Scalars:scalars"] == rep["blocks"]["run"]
+    assert "AnnotationContext:context" in ents["world"]
+    pts = read_points(tmp_path / "o" / "recording.rrd", "world/points", absolute=True)
+    # every logged point is an input point (float32 in the viewer, relative to the origin)
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(xyz).query(pts)
+    assert dist.max() < 1e-2
+
+
+# ------------------------------------------------------------------ bad input
+def test_missing_empty_truncated_inputs(tmp_path, dask_client):
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match="nope.las: input file does not exist"):
+        run_job([tmp_path / "nope.las"], out, _cfg(), client=dask_client)
+    (tmp_path / "empty.laz").write_bytes(b"")
+    with pytest.raises(InputError, match="empty.laz: the file is empty"):
+        run_job([tmp_path / "empty.laz"], out, _cfg(), client=dask_client)
+    src = need(AERIAL / "sample_c.las")
+    cut = tmp_path / "cut.las"
+    cut.write_bytes(src.read_bytes()[: src.stat().st_size // 2])
+    with pytest.raises(InputError, match="cut.las: truncated LAS file"):
+        run_job([cut], out, _cfg(), client=dask_client)
+    laz = need(AERIAL / "autzen_trim.laz")
+    cutz = tmp_path / "cut.laz"
+    cutz.write_bytes(laz.read_bytes()[: laz.stat().st_size // 2])
+    with pytest.raises(InputError, match="cut.laz"):
+        run_job([cutz], out, _cfg(), client=dask_client)
+    garbage = tmp_path / "garbage.las"
+    garbage.write_bytes(b"LASF" + b"\x00" * 50)
+    with pytest.raises(InputError, match="garbage.las: not a readable LAS/LAZ file"):
+        run_job([garbage], out, _cfg(), client=dask_client)
+    assert not (out / "points.laz").exists() and not (out / "report.json").exists()
+
+
+def test_nan_coordinates_and_bad_ascii(tmp_path, dask_client):
+    p = tmp_path / "scan.txt"
+    p.write_text("1 2 3\n4 5 6\n7 nan 9\n")
+    with pytest.raises(InputError, match=r"scan.txt: point 2 has non-finite coordinates"):
+        run_job([p], tmp_path / "o", _cfg(), client=dask_client)
+    q = tmp_path / "ragged.txt"
+    q.write_text("1 2 3\n4 5\n7 8 9\n")
+    with pytest.raises(
+        InputError, match=r"ragged.txt: line 2 '4 5' does not have 3 numeric columns"
+    ):
+        run_job([q], tmp_path / "o", _cfg(), client=dask_client)
+    w = tmp_path / "wide.txt"
+    w.write_text("1 2 3 4 5\n")
+    with pytest.raises(InputError, match="cannot infer the meaning of 5 columns"):
+        run_job([w], tmp_path / "o", _cfg(), client=dask_client)
+    assert not (tmp_path / "o" / "points.laz").exists()
+
+
+def test_single_point_and_flat_scans(tmp_path, dask_client):
+    one = write_las(tmp_path / "one.las", np.array([[10.0, 20.0, 1.0]]))
+    rep = run_job([one], tmp_path / "o1", _cfg(), client=dask_client, log=lambda m: None)
+    assert rep["points_out"] == 1 and rep["blocks"]["run"] == 1
+    flat = np.c_[np.linspace(0, 10, 500), np.full(500, 3.0), np.zeros(500)]
+    p = write_las(tmp_path / "flat.las", flat)
+    rep = run_job([p], tmp_path / "o2", _cfg(), client=dask_client, log=lambda m: None)
+    assert rep["points_out"] == 500
+    shutil.rmtree(tmp_path / "o1")
