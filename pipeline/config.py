@@ -167,6 +167,8 @@ class GraphConfig(_Section):
         Stage chain run on every block, in order (see ``pipeline.stages``).
     progress : bool, default True
         Print a progress bar on the terminal.
+    connect_timeout : float, seconds, 1..600, default 20
+        How long to wait for ``scheduler`` before giving up.
     """
 
     SECTION = "graph"
@@ -177,8 +179,10 @@ class GraphConfig(_Section):
     retries: int = 1
     stages: tuple[str, ...] = ("division_stats", "normalised_rgb")
     progress: bool = True
+    connect_timeout: float = 20.0
 
     def __post_init__(self) -> None:
+        _check_float(self.SECTION, "connect_timeout", self.connect_timeout, 1.0, 600.0)
         if self.scheduler is not None and not isinstance(self.scheduler, str):
             raise ConfigError(f"[graph] scheduler = {self.scheduler!r} must be an address string")
         if self.scheduler is not None and "://" not in self.scheduler:

@@ -63,7 +63,7 @@ def dask_client(config: JobConfig, log: Callable[[str], None]) -> Iterator[Any]:
     g = config.graph
     if g.scheduler:
         try:
-            client = Client(g.scheduler, timeout="20s")
+            client = Client(g.scheduler, timeout=f"{g.connect_timeout}s")
         except (OSError, TimeoutError) as exc:
             raise JobError(
                 f"cannot reach the dask scheduler at {g.scheduler} ({exc}); start one with "

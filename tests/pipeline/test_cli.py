@@ -1,0 +1,194 @@
+"""The urbanmodel command line, and a job on a real dask scheduler + workers."""
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+from conftest import AERIAL, need, write_las
+
+from pipeline.cli import main
+
+BIN = Path(sys.executable).parent
+
+
+def test_info_prints_points_bounds_fields_crs(capsys):
+    src = need(AERIAL / "autzen_trim.laz")
+    assert main(["info", str(src)]) == 0
+    out = capsys.readouterr().out
+    assert "points     110000" in out and "point format 3" in out
+    assert "NAD_1983_HARN_Lambert_Conformal_Conic" in out and "red, green, blue" in out
+    assert main(["info", "--json", str(src)]) == 0
+    row = json.loads(capsys.readouterr().out)[0]
+    assert row["count"] == 110000 and row["has_rgb"]
+
+
+@pytest.mark.parametrize(
+    ("flags", "match"),
+    [
+        (["--grid", "0"], "[grid] divisions = 0 is out of range; valid: 1..4096"),
+        (["--halo", "-2"], "[grid] halo = -2.0 is out of range"),
+        (["--workers", "-1"], "[graph] workers = -1 is out of range"),
+        (["--scheduler", "nowhere"], "tcp://HOST:PORT"),
+    ],
+)
+def test_bad_flags_fail_fast_naming_the_value(tmp_path, capsys, flags, match):
+    src = tmp_path / "a.las"
+    write_las(src, np.random.default_rng(0).uniform(0, 1, (10, 3)))
+    assert main(["run", str(src), "--out", str(tmp_path / "o"), *flags]) == 2
+    assert match in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # failed before any work
+
+
+def test_missing_input_is_an_error_not_a_traceback(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "missing.laz"), "--out", str(tmp_path / "o")]) == 1
+    assert "missing.laz: input file does not exist" in capsys.readouterr().err
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.cluster
+def test_job_on_a_real_scheduler_and_two_workers(tmp_path):
+    """`dask scheduler` + 2 x `dask worker` on 127.0.0.1, the job via --scheduler."""
+    dask = shutil.which("dask", path=str(BIN)) or shutil.which("dask")
+    if dask is None:
+        pytest.skip("the dask command line is not installed")
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    handles = [open(logs / f"{n}.log", "w") for n in ("scheduler", "worker0", "worker1")]
+    procs = [
+        subprocess.Popen(
+            [
+                dask,
+                "scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--dashboard-address",
+                ":0",
+            ],
+            stdout=handles[0],
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+    ]
+    try:
+        for i in range(2):
+            procs.append(
+                subprocess.Popen(
+                    [
+                        dask,
+                        "worker",
+                        addr,
+                        "--nworkers",
+                        "1",
+                        "--nthreads",
+                        "1",
+                        "--dashboard-address",
+                        ":0",
+                        "--name",
+                        f"w{i}",
+                    ],
+                    stdout=handles[1 + i],
+                    stderr=subprocess.STDOUT,
+                    env=env,
+                    cwd=tmp_path,
+                )
+            )
+        from distributed import Client
+
+        deadline = time.time() + 60
+        while True:
+            try:
+                with Client(addr, timeout="5s") as c:
+                    c.wait_for_workers(2, timeout=30)
+                    break
+            except (OSError, TimeoutError):
+                if time.time() > deadline:
+                    raise
+                time.sleep(0.5)
+        rng = np.random.default_rng(3)
+        xyz = np.round(rng.uniform(0, 40, (6000, 3)), 3)
+        src = write_las(tmp_path / "scan.las", xyz, rgb=rng.integers(0, 65535, (6000, 3)))
+        out = tmp_path / "out"
+        urbanmodel = shutil.which("urbanmodel", path=str(BIN))
+        cmd = [urbanmodel] if urbanmodel else [sys.executable, "-m", "pipeline.cli"]
+        res = subprocess.run(
+            [
+                *cmd,
+                "run",
+                str(src),
+                "--out",
+                str(out),
+                "--scheduler",
+                addr,
+                "--grid",
+                "40",
+                "--block",
+                "8",
+                "--no-progress",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+        assert res.returncode == 0, res.stderr
+        assert f"cluster: {addr} with 2 worker(s)" in res.stderr
+        report = json.loads((out / "report.json").read_text())
+        assert report["points_out"] == 6000 and report["blocks"]["failed"] == 0
+        las = laspy.read(out / "points.laz")
+        np.testing.assert_allclose(np.c_[las.x, las.y, las.z], xyz, atol=1e-9)
+        # both workers took part
+        with Client(addr, timeout="5s") as c:
+            ran = c.run(
+                lambda dask_worker: len(dask_worker.data) + dask_worker.state.executed_count
+            )
+        assert len(ran) == 2 and all(v > 0 for v in ran.values())
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for h in handles:
+            h.close()
+
+
+def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
+    src = write_las(tmp_path / "a.las", np.random.default_rng(0).uniform(0, 1, (10, 3)))
+    port = _free_port()
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[graph]\nconnect_timeout = 2.0\n")
+    code = main(
+        [
+            "run",
+            str(src),
+            "--out",
+            str(tmp_path / "o"),
+            "--config",
+            str(cfg),
+            "--scheduler",
+            f"tcp://127.0.0.1:{port}",
+        ]
+    )
+    assert code == 1
+    assert f"cannot reach the dask scheduler at tcp://127.0.0.1:{port}" in capsys.readouterr().err
