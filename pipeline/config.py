@@ -89,8 +89,12 @@ class GridConfig(_Section):
         N of the N x N grid over the job's xy bounding box.
     division_size : float or None, metres, > 0
         Alternative to ``divisions``: side of a square division.
-    block : int, 1..1024, default 16
+    block : int, 0..1024, default 0
         Block side in divisions; one Dask task and one zarr writer per block.
+        0 = auto: blocks of about ``block_points`` points on average, and at
+        least 4 halos wide.
+    block_points : int, points, 1_000..100_000_000, default 150_000
+        Target mean points per block when ``block = 0``.
     halo : float, metres, 0..1000, default 2.0
         Width of the border of neighbouring points each block task reads.
     """
@@ -98,14 +102,16 @@ class GridConfig(_Section):
     SECTION = "grid"
     divisions: int = 400
     division_size: float | None = None
-    block: int = 16
+    block: int = 0
+    block_points: int = 150_000
     halo: float = 2.0
 
     def __post_init__(self) -> None:
         _check_int(self.SECTION, "divisions", self.divisions, 1, 4096)
         if self.division_size is not None:
             _check_float(self.SECTION, "division_size", self.division_size, 0.0, open_lo=True)
-        _check_int(self.SECTION, "block", self.block, 1, 1024)
+        _check_int(self.SECTION, "block", self.block, 0, 1024)
+        _check_int(self.SECTION, "block_points", self.block_points, 1_000, 100_000_000)
         _check_float(self.SECTION, "halo", self.halo, 0.0, 1000.0)
 
 

@@ -73,6 +73,40 @@ def _division_ids(offsets: np.ndarray, first: int, last: int) -> np.ndarray:
     return np.repeat(np.arange(first, last, dtype=np.int64), counts)
 
 
+def _halo_spans(grid: Grid, off: np.ndarray, block: int, halo: float) -> list[tuple[int, int, int, int]]:
+    """Division-ordinal spans (d0, d1) and point ranges (s, e) that can hold halo points.
+
+    Spans of neighbouring blocks that touch in the flat arrays are merged so
+    each is one read.
+    """
+    xmin, ymin, xmax, ymax = grid.block_bounds(block)
+    ex = (xmin - halo, ymin - halo, xmax + halo, ymax + halo)
+    cx0, cy0 = grid.division_cells(np.array([ex[0]]), np.array([ex[1]]))
+    cx1, cy1 = grid.division_cells(np.array([ex[2]]), np.array([ex[3]]))
+    spans: list[tuple[int, int]] = []
+    for nb in grid.blocks_touching(ex):
+        if nb == block:
+            continue
+        ix0, iy0, ix1, iy1 = grid.block_cells(int(nb))
+        lo_x, hi_x = max(ix0, int(cx0[0])), min(ix1 - 1, int(cx1[0]))
+        lo_y, hi_y = max(iy0, int(cy0[0])), min(iy1 - 1, int(cy1[0]))
+        if lo_x > hi_x or lo_y > hi_y:
+            continue
+        d0 = int(grid.ordinal(np.array([lo_x]), np.array([lo_y]))[0])
+        d1 = int(grid.ordinal(np.array([hi_x]), np.array([hi_y]))[0]) + 1
+        if off[d1] > off[d0]:
+            spans.append((d0, d1))
+    spans.sort()
+    merged: list[list[int]] = []
+    for d0, d1 in spans:
+        # merge only when no point lies between the spans (so never across the core)
+        if merged and off[d0] <= off[merged[-1][1]]:
+            merged[-1][1] = max(merged[-1][1], d1)
+        else:
+            merged.append([d0, d1])
+    return [(d0, d1, int(off[d0]), int(off[d1])) for d0, d1 in merged]
+
+
 def read_block(
     store: TileStore,
     block: int,
@@ -83,48 +117,47 @@ def read_block(
 ) -> tuple[dict[str, np.ndarray], int]:
     """A block's points (core first) plus its halo; returns (fields, n_core).
 
-    The halo is the square band of width ``halo`` around the block's core
-    area; it is read only from the divisions that can hold such points.
+    The halo is the square band of width ``halo`` metres around the block's
+    core area; it is read only from the divisions that can hold such points,
+    with all reads of a block decoded concurrently.
     """
     grid = store.grid
     off = store.offsets() if offsets is None else offsets
     first, last = grid.block_divisions(block)
     a, b = int(off[first]), int(off[last])
-    parts: dict[str, list[np.ndarray]] = {k: [store.read_range(k, a, b)] for k in fields}
-    parts["division"] = [_division_ids(off, first, last)]
     n_core = b - a
-    if halo > 0:
-        xmin, ymin, xmax, ymax = grid.block_bounds(block)
-        ex = (xmin - halo, ymin - halo, xmax + halo, ymax + halo)
-        cx0, cy0 = grid.division_cells(np.array([ex[0]]), np.array([ex[1]]))
-        cx1, cy1 = grid.division_cells(np.array([ex[2]]), np.array([ex[3]]))
-        for nb in grid.blocks_touching(ex):
-            if nb == block:
-                continue
-            ix0, iy0, ix1, iy1 = grid.block_cells(int(nb))
-            lo_x, hi_x = max(ix0, int(cx0[0])), min(ix1 - 1, int(cx1[0]))
-            lo_y, hi_y = max(iy0, int(cy0[0])), min(iy1 - 1, int(cy1[0]))
-            if lo_x > hi_x or lo_y > hi_y:
-                continue
-            d0 = int(grid.ordinal(np.array([lo_x]), np.array([lo_y]))[0])
-            d1 = int(grid.ordinal(np.array([hi_x]), np.array([hi_y]))[0]) + 1
-            s, e = int(off[d0]), int(off[d1])
-            if e <= s:
-                continue
-            xyz = store.read_range("xyz", s, e)
-            m = (
-                (xyz[:, 0] >= ex[0])
-                & (xyz[:, 0] <= ex[2])
-                & (xyz[:, 1] >= ex[1])
-                & (xyz[:, 1] <= ex[3])
-            )
-            if not m.any():
-                continue
-            for k in fields:
-                parts[k].append(xyz[m] if k == "xyz" else store.read_range(k, s, e)[m])
-            parts["division"].append(_division_ids(off, d0, d1)[m])
+    spans = _halo_spans(grid, off, block, halo) if halo > 0 else []
+    others = [f for f in fields if f != "xyz"]
+    # xyz of the core and every halo span in one go, then the masks
+    xyzs = store.read_ranges([("xyz", a, b)] + [("xyz", s, e) for _, _, s, e in spans])
+    xmin, ymin, xmax, ymax = grid.block_bounds(block)
+    ex = (xmin - halo, ymin - halo, xmax + halo, ymax + halo)
+    masks = []
+    for x in xyzs[1:]:
+        masks.append(
+            (x[:, 0] >= ex[0]) & (x[:, 0] <= ex[2]) & (x[:, 1] >= ex[1]) & (x[:, 1] <= ex[3])
+        )
+    keep = [i for i, m in enumerate(masks) if m.any()]
+    reqs = [(f, a, b) for f in others]
+    for i in keep:
+        reqs += [(f, spans[i][2], spans[i][3]) for f in others]
+    got = iter(store.read_ranges(reqs))
+    parts: dict[str, list[np.ndarray]] = {f: [] for f in fields}
+    parts["division"] = [_division_ids(off, first, last)]
+    if "xyz" in parts:
+        parts["xyz"].append(xyzs[0])
+    for f in others:
+        parts[f].append(next(got))
+    for i in keep:
+        m = masks[i]
+        d0, d1, _, _ = spans[i]
+        if "xyz" in parts:
+            parts["xyz"].append(xyzs[1 + i][m])
+        for f in others:
+            parts[f].append(next(got)[m])
+        parts["division"].append(_division_ids(off, d0, d1)[m])
     out = {k: np.concatenate(v) if len(v) > 1 else v[0] for k, v in parts.items()}
-    core = np.zeros(out["xyz"].shape[0], dtype=bool)
+    core = np.zeros(out["division"].shape[0], dtype=bool)
     core[:n_core] = True
     out["core"] = core
     return out, n_core

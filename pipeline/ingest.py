@@ -191,14 +191,25 @@ def _histogram(
     return counts, mins, maxs
 
 
-def _grid_for(config: JobConfig, mins: np.ndarray, maxs: np.ndarray) -> Grid:
+def _grid_for(config: JobConfig, mins: np.ndarray, maxs: np.ndarray, n_points: int) -> Grid:
     g = config.grid
-    return make_grid(
-        (mins[0], mins[1], maxs[0], maxs[1]),
-        divisions=g.divisions,
-        division_size=g.division_size,
-        block=g.block,
-    )
+    bounds = (mins[0], mins[1], maxs[0], maxs[1])
+    grid = make_grid(bounds, divisions=g.divisions, division_size=g.division_size, block=1)
+    block = g.block or auto_block(grid, n_points, g.block_points, g.halo)
+    return make_grid(bounds, divisions=g.divisions, division_size=g.division_size, block=block)
+
+
+def auto_block(grid: Grid, n_points: int, block_points: int, halo: float) -> int:
+    """Block side (divisions) for about ``block_points`` points per block on average.
+
+    The mean density over the grid's area sets the block area; the block is at
+    least four halos wide so the halo stays a small share of the work.
+    """
+    area = grid.nx * grid.dx * grid.ny * grid.dy
+    density = max(n_points, 1) / max(area, 1e-12)
+    side = max(np.sqrt(block_points / density), 4.0 * halo)
+    b = int(np.clip(np.round(side / max(grid.dx, grid.dy)), 1, max(grid.nx, grid.ny)))
+    return min(b, 1024)
 
 
 def ingest(
@@ -250,13 +261,14 @@ def ingest(
                 staged.append(_StagedAscii(s, tmp / f"source_{i:05d}.bin", chunk))
         mins = np.min([np.asarray(s.info.mins) for s in staged], axis=0)
         maxs = np.max([np.asarray(s.info.maxs) for s in staged], axis=0)
-        grid = _grid_for(config, mins, maxs)
+        n_hdr = int(sum(int(s.info.count or 0) for s in staged))
+        grid = _grid_for(config, mins, maxs, n_hdr)
         counts, amins, amaxs = _histogram(staged, grid, chunk)
         if np.any(amins[:2] < mins[:2] - 0.5 * grid.dx) or np.any(
             amaxs[:2] > maxs[:2] + 0.5 * grid.dx
         ):
             # header bounds were wrong: build the grid from the true bounds
-            grid = _grid_for(config, amins, amaxs)
+            grid = _grid_for(config, amins, amaxs, n_hdr)
             counts, amins, amaxs = _histogram(staged, grid, chunk)
         n_total = int(counts.sum())
         offsets = np.zeros(grid.n_divisions + 1, dtype=np.int64)

@@ -26,16 +26,18 @@ live in the block's own group, so no two tasks ever write into one shard.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import shutil
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 import zarr
 import zarr.codecs
+from zarr.core.sync import sync as zarr_sync
 
 from .errors import StoreError
 from .tiling import Grid
@@ -183,6 +185,19 @@ class TileStore:
 
     def read_range(self, name: str, start: int, stop: int) -> np.ndarray:
         return np.asarray(self.points_array(name)[start:stop])
+
+    def read_ranges(self, requests: Sequence[tuple[str, int, int]]) -> list[np.ndarray]:
+        """Several (field, start, stop) reads at once, decoded concurrently."""
+        if not requests:
+            return []
+        arrays = [self.points_array(name)._async_array for name, _, _ in requests]
+
+        async def gather() -> list[Any]:
+            return await asyncio.gather(
+                *[a.getitem((slice(lo, hi),)) for a, (_, lo, hi) in zip(arrays, requests, strict=True)]
+            )
+
+        return [np.asarray(r) for r in zarr_sync(gather())]
 
     def write_range(self, name: str, start: int, data: np.ndarray) -> None:
         self.points_array(name)[start : start + data.shape[0]] = data

@@ -21,7 +21,8 @@ configs = st.builds(
         GridConfig,
         divisions=st.integers(1, 4096),
         division_size=st.none() | st.floats(0.01, 100),
-        block=st.integers(1, 1024),
+        block=st.integers(0, 1024),
+        block_points=st.integers(1_000, 100_000_000),
         halo=st.floats(0, 1000),
     ),
 )
@@ -40,7 +41,7 @@ def test_precedence_defaults_file_flags(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text("[grid]\ndivisions = 200\nhalo = 1.5\n")
     cfg = load_config(p, {"grid.halo": 0.5, "grid.block": None})
-    assert cfg.grid.divisions == 200 and cfg.grid.halo == 0.5 and cfg.grid.block == 16
+    assert cfg.grid.divisions == 200 and cfg.grid.halo == 0.5 and cfg.grid.block == 0
 
 
 @pytest.mark.parametrize(
