@@ -130,6 +130,10 @@ class IngestConfig(_Section):
         8: +rgb intensity label).
     ascii_scale : float, metres, 1e-6..1, default 0.001
         Coordinate resolution of the LAS frame given to ASCII inputs.
+    memory_mb : int, MiB, 0..1_048_576, default 768
+        Scans whose sorted arrays fit in this much memory (about 46 bytes a
+        point) are scattered in memory; larger ones spill shard buckets to disk
+        (0 = always spill).
     """
 
     SECTION = "ingest"
@@ -137,8 +141,10 @@ class IngestConfig(_Section):
     zarr_chunk: int = 1_048_576
     ascii_columns: tuple[str, ...] | None = None
     ascii_scale: float = 0.001
+    memory_mb: int = 768
 
     def __post_init__(self) -> None:
+        _check_int(self.SECTION, "memory_mb", self.memory_mb, 0, 1_048_576)
         _check_int(self.SECTION, "chunk_points", self.chunk_points, 10_000, 100_000_000)
         _check_int(self.SECTION, "zarr_chunk", self.zarr_chunk, 4096, 16_777_216)
         _check_float(self.SECTION, "ascii_scale", self.ascii_scale, 1e-6, 1.0)

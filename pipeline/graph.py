@@ -73,7 +73,9 @@ def _division_ids(offsets: np.ndarray, first: int, last: int) -> np.ndarray:
     return np.repeat(np.arange(first, last, dtype=np.int64), counts)
 
 
-def _halo_spans(grid: Grid, off: np.ndarray, block: int, halo: float) -> list[tuple[int, int, int, int]]:
+def _halo_spans(
+    grid: Grid, off: np.ndarray, block: int, halo: float
+) -> list[tuple[int, int, int, int]]:
     """Division-ordinal spans (d0, d1) and point ranges (s, e) that can hold halo points.
 
     Spans of neighbouring blocks that touch in the flat arrays are merged so
@@ -233,7 +235,9 @@ class _Progress:
     def step(self, failed: int) -> None:
         self.n += 1
         now = time.perf_counter()
-        if not self.enabled or (now - self.last < 0.5 and self.n < self.total):
+        tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        every = 0.5 if tty else 10.0  # a log file gets a line every 10 s, not a bar
+        if not self.enabled or (now - self.last < every and self.n < self.total):
             return
         self.last = now
         frac = self.n / self.total
@@ -341,7 +345,3 @@ def raise_for_failures(res: GraphResult, store_path: Any) -> None:
             "command to resume (done blocks are skipped).",
             res.failed,
         )
-
-
-def block_grid(grid: Grid) -> tuple[int, int]:
-    return grid.nbx, grid.nby

@@ -292,7 +292,11 @@ def ingest(
         )
         store.write_offsets(offsets)
         shard = int(store.attrs["shard_points"])
-        _scatter(staged, grid, offsets, store, fields, shard, chunk, tmp)
+        row_bytes = _spill_dtype(fields).itemsize - 8
+        if n_total * row_bytes <= config.ingest.memory_mb * 2**20:
+            _scatter_in_memory(staged, grid, offsets, store, fields, shard, chunk)
+        else:
+            _scatter(staged, grid, offsets, store, fields, shard, chunk, tmp)
         stats = {
             "points": n_total,
             "seconds": round(time.perf_counter() - t0, 3),
@@ -303,6 +307,61 @@ def ingest(
         return IngestResult(store, False, time.perf_counter() - t0, n_total)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _positions(d: np.ndarray, cursor: np.ndarray, n_div: int) -> np.ndarray:
+    """Final sorted positions of a chunk's points; advances the per-division cursor.
+
+    Stable: points of one division keep their input order, across chunks too.
+    """
+    n = d.shape[0]
+    order = np.argsort(d, kind="stable")
+    sd = d[order]
+    run_start = np.flatnonzero(np.r_[True, sd[1:] != sd[:-1]])
+    run_len = np.diff(np.r_[run_start, n])
+    rank = np.arange(n) - np.repeat(run_start, run_len)
+    pos = np.empty(n, dtype=np.int64)
+    pos[order] = cursor[sd] + rank
+    cursor += np.bincount(d, minlength=n_div)
+    return pos
+
+
+def _scatter_in_memory(
+    sources: Sequence[Source],
+    grid: Grid,
+    offsets: np.ndarray,
+    store: TileStore,
+    fields: Sequence[str],
+    shard: int,
+    chunk: int,
+) -> None:
+    """Scatter straight into the sorted arrays (the scan fits the memory budget)."""
+    from .store import POINT_FIELDS
+
+    n_total = int(offsets[-1])
+    out = {f: np.empty((n_total, *POINT_FIELDS[f][1]), dtype=POINT_FIELDS[f][0]) for f in fields}
+    cursor = offsets[:-1].copy()
+    for si, s in enumerate(sources):
+        for ch in s.chunks(chunk):
+            n = len(ch)
+            pos = _positions(
+                grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1]), cursor, grid.n_divisions
+            )
+            out["xyz"][pos] = ch.xyz
+            if "rgb" in out:
+                out["rgb"][pos] = ch.rgb
+            if "intensity" in out:
+                out["intensity"][pos] = ch.intensity
+            if "label" in out:
+                out["label"][pos] = ch.label if ch.label is not None else -1
+            out["source"][pos] = si
+            out["index"][pos] = ch.start + np.arange(n)
+    if not np.array_equal(cursor, offsets[1:]):
+        raise InputError(
+            "the inputs changed while they were read (point counts of the two passes differ)"
+        )
+    for lo in range(0, n_total, shard):
+        store.write_ranges(lo, {f: a[lo : lo + shard] for f, a in out.items()})
 
 
 def _scatter(
@@ -325,14 +384,7 @@ def _scatter(
             for ch in s.chunks(chunk):
                 n = len(ch)
                 d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
-                order = np.argsort(d, kind="stable")
-                sd = d[order]
-                run_start = np.flatnonzero(np.r_[True, sd[1:] != sd[:-1]])
-                run_len = np.diff(np.r_[run_start, n])
-                rank = np.arange(n) - np.repeat(run_start, run_len)
-                pos = np.empty(n, dtype=np.int64)
-                pos[order] = cursor[sd] + rank
-                cursor += np.bincount(d, minlength=grid.n_divisions)
+                pos = _positions(d, cursor, grid.n_divisions)
                 rec = np.empty(n, dtype=dt)
                 rec["pos"] = pos
                 rec["xyz"] = ch.xyz
@@ -376,5 +428,4 @@ def _scatter(
             raise InputError(f"internal: shard {k} got {rec.shape[0]} points, expected {hi - lo}")
         out = np.empty(hi - lo, dtype=dt)
         out[rec["pos"] - lo] = rec
-        for name in fields:
-            store.write_range(name, lo, np.ascontiguousarray(out[name]))
+        store.write_ranges(lo, {name: np.ascontiguousarray(out[name]) for name in fields})

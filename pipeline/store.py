@@ -53,11 +53,12 @@ POINT_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "source": ("uint16", ()),
     "index": ("int64", ()),
 }
-INNER_CHUNK = 8192
+INNER_CHUNK = 16384
 
 
 def _compressor() -> zarr.codecs.BloscCodec:
-    return zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+    # lz4 + byte shuffle: about zstd-3's size on point data at half its write time
+    return zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
 
 
 def block_key(block: int) -> str:
@@ -194,13 +195,27 @@ class TileStore:
 
         async def gather() -> list[Any]:
             return await asyncio.gather(
-                *[a.getitem((slice(lo, hi),)) for a, (_, lo, hi) in zip(arrays, requests, strict=True)]
+                *[
+                    a.getitem((slice(lo, hi),))
+                    for a, (_, lo, hi) in zip(arrays, requests, strict=True)
+                ]
             )
 
         return [np.asarray(r) for r in zarr_sync(gather())]
 
     def write_range(self, name: str, start: int, data: np.ndarray) -> None:
         self.points_array(name)[start : start + data.shape[0]] = data
+
+    def write_ranges(self, start: int, data: dict[str, np.ndarray]) -> None:
+        """Write several fields' rows ``start:start+n`` at once, encoded concurrently."""
+        items = [(self.points_array(k)._async_array, v) for k, v in data.items()]
+
+        async def gather() -> None:
+            await asyncio.gather(
+                *[a.setitem((slice(start, start + v.shape[0]),), v) for a, v in items]
+            )
+
+        zarr_sync(gather())
 
     # ------------------------------------------------------------- per block
     def block_state(self, block: int) -> dict[str, Any] | None:

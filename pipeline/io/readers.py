@@ -136,6 +136,8 @@ class Source:
         raise NotImplementedError
 
     def _check_finite(self, chunk: PointChunk) -> None:
+        if np.isfinite(chunk.xyz.sum()):  # fast path: no NaN/inf anywhere
+            return
         ok = np.isfinite(chunk.xyz).all(axis=1)
         if not ok.all():
             bad = int(np.flatnonzero(~ok)[0])
@@ -236,9 +238,8 @@ class LasSource(Source):
                         if self.info.has_label
                         else None
                     )
-                    chunk = PointChunk(start, xyz, rgb, inten, lab, record=pts)
-                    self._check_finite(chunk)
-                    yield chunk
+                    # scaled integers: LAS coordinates are always finite
+                    yield PointChunk(start, xyz, rgb, inten, lab, record=pts)
                     start += n
         except InputError:
             raise

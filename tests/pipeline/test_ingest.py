@@ -15,7 +15,7 @@ from pipeline.ingest import ingest
 from pipeline.store import TileStore
 
 
-def _cfg(divisions=20, block=4, halo=1.0, chunk=10_000, shard=4096):
+def _cfg(divisions=20, block=4, halo=1.0, chunk=10_000, shard=4096, memory_mb=768):
     return JobConfig().replace(
         **{
             "grid.divisions": divisions,
@@ -23,6 +23,7 @@ def _cfg(divisions=20, block=4, halo=1.0, chunk=10_000, shard=4096):
             "grid.halo": halo,
             "ingest.chunk_points": chunk,
             "ingest.zarr_chunk": shard,
+            "ingest.memory_mb": memory_mb,
         }
     )
 
@@ -78,17 +79,20 @@ def clouds(draw):
     block=st.integers(1, 9),
     halo=st.floats(0, 30),
     two_files=st.booleans(),
+    spill=st.booleans(),
 )
 @settings(
     max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 def test_every_point_once_and_halos_exact(
-    tmp_path_factory, xyz, divisions, block, halo, two_files
+    tmp_path_factory, xyz, divisions, block, halo, two_files, spill
 ):
     d = tmp_path_factory.mktemp("ing")
     parts = np.array_split(xyz, 2) if two_files and len(xyz) > 1 else [xyz]
     paths = [write_las(d / f"s{i}.las", p) for i, p in enumerate(parts)]
-    res = ingest(paths, d / "tiles.zarr", _cfg(divisions, block, halo))
+    res = ingest(
+        paths, d / "tiles.zarr", _cfg(divisions, block, halo, memory_mb=0 if spill else 768)
+    )
     store = res.store
     _check_store(store, parts)
     grid = store.grid
@@ -117,11 +121,12 @@ def test_every_point_once_and_halos_exact(
             assert data["xyz"].shape[0] == n_core
 
 
-def test_multi_chunk_multi_shard_ingest(tmp_path, rng):
+@pytest.mark.parametrize("memory_mb", [0, 768], ids=["spill-to-disk", "in-memory"])
+def test_multi_chunk_multi_shard_ingest(tmp_path, rng, memory_mb):
     xyz = np.round(rng.uniform(0, 100, (35_000, 3)), 3)
     rgb = rng.integers(0, 65535, (35_000, 3)).astype(np.uint16)
     p = write_las(tmp_path / "a.las", xyz, rgb=rgb, classification=rng.integers(0, 10, 35_000))
-    cfg = _cfg(divisions=50, block=8, chunk=10_000, shard=4096)
+    cfg = _cfg(divisions=50, block=8, chunk=10_000, shard=4096, memory_mb=memory_mb)
     store = ingest([p], tmp_path / "t.zarr", cfg).store
     _check_store(store, [xyz])
     assert store.fields == ["xyz", "rgb", "intensity", "label", "source", "index"]
