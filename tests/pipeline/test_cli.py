@@ -58,30 +58,32 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+ENTRY = Path(__file__).resolve().parents[2] / "docker" / "entrypoint.sh"
+
+
 @pytest.mark.cluster
 def test_job_on_a_real_scheduler_and_two_workers(tmp_path):
-    """`dask scheduler` + 2 x `dask worker` on 127.0.0.1, the job via --scheduler."""
-    dask = shutil.which("dask", path=str(BIN)) or shutil.which("dask")
-    if dask is None:
+    """`dask scheduler` + 2 x `dask worker` on 127.0.0.1, the job via --scheduler.
+
+    They are started through docker/entrypoint.sh, the image's entry point, so
+    what is tested is what the containers run.
+    """
+    if shutil.which("dask", path=str(BIN)) is None:
         pytest.skip("the dask command line is not installed")
     port = _free_port()
     addr = f"tcp://127.0.0.1:{port}"
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    env = {
+        **os.environ,
+        "PYTHONWARNINGS": "ignore",
+        "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}",
+        "URBANMODEL_DASHBOARD": ":0",
+    }
     logs = tmp_path / "logs"
     logs.mkdir()
     handles = [open(logs / f"{n}.log", "w") for n in ("scheduler", "worker0", "worker1")]
     procs = [
         subprocess.Popen(
-            [
-                dask,
-                "scheduler",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--dashboard-address",
-                ":0",
-            ],
+            ["bash", str(ENTRY), "scheduler", "--host", "127.0.0.1", "--port", str(port)],
             stdout=handles[0],
             stderr=subprocess.STDOUT,
             env=env,
@@ -91,19 +93,7 @@ def test_job_on_a_real_scheduler_and_two_workers(tmp_path):
         for i in range(2):
             procs.append(
                 subprocess.Popen(
-                    [
-                        dask,
-                        "worker",
-                        addr,
-                        "--nworkers",
-                        "1",
-                        "--nthreads",
-                        "1",
-                        "--dashboard-address",
-                        ":0",
-                        "--name",
-                        f"w{i}",
-                    ],
+                    ["bash", str(ENTRY), "worker", addr, "--name", f"w{i}"],
                     stdout=handles[1 + i],
                     stderr=subprocess.STDOUT,
                     env=env,
@@ -126,11 +116,10 @@ def test_job_on_a_real_scheduler_and_two_workers(tmp_path):
         xyz = np.round(rng.uniform(0, 40, (6000, 3)), 3)
         src = write_las(tmp_path / "scan.las", xyz, rgb=rng.integers(0, 65535, (6000, 3)))
         out = tmp_path / "out"
-        urbanmodel = shutil.which("urbanmodel", path=str(BIN))
-        cmd = [urbanmodel] if urbanmodel else [sys.executable, "-m", "pipeline.cli"]
         res = subprocess.run(
             [
-                *cmd,
+                "bash",
+                str(ENTRY),
                 "run",
                 str(src),
                 "--out",
