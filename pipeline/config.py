@@ -206,6 +206,16 @@ class GraphConfig(_Section):
         _check_int(self.SECTION, "retries", self.retries, 0, 10)
         if not isinstance(self.memory_limit, str):
             raise ConfigError(f"[graph] memory_limit = {self.memory_limit!r} must be a string")
+        if self.memory_limit != "auto":
+            from dask.utils import parse_bytes
+
+            try:
+                parse_bytes(self.memory_limit)
+            except (ValueError, TypeError) as exc:
+                raise ConfigError(
+                    f"[graph] memory_limit = {self.memory_limit!r} is not a size; valid: "
+                    '"auto" or a size such as "4GiB" or "800MB"'
+                ) from exc
         if not isinstance(self.progress, bool):
             raise ConfigError(f"[graph] progress = {self.progress!r} must be true or false")
         from .stages import STAGES

@@ -57,6 +57,12 @@ class GraphResult:
     chain: str = ""
 
 
+def task_key(store: TileStore, chain: str, block: int) -> str:
+    """The Dask key of a block task: unique per store, so jobs never share tasks."""
+    token = hashlib.sha256(f"{store.path.resolve()}|{chain}".encode()).hexdigest()[:16]
+    return f"block-{token}-{block}"
+
+
 def chain_fingerprint(store: TileStore, config: JobConfig, stages: Sequence[Stage]) -> str:
     key = {
         "store": store.attrs.get("fingerprint"),
@@ -68,7 +74,40 @@ def chain_fingerprint(store: TileStore, config: JobConfig, stages: Sequence[Stag
 
 
 # ------------------------------------------------------------------ reading
-def _division_ids(offsets: np.ndarray, first: int, last: int) -> np.ndarray:
+class _OffsetWindow:
+    """A window ``[lo, hi)`` of the CSR offsets, indexed by global division ordinal.
+
+    A block task needs the offsets of its own block and its neighbours only,
+    not the whole ``nx*ny + 1`` array (134 MB at 4096 x 4096 divisions).
+    """
+
+    def __init__(self, lo: int, values: np.ndarray) -> None:
+        self.lo = lo
+        self.values = values
+
+    def __getitem__(self, key: Any) -> Any:
+        if isinstance(key, slice):
+            start = None if key.start is None else key.start - self.lo
+            stop = None if key.stop is None else key.stop - self.lo
+            return self.values[start:stop]
+        return self.values[int(key) - self.lo]
+
+
+def _offset_window(store: TileStore, grid: Grid, block: int, halo: float) -> _OffsetWindow:
+    blocks = [block]
+    if halo > 0:
+        xmin, ymin, xmax, ymax = grid.block_bounds(block)
+        blocks += [
+            int(b)
+            for b in grid.blocks_touching((xmin - halo, ymin - halo, xmax + halo, ymax + halo))
+        ]
+    spans = [grid.block_divisions(b) for b in blocks]
+    lo = min(f for f, _ in spans)
+    hi = max(last for _, last in spans)
+    return _OffsetWindow(lo, store.offsets_slice(lo, hi + 1))
+
+
+def _division_ids(offsets: Any, first: int, last: int) -> np.ndarray:
     counts = np.diff(offsets[first : last + 1])
     return np.repeat(np.arange(first, last, dtype=np.int64), counts)
 
@@ -124,7 +163,7 @@ def read_block(
     with all reads of a block decoded concurrently.
     """
     grid = store.grid
-    off = store.offsets() if offsets is None else offsets
+    off: Any = _offset_window(store, grid, block, halo) if offsets is None else offsets
     first, last = grid.block_divisions(block)
     a, b = int(off[first]), int(off[last])
     n_core = b - a
@@ -310,7 +349,8 @@ def run_graph(
             halo=config.grid.halo,
             seed=config.seed,
             chain=chain,
-            key=[f"block-{chain}-{b}" for b in todo],
+            # the store path is part of the key: two jobs on one scheduler never share tasks
+            key=[task_key(store, chain, b) for b in todo],
             retries=config.graph.retries,
             pure=False,
         )

@@ -32,7 +32,7 @@ import numpy as np
 
 from .config import JobConfig
 from .errors import InputError
-from .io.readers import PointChunk, Source, SourceInfo, open_source
+from .io.readers import AsciiSource, AsciiStats, PointChunk, Source, open_source
 from .store import TileStore
 from .tiling import Grid, make_grid
 
@@ -57,16 +57,32 @@ def open_sources(paths: Sequence[str | os.PathLike[str]], config: JobConfig) -> 
         )
         for p in paths
     ]
-    crs = {s.info.crs_wkt for s in sources if s.info.kind == "las" and s.info.crs_wkt}
-    if len(crs) > 1:
-        names = ", ".join(f"{s.info.path.name}" for s in sources)
-        raise InputError(
-            f"inputs {names} carry {len(crs)} different CRSs; registered scans of one job "
-            "must share a CRS (reproject them first)"
-        )
+    _check_crs([s for s in sources if s.info.kind == "las"])
     if len(sources) > 65535:
         raise InputError(f"{len(sources)} inputs given; at most 65535 files form one job")
     return sources
+
+
+def _check_crs(las: Sequence[Source]) -> None:
+    """Every LAS input of a job has the same CRS, or none has one."""
+    if not las:
+        return
+    import pyproj
+
+    ref = las[0]
+    ref_crs = pyproj.CRS.from_wkt(ref.info.crs_wkt) if ref.info.crs_wkt else None
+    for s in las[1:]:
+        crs = pyproj.CRS.from_wkt(s.info.crs_wkt) if s.info.crs_wkt else None
+        if (crs is None) != (ref_crs is None) or (crs is not None and crs != ref_crs):
+
+            def name(c: Any) -> str:
+                return "no CRS" if c is None else repr(c.name)
+
+            raise InputError(
+                f"inputs {ref.info.path.name} ({name(ref_crs)}) and {s.info.path.name} "
+                f"({name(crs)}) carry different CRSs; registered scans of one job must "
+                "share one CRS (reproject or tag them first)"
+            )
 
 
 def sources_fingerprint(sources: Sequence[Source]) -> list[dict[str, Any]]:
@@ -80,9 +96,12 @@ def sources_fingerprint(sources: Sequence[Source]) -> list[dict[str, Any]]:
 
 
 def _fingerprint(sources: Sequence[Source], config: JobConfig) -> str:
+    grid = config.grid.to_dict()
+    if config.grid.block != 0:
+        grid.pop("halo")  # the halo shapes the grid only through the automatic block size
     key = {
         "sources": sources_fingerprint(sources),
-        "grid": {k: v for k, v in config.grid.to_dict().items() if k != "halo"},
+        "grid": grid,
         "ingest": config.ingest.to_dict(),
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
@@ -90,59 +109,50 @@ def _fingerprint(sources: Sequence[Source], config: JobConfig) -> str:
 
 # ------------------------------------------------------------------ staging
 class _StagedAscii(Source):
-    """An ASCII source parsed once into a binary file, re-read cheaply."""
+    """An ASCII source parsed once into a binary file of its raw columns.
 
-    def __init__(self, src: Source, path: Path, chunk_points: int) -> None:
+    The same pass gives the count, the bounds and the file's RGB/intensity
+    scaling (decided once per file, :class:`AsciiStats`); later passes read
+    the binary file and convert with that scaling.
+    """
+
+    def __init__(self, src: AsciiSource, path: Path, chunk_points: int) -> None:
         info = src.info
-        dt = _stage_dtype(info)
         mins = np.full(3, np.inf)
         maxs = np.full(3, -np.inf)
+        stats = AsciiStats()
         n = 0
+        xyz_cols = [src.columns.index(c) for c in ("x", "y", "z")]
         with open(path, "wb") as fh:
-            for ch in src.chunks(chunk_points):
-                rec = np.empty(len(ch), dtype=dt)
-                rec["xyz"] = ch.xyz
-                if ch.rgb is not None:
-                    rec["rgb"] = ch.rgb
-                if ch.intensity is not None:
-                    rec["intensity"] = ch.intensity
-                if ch.label is not None:
-                    rec["label"] = ch.label
-                rec.tofile(fh)
-                mins = np.minimum(mins, ch.xyz.min(axis=0))
-                maxs = np.maximum(maxs, ch.xyz.max(axis=0))
-                n += len(ch)
+            for start, raw in src.raw_chunks(chunk_points):
+                xyz = raw[:, xyz_cols]
+                ok = np.isfinite(xyz).all(axis=1)
+                if not ok.all():
+                    bad = int(np.flatnonzero(~ok)[0])
+                    raise InputError(
+                        f"{info.path}: point {start + bad} has non-finite coordinates "
+                        f"{xyz[bad].tolist()}; every x, y, z must be a finite number"
+                    )
+                stats.update(src, raw)
+                np.ascontiguousarray(raw, dtype="<f8").tofile(fh)
+                mins = np.minimum(mins, xyz.min(axis=0))
+                maxs = np.maximum(maxs, xyz.max(axis=0))
+                n += raw.shape[0]
+        src.set_scaling(stats.scaling(src))
         info.count = n
         info.mins, info.maxs = mins, maxs
-        # a LAS frame for the ASCII points: offset at the floor of the minimum
-        info.offsets = np.floor(mins)
+        info.offsets = np.floor(mins)  # a LAS frame for the ASCII points
         super().__init__(info)
+        self._src = src
         self._path = path
-        self._dtype = dt
 
     def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
-        mm = np.memmap(self._path, dtype=self._dtype, mode="r")
-        for s in range(0, mm.shape[0], chunk_points):
-            r = np.array(mm[s : s + chunk_points])
-            yield PointChunk(
-                s,
-                np.ascontiguousarray(r["xyz"]),
-                r["rgb"] if self.info.has_rgb else None,
-                r["intensity"] if self.info.has_intensity else None,
-                r["label"] if self.info.has_label else None,
-            )
-        del mm
-
-
-def _stage_dtype(info: SourceInfo) -> np.dtype:
-    f: list[tuple[Any, ...]] = [("xyz", "<f8", (3,))]
-    if info.has_rgb:
-        f.append(("rgb", "<u2", (3,)))
-    if info.has_intensity:
-        f.append(("intensity", "<u2"))
-    if info.has_label:
-        f.append(("label", "<i4"))
-    return np.dtype(f)
+        mm = np.memmap(self._path, dtype="<f8", mode="r").reshape(-1, self._src.ncols)
+        try:
+            for s in range(0, mm.shape[0], chunk_points):
+                yield self._src.convert(s, np.array(mm[s : s + chunk_points]))
+        finally:
+            del mm
 
 
 # ------------------------------------------------------------------- ingest
@@ -242,6 +252,9 @@ def ingest(
         try:
             old = TileStore.open(store_path, mode="r+")
             if old.complete and old.attrs.get("fingerprint") == fp:
+                for s, d in zip(srcs, old.attrs["sources"], strict=True):
+                    if isinstance(s, AsciiSource) and "scaling" in d:
+                        s.set_scaling(d["scaling"])
                 say(f"ingest: reusing complete store {store_path}")
                 return IngestResult(old, True, time.perf_counter() - t0, old.n_points)
         except Exception:
@@ -258,6 +271,7 @@ def ingest(
                 staged.append(s)
             else:
                 say(f"ingest: parsing {s.info.path.name}")
+                assert isinstance(s, AsciiSource)
                 staged.append(_StagedAscii(s, tmp / f"source_{i:05d}.bin", chunk))
         mins = np.min([np.asarray(s.info.mins) for s in staged], axis=0)
         maxs = np.max([np.asarray(s.info.maxs) for s in staged], axis=0)

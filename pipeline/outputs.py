@@ -67,6 +67,9 @@ def merge_divisions(
 
     grid = store.grid
     names = [n for st in stages for n in st.division_outputs]
+    old = store.path / "divisions"
+    if old.exists():  # tables of an earlier chain must not look current
+        shutil.rmtree(old)
     if not names:
         return {}
     merged: dict[str, np.ndarray] = {}
@@ -92,43 +95,98 @@ def merge_divisions(
 
 
 # -------------------------------------------------------------------- header
+CRS_RECORD_IDS = {2111, 2112, 34735, 34736, 34737}  # LASF_Projection: WKT and GeoTIFF keys
+WRITER_VLRS = {("laszip encoded", 22204), ("LASF_Spec", 4)}  # LAZ and extra-bytes records
+
+
+def _extra_params(sources: Sequence[Source]) -> dict[str, Any]:
+    """Extra-bytes dimensions of every LAS input (union by name), with scales and offsets."""
+    import laspy
+
+    out: dict[str, Any] = {}
+    for s in sources:
+        if s.info.kind != "las":
+            continue
+        fmt = s.header().point_format  # type: ignore[attr-defined]
+        for name in fmt.extra_dimension_names:
+            d = fmt.dimension_by_name(name)
+            base = np.dtype(d.dtype).base if np.dtype(d.dtype).subdtype else np.dtype(d.dtype)
+            typ = f"{d.num_elements}{base.name}" if d.num_elements > 1 else base
+            p = laspy.ExtraBytesParams(
+                name=name,
+                type=typ,
+                description=d.description or "",
+                offsets=d.offsets,
+                scales=d.scales,
+                no_data=d.no_data,
+            )
+            prev = out.get(name)
+            if prev is None:
+                out[name] = (p, d)
+            elif (prev[1].kind, prev[1].num_bits, prev[1].num_elements) != (
+                d.kind,
+                d.num_bits,
+                d.num_elements,
+            ):
+                raise InputError(
+                    f"{s.info.path}: extra dimension {name!r} has another type than in an "
+                    "earlier input; inputs of one job must agree on their extra dimensions"
+                )
+    return {k: v[0] for k, v in out.items()}
+
+
 def _output_header(sources: Sequence[Source], store: TileStore, dims: Sequence[LazDim]) -> Any:
     import laspy
 
     las = [s for s in sources if s.info.kind == "las"]
-    has_rgb = "rgb" in store.fields
+    has_rgb = any(s.info.has_rgb for s in sources)
     hdr = laspy.LasHeader(point_format=7 if has_rgb else 6, version="1.4")
-    extra: list[tuple[str, np.dtype]] = []
+    wkt_vlr = None
     if las:
-        ref = las[0]
-        src_hdr = ref.header()  # type: ignore[attr-defined]
+        src_hdr = las[0].header()  # type: ignore[attr-defined]
         hdr.scales = np.asarray(src_hdr.scales)
         hdr.offsets = np.asarray(src_hdr.offsets)
-        vlrs = [v for v in src_hdr.vlrs if type(v).__name__ != "ExtraBytesVlr"]
-        hdr.vlrs.extend(vlrs)
-        if any(getattr(v, "record_id", None) == WKT_RECORD_ID for v in vlrs):
-            hdr.global_encoding.wkt = True
+        for v in src_hdr.vlrs:
+            uid = v.user_id.rstrip("\x00")
+            if type(v).__name__ == "ExtraBytesVlr" or (uid, v.record_id) in WRITER_VLRS:
+                continue  # the writer makes its own
+            if uid == "LASF_Projection" and v.record_id in CRS_RECORD_IDS:
+                if v.record_id == WKT_RECORD_ID and wkt_vlr is None:
+                    wkt_vlr = v  # an input WKT is kept verbatim
+                continue  # the CRS is written once below, as WKT (LAS 1.4, formats 6-10)
+            hdr.vlrs.append(v)
+        for v in src_hdr.evlrs or []:
+            if getattr(v, "record_id", None) == WKT_RECORD_ID and wkt_vlr is None:
+                wkt_vlr = v
         hdr.system_identifier = src_hdr.system_identifier
         date = src_hdr.creation_date
-        for name in src_hdr.point_format.extra_dimension_names:
-            extra.append((name, src_hdr.point_format.dimension_by_name(name).dtype))
     else:
         sc = float(sources[0].info.scales[0])
         hdr.scales = np.full(3, sc)
         mins = np.asarray(store.attrs["bounds"]["mins"], dtype=np.float64)
         hdr.offsets = np.floor(mins)
         date = None
+    wkt = store.attrs.get("crs_wkt")
+    if wkt_vlr is not None:
+        hdr.vlrs.append(wkt_vlr)
+        hdr.global_encoding.wkt = True
+    elif wkt:  # GeoTIFF keys only: LAS 1.4 formats 6-10 need WKT
+        import pyproj
+        from laspy.vlrs.known import WktCoordinateSystemVlr
+
+        hdr.vlrs.append(WktCoordinateSystemVlr(pyproj.CRS.from_wkt(wkt).to_wkt("WKT1_GDAL")))
+        hdr.global_encoding.wkt = True
     if date is None:
         mtime = os.stat(sources[0].info.path).st_mtime
         date = _dt.datetime.fromtimestamp(mtime, tz=_dt.UTC).date()
     hdr.creation_date = date
     hdr.generating_software = "urbanmodel"
-    names = {n for n, _ in extra}
-    params = [laspy.ExtraBytesParams(name=n, type=t) for n, t in extra]
-    if "label" in store.fields and "truth" not in names:
+    extra = _extra_params(sources)
+    params = list(extra.values())
+    if "label" in store.fields and "truth" not in extra:
         params.append(laspy.ExtraBytesParams(name="truth", type=np.int32))
     for d in dims:
-        if d.name != "classification" and d.name not in names:
+        if d.name != "classification" and d.name not in extra:
             params.append(laspy.ExtraBytesParams(name=d.name, type=np.dtype(d.dtype)))
     if params:
         hdr.add_extra_dims(params)

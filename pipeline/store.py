@@ -178,6 +178,10 @@ class TileStore:
     def offsets(self) -> np.ndarray:
         return np.asarray(self._arr("offsets")[:], dtype=np.int64)
 
+    def offsets_slice(self, start: int, stop: int) -> np.ndarray:
+        """``offsets[start:stop]`` without reading the whole array."""
+        return np.asarray(self._arr("offsets")[start:stop], dtype=np.int64)
+
     def write_offsets(self, offsets: np.ndarray) -> None:
         self._arr("offsets")[:] = offsets
 

@@ -123,6 +123,7 @@ class SourceInfo:
             "crs_wkt": self.crs_wkt,
             "columns": None if self.columns is None else list(self.columns),
             "dimensions": list(self.dimensions),
+            **({"scaling": self.extra["scaling"]} if "scaling" in self.extra else {}),
         }
 
 
@@ -155,24 +156,19 @@ class LasSource(Source):
         try:
             with laspy.open(path) as reader:
                 header = reader.header
+                evlrs = reader.evlrs  # read with the header: CRS records may live there
         except Exception as exc:  # laspy raises several types for corrupt headers
             raise InputError(f"{path}: not a readable LAS/LAZ file ({exc})") from exc
+        if evlrs:
+            header.evlrs = evlrs
         dims = tuple(header.point_format.dimension_names)
         crs_wkt = None
         try:
-            crs = header.parse_crs()
-            if crs is not None:
-                crs_wkt = crs.to_wkt()
-        except Exception:  # pyproj missing or unparsable CRS: keep the VLRs only
-            crs_wkt = None
-        if crs_wkt is None:
-            for v in list(header.vlrs) + list(getattr(header, "evlrs", None) or []):
-                if getattr(v, "record_id", None) == 2112:  # OGC WKT VLR
-                    raw = getattr(v, "string", None)
-                    if raw is None:
-                        raw = bytes(v.record_data_bytes()).decode("utf-8", "replace")
-                    crs_wkt = str(raw).rstrip("\x00")
-                    break
+            crs = header.parse_crs()  # WKT or GeoTIFF keys, in VLRs or EVLRs
+        except Exception as exc:
+            raise InputError(f"{path}: its CRS records cannot be parsed ({exc})") from exc
+        if crs is not None:
+            crs_wkt = crs.to_wkt()
         info = SourceInfo(
             path=path,
             kind="las",
@@ -203,10 +199,14 @@ class LasSource(Source):
                 )
 
     def header(self) -> Any:
+        """The file's LAS header (with its EVLRs)."""
         import laspy
 
         with laspy.open(self.info.path) as reader:
-            return reader.header
+            header = reader.header
+            if reader.evlrs:
+                header.evlrs = reader.evlrs
+            return header
 
     def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
         import laspy
@@ -358,13 +358,19 @@ class AsciiSource(Source):
     def _parse(self, text: bytes, line0: int) -> np.ndarray:
         """Parse a run of whole lines into an (n, ncols) float64 array."""
         if b"#" in text or b"//" in text or b"%" in text:
+            # blank comment lines out (not drop them) so line numbers stay right
             lines = [
-                ln for ln in text.split(b"\n") if not ln.lstrip().startswith((b"#", b"//", b"%"))
+                b"" if ln.lstrip().startswith((b"#", b"//", b"%")) else ln
+                for ln in text.split(b"\n")
             ]
             text = b"\n".join(lines)
         t = text.replace(b",", b" ").replace(b";", b" ").replace(b"\t", b" ")
         n_lines = sum(1 for ln in t.split(b"\n") if ln.strip())
-        vals = np.fromstring(t.decode("ascii", "replace"), dtype=np.float64, sep=" ")
+        try:
+            vals = np.fromstring(t.decode("ascii", "replace"), dtype=np.float64, sep=" ")
+        except ValueError:
+            self._locate_bad_line(t, line0)
+            raise  # pragma: no cover - _locate_bad_line always raises
         if vals.size != n_lines * self.ncols:
             self._locate_bad_line(t, line0)
         return vals.reshape(-1, self.ncols)
@@ -382,32 +388,12 @@ class AsciiSource(Source):
                 )
         raise InputError(f"{self.info.path}: unparsable data after line {line0}")
 
-    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
-        cols = self.columns
-        ci = {c: i for i, c in enumerate(cols)}
+    def raw_chunks(self, chunk_points: int) -> Iterator[tuple[int, np.ndarray]]:
+        """(start, (n, ncols) float64 columns as written), in file order."""
         start = 0
         line_no = 0
         pending: list[np.ndarray] = []
         pending_n = 0
-
-        def emit(a: np.ndarray, s: int) -> PointChunk:
-            xyz = np.ascontiguousarray(a[:, [ci["x"], ci["y"], ci["z"]]])
-            rgb = None
-            if self.info.has_rgb:
-                rgb = self._colour(a[:, [ci["r"], ci["g"], ci["b"]]], s)
-            inten = None
-            if self.info.has_intensity:
-                inten = self._to_uint16(a[:, ci["intensity"]], "intensity", s)
-            lab = None
-            if self.info.has_label:
-                lv = a[:, ci["label"]]
-                if not np.all(np.isfinite(lv)) or np.any(lv != np.round(lv)):
-                    raise InputError(f"{self.info.path}: label column must hold integers")
-                lab = lv.astype(np.int32)
-            chunk = PointChunk(s, xyz, rgb, inten, lab)
-            self._check_finite(chunk)
-            return chunk
-
         with open(self.info.path, "rb") as fh:
             for _ in range(self.skip_lines):
                 fh.readline()
@@ -426,42 +412,126 @@ class AsciiSource(Source):
                     text, carry = buf[: cut + 1], buf[cut + 1 :]
                 if text.strip():
                     arr = self._parse(text, line_no)
-                    line_no += text.count(b"\n")
                     pending.append(arr)
                     pending_n += arr.shape[0]
                     while pending_n >= chunk_points:
                         allp = np.concatenate(pending) if len(pending) > 1 else pending[0]
-                        yield emit(allp[:chunk_points], start)
+                        yield start, allp[:chunk_points]
                         start += chunk_points
                         rest = allp[chunk_points:]
                         pending, pending_n = ([rest], rest.shape[0]) if rest.size else ([], 0)
+                line_no += text.count(b"\n")
                 if not block:
                     break
         if pending_n:
             allp = np.concatenate(pending) if len(pending) > 1 else pending[0]
-            yield emit(allp, start)
+            yield start, allp
             start += pending_n
         if start == 0:
             raise InputError(f"{self.info.path}: no points found")
 
-    def _colour(self, a: np.ndarray, s: int) -> np.ndarray:
-        """RGB columns -> uint16 LAS convention; 0..255 inputs are scaled by 257."""
-        if not np.all(np.isfinite(a)) or a.min(initial=0) < 0 or a.max(initial=0) > 65535:
-            raise InputError(
-                f"{self.info.path}: RGB values near point {s} must be in 0..255 or 0..65535"
-            )
-        if self.info.extra.get("rgb8") is None:
-            self.info.extra["rgb8"] = bool(a.max(initial=0) <= 255)
-        return (a * (257 if self.info.extra["rgb8"] else 1)).astype(np.uint16)
+    def column(self, a: np.ndarray, name: str) -> np.ndarray:
+        return a[:, self.columns.index(name)]
 
-    def _to_uint16(self, v: np.ndarray, name: str, s: int) -> np.ndarray:
-        if not np.all(np.isfinite(v)):
-            raise InputError(f"{self.info.path}: {name} near point {s} is not finite")
-        if v.min(initial=0) < 0:
-            v = v - v.min()
-        if v.max(initial=0) > 65535:
-            raise InputError(f"{self.info.path}: {name} values must fit 0..65535")
-        return np.round(v).astype(np.uint16)
+    def calibrate(self, chunk_points: int = 1_000_000) -> dict[str, Any]:
+        """Decide the file's RGB and intensity scaling with a full pass (if not set)."""
+        if "scaling" not in self.info.extra:
+            stats = AsciiStats()
+            for _, a in self.raw_chunks(chunk_points):
+                stats.update(self, a)
+            self.set_scaling(stats.scaling(self))
+        return dict(self.info.extra["scaling"])
+
+    def set_scaling(self, scaling: dict[str, Any]) -> None:
+        self.info.extra["scaling"] = dict(scaling)
+
+    def convert(self, start: int, a: np.ndarray) -> PointChunk:
+        """Raw columns -> a PointChunk, with the file's scaling (see :class:`AsciiStats`)."""
+        sc = self.info.extra.get("scaling")
+        if sc is None:
+            raise InputError(f"{self.info.path}: internal: scaling not decided before reading")
+        xyz = np.ascontiguousarray(a[:, [self.columns.index(c) for c in ("x", "y", "z")]])
+        rgb = None
+        if self.info.has_rgb:
+            cols = a[:, [self.columns.index(c) for c in ("r", "g", "b")]]
+            rgb = np.round(cols * float(sc["rgb_factor"])).astype(np.uint16)
+        inten = None
+        if self.info.has_intensity:
+            lo, hi = float(sc["intensity_lo"]), float(sc["intensity_hi"])
+            v = self.column(a, "intensity")
+            if sc["intensity_map"] == "linear":
+                v = (v - lo) / max(hi - lo, 1e-300) * 65535.0
+            inten = np.round(np.clip(v, 0, 65535)).astype(np.uint16)
+        lab = None
+        if self.info.has_label:
+            lv = self.column(a, "label")
+            if not np.all(np.isfinite(lv)) or np.any(lv != np.round(lv)):
+                bad = int(np.flatnonzero(~np.isfinite(lv) | (lv != np.round(lv)))[0])
+                raise InputError(
+                    f"{self.info.path}: label of point {start + bad} is {float(lv[bad]):g}; "
+                    "labels must be integers"
+                )
+            lab = lv.astype(np.int32)
+        chunk = PointChunk(start, xyz, rgb, inten, lab)
+        self._check_finite(chunk)
+        return chunk
+
+    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
+        self.calibrate(chunk_points)
+        for start, a in self.raw_chunks(chunk_points):
+            yield self.convert(start, a)
+
+
+class AsciiStats:
+    """Running ranges of an ASCII file's RGB and intensity columns.
+
+    The scaling is decided once per file, never per chunk: RGB columns whose
+    maximum is at most 255 are 8-bit and scaled by 257 to the LAS 16-bit
+    convention, otherwise taken as 16-bit; RGB outside 0..65535 is an error.
+    Intensities that are integers in 0..65535 are kept; any other range (for
+    example RiSCAN PRO reflectance in dB, which is negative) is mapped linearly
+    from the file's [min, max] onto 0..65535.
+    """
+
+    def __init__(self) -> None:
+        self.rgb_min = np.inf
+        self.rgb_max = -np.inf
+        self.i_min = np.inf
+        self.i_max = -np.inf
+        self.i_integral = True
+        self.first_bad: str | None = None
+
+    def update(self, src: AsciiSource, a: np.ndarray) -> None:
+        if a.shape[0] == 0:
+            return
+        if src.info.has_rgb:
+            cols = a[:, [src.columns.index(c) for c in ("r", "g", "b")]]
+            if not np.all(np.isfinite(cols)):
+                raise InputError(f"{src.info.path}: RGB values must be finite numbers")
+            self.rgb_min = min(self.rgb_min, float(cols.min()))
+            self.rgb_max = max(self.rgb_max, float(cols.max()))
+        if src.info.has_intensity:
+            v = src.column(a, "intensity")
+            if not np.all(np.isfinite(v)):
+                raise InputError(f"{src.info.path}: intensity values must be finite numbers")
+            self.i_min = min(self.i_min, float(v.min()))
+            self.i_max = max(self.i_max, float(v.max()))
+            self.i_integral = self.i_integral and bool(np.all(v == np.round(v)))
+
+    def scaling(self, src: AsciiSource) -> dict[str, Any]:
+        if src.info.has_rgb and (self.rgb_min < 0 or self.rgb_max > 65535):
+            raise InputError(
+                f"{src.info.path}: RGB values span {self.rgb_min:g}..{self.rgb_max:g}; "
+                "valid are 0..255 (8-bit) or 0..65535 (16-bit)"
+            )
+        rgb_factor = 257.0 if (not src.info.has_rgb or self.rgb_max <= 255) else 1.0
+        keep = self.i_integral and self.i_min >= 0 and self.i_max <= 65535
+        return {
+            "rgb_factor": rgb_factor,
+            "intensity_map": "identity" if (keep or not src.info.has_intensity) else "linear",
+            "intensity_lo": float(self.i_min) if np.isfinite(self.i_min) else 0.0,
+            "intensity_hi": float(self.i_max) if np.isfinite(self.i_max) else 0.0,
+        }
 
 
 def open_source(

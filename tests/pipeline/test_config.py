@@ -57,6 +57,7 @@ def test_precedence_defaults_file_flags(tmp_path):
         ("[ingest]\nascii_columns = ['x', 'y', 'w']\n", "ascii_columns"),
         ("seed = -3\n", "seed = -3"),
         ("[grid\n", "not valid TOML"),
+        ("[graph]\nmemory_limit = 'lots'\n", r"memory_limit = 'lots' is not a size"),
     ],
 )
 def test_bad_values_name_key_value_and_range(tmp_path, text, match):

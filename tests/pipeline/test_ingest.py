@@ -147,6 +147,14 @@ def test_reuse_complete_store_and_rebuild_on_change(tmp_path, rng):
     assert not ingest([p], tmp_path / "t.zarr", cfg).reused
     assert ingest([p], tmp_path / "t.zarr", cfg).reused
     assert not ingest([p], tmp_path / "t.zarr", cfg.replace(**{"grid.divisions": 7})).reused
+    # with an automatic block size the halo shapes the grid, so it is part of the key
+    auto = cfg.replace(**{"grid.block": 0})
+    assert not ingest([p], tmp_path / "t.zarr", auto).reused
+    assert ingest([p], tmp_path / "t.zarr", auto).reused
+    assert not ingest([p], tmp_path / "t.zarr", auto.replace(**{"grid.halo": 9.0})).reused
+    fixed = cfg.replace(**{"grid.block": 3})
+    assert not ingest([p], tmp_path / "t.zarr", fixed).reused
+    assert ingest([p], tmp_path / "t.zarr", fixed.replace(**{"grid.halo": 9.0})).reused
 
 
 def test_ascii_and_oakland_like_inputs(tmp_path, rng):

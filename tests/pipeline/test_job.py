@@ -25,7 +25,7 @@ def _cfg(**kw):
 
 def _vlr_bytes(header):
     return sorted(
-        (v.record_id, v.user_id.rstrip("\x00"), bytes(v.record_data_bytes()))
+        (v.user_id.rstrip("\x00"), v.record_id, bytes(v.record_data_bytes()))
         for v in header.vlrs
         if type(v).__name__ != "ExtraBytesVlr"
     )
@@ -49,10 +49,17 @@ def test_las_laz_round_trip_real_files(tmp_path, dask_client, name):
     if "red" in inp.point_format.dimension_names:
         for d in ("red", "green", "blue"):
             np.testing.assert_array_equal(np.asarray(out[d]), np.asarray(inp[d]))
-    # the CRS travels with the VLRs (and the WKT bit for LAS 1.4)
-    assert _vlr_bytes(out.header) == _vlr_bytes(inp.header)
-    if any(v.record_id == 2112 for v in inp.header.vlrs):
+    # the CRS travels: an input WKT verbatim, GeoTIFF keys converted to WKT (LAS 1.4)
+    assert out.header.parse_crs() == inp.header.parse_crs()
+    geotiff = {("LASF_Projection", i) for i in (34735, 34736, 34737)}
+    writer = {("laszip encoded", 22204), ("LASF_Spec", 4)}
+    keep = [v for v in _vlr_bytes(inp.header) if v[:2] not in geotiff | writer]
+    got = [v for v in _vlr_bytes(out.header) if v[:2] not in writer]
+    if inp.header.parse_crs() is not None:
         assert out.header.global_encoding.wkt
+        assert [v[:2] for v in got].count(("LASF_Projection", 2112)) == 1
+    if ("LASF_Projection", 2112) in [v[:2] for v in keep]:
+        assert got == keep  # every other VLR, and the input WKT, verbatim
     # ground truth kept, no classifier yet: ASPRS 1
     np.testing.assert_array_equal(np.asarray(out["truth"]), np.asarray(inp.classification))
     assert np.all(np.asarray(out.classification) == 1)
@@ -173,6 +180,26 @@ def test_recording_holds_points_and_grid(tmp_path, dask_client, rng):
 
     dist, _ = cKDTree(xyz).query(pts)
     assert dist.max() < 1e-2
+
+
+def test_two_stores_never_share_task_keys_and_stale_tables_go(tmp_path, dask_client, rng):
+    from pipeline.graph import chain_fingerprint, task_key
+    from pipeline.stages import check_chain
+
+    xyz = np.round(rng.uniform(0, 30, (3000, 3)), 3)
+    src = write_las(tmp_path / "scan.las", xyz)
+    cfg = _cfg()
+    run_job([src], tmp_path / "a", cfg, client=dask_client, log=lambda m: None)
+    run_job([src], tmp_path / "b", cfg, client=dask_client, log=lambda m: None)
+    sa, sb = (TileStore.open(tmp_path / n / "tiles.zarr") for n in "ab")
+    stages, _ = check_chain(cfg.graph.stages, sa.fields)
+    ca, cb = chain_fingerprint(sa, cfg, stages), chain_fingerprint(sb, cfg, stages)
+    assert ca == cb  # same job, same resume key ...
+    assert task_key(sa, ca, 0) != task_key(sb, cb, 0)  # ... but separate tasks
+    assert (tmp_path / "a" / "tiles.zarr" / "divisions" / "count").exists()
+    no_stats = cfg.replace(**{"graph.stages": ["normalised_rgb"]})
+    run_job([src], tmp_path / "a", no_stats, client=dask_client, log=lambda m: None)
+    assert not (tmp_path / "a" / "tiles.zarr" / "divisions").exists()
 
 
 # ------------------------------------------------------------------ bad input
