@@ -146,7 +146,9 @@ class _StagedAscii(Source):
         self._src = src
         self._path = path
 
-    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
+    def chunks(
+        self, chunk_points: int, fields: tuple[str, ...] | None = None
+    ) -> Iterator[PointChunk]:
         mm = np.memmap(self._path, dtype="<f8", mode="r").reshape(-1, self._src.ncols)
         try:
             for s in range(0, mm.shape[0], chunk_points):
@@ -190,7 +192,7 @@ def _histogram(
     maxs = np.full(3, -np.inf)
     for s in sources:
         n = 0
-        for ch in s.chunks(chunk):
+        for ch in s.chunks(chunk, fields=("xyz",)):
             d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
             counts += np.bincount(d, minlength=grid.n_divisions)
             mins = np.minimum(mins, ch.xyz.min(axis=0))
@@ -199,6 +201,86 @@ def _histogram(
         if n == 0:
             raise InputError(f"{s.info.path}: no points; an input needs at least one")
     return counts, mins, maxs
+
+
+def _outside(
+    grid: Grid, mins: np.ndarray, maxs: np.ndarray, amins: np.ndarray, amaxs: np.ndarray
+) -> bool:
+    """True when the points reach beyond the header bounds by half a division."""
+    return bool(
+        np.any(amins[:2] < mins[:2] - 0.5 * grid.dx)
+        or np.any(amaxs[:2] > maxs[:2] + 0.5 * grid.dx)
+    )
+
+
+def _chunk_bounds(ch: PointChunk, s: Source) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of a chunk; from the raw integers of LAS records (contiguous, cheap)."""
+    if ch.record is not None:
+        sc, of = np.asarray(s.info.scales), np.asarray(s.info.offsets)
+        raw = [np.asarray(ch.record[d]) for d in ("X", "Y", "Z")]
+        lo = np.array([r.min() for r in raw], dtype=np.float64) * sc + of
+        hi = np.array([r.max() for r in raw], dtype=np.float64) * sc + of
+        return np.minimum(lo, hi), np.maximum(lo, hi)  # a negative scale flips them
+    return ch.xyz.min(axis=0), ch.xyz.max(axis=0)
+
+
+def _sorted_write(
+    store: TileStore, loaded: dict[str, np.ndarray], order: np.ndarray, shard: int
+) -> None:
+    """Gather every field into division order and write it; fields in two threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(name: str) -> None:
+        data = loaded.pop(name)
+        sorted_field = np.take(data, order, axis=0)
+        del data
+        store.write_field_shards(name, sorted_field, shard)
+
+    names = sorted(loaded, key=lambda k: -loaded[k].nbytes)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for fut in [pool.submit(one, n) for n in names]:
+            fut.result()
+
+
+def _load_all(
+    sources: Sequence[Source], fields: Sequence[str], n_hdr: int, chunk: int
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """Every point of every source, in input order, into preallocated arrays."""
+    from .store import POINT_FIELDS
+
+    out = {f: np.empty((n_hdr, *POINT_FIELDS[f][1]), dtype=POINT_FIELDS[f][0]) for f in fields}
+    mins = np.full(3, np.inf)
+    maxs = np.full(3, -np.inf)
+    at = 0
+    for si, s in enumerate(sources):
+        n_src = 0
+        for ch in s.chunks(chunk):
+            n = len(ch)
+            if at + n > n_hdr:
+                raise InputError(
+                    f"{s.info.path}: holds more points than its header says ({s.info.count}); "
+                    "the header is wrong - rewrite the file (e.g. with laspy or PDAL)"
+                )
+            sl = slice(at, at + n)
+            out["xyz"][sl] = ch.xyz
+            if "rgb" in out:
+                out["rgb"][sl] = ch.rgb
+            if "intensity" in out:
+                out["intensity"][sl] = ch.intensity
+            if "label" in out:
+                out["label"][sl] = ch.label if ch.label is not None else -1
+            out["source"][sl] = si
+            out["index"][sl] = np.arange(ch.start, ch.start + n)
+            lo, hi = _chunk_bounds(ch, s)
+            mins = np.minimum(mins, lo)
+            maxs = np.maximum(maxs, hi)
+            at += n
+            n_src += n
+        if n_src == 0:
+            raise InputError(f"{s.info.path}: no points; an input needs at least one")
+    if at != n_hdr:
+        raise InputError(f"read {at} points but the headers say {n_hdr}; an input is truncated")
+    return out, mins, maxs
 
 
 def _grid_for(config: JobConfig, mins: np.ndarray, maxs: np.ndarray, n_points: int) -> Grid:
@@ -276,18 +358,27 @@ def ingest(
         mins = np.min([np.asarray(s.info.mins) for s in staged], axis=0)
         maxs = np.max([np.asarray(s.info.maxs) for s in staged], axis=0)
         n_hdr = int(sum(int(s.info.count or 0) for s in staged))
-        grid = _grid_for(config, mins, maxs, n_hdr)
-        counts, amins, amaxs = _histogram(staged, grid, chunk)
-        if np.any(amins[:2] < mins[:2] - 0.5 * grid.dx) or np.any(
-            amaxs[:2] > maxs[:2] + 0.5 * grid.dx
-        ):
-            # header bounds were wrong: build the grid from the true bounds
-            grid = _grid_for(config, amins, amaxs, n_hdr)
+        fields = _fields(staged)
+        row_bytes = _spill_dtype(fields).itemsize - 8
+        # one read of the inputs when they fit the budget (rows + ordinal + order + two fields)
+        in_memory = n_hdr * (row_bytes + 44) <= config.ingest.memory_mb * 2**20
+        loaded: dict[str, np.ndarray] = {}
+        if in_memory:
+            loaded, amins, amaxs = _load_all(staged, fields, n_hdr, chunk)
+            grid = _grid_for(config, mins, maxs, n_hdr)
+            if _outside(grid, mins, maxs, amins, amaxs):
+                grid = _grid_for(config, amins, amaxs, n_hdr)  # the headers' bounds were wrong
+            ordinal = grid.division_ordinal(loaded["xyz"][:, 0], loaded["xyz"][:, 1])
+            counts = np.bincount(ordinal, minlength=grid.n_divisions)
+        else:
+            grid = _grid_for(config, mins, maxs, n_hdr)
             counts, amins, amaxs = _histogram(staged, grid, chunk)
+            if _outside(grid, mins, maxs, amins, amaxs):
+                grid = _grid_for(config, amins, amaxs, n_hdr)
+                counts, amins, amaxs = _histogram(staged, grid, chunk)
         n_total = int(counts.sum())
         offsets = np.zeros(grid.n_divisions + 1, dtype=np.int64)
         np.cumsum(counts, out=offsets[1:])
-        fields = _fields(staged)
         attrs = {
             "fingerprint": fp,
             "sources": [s.info.to_dict() for s in staged],
@@ -306,9 +397,12 @@ def ingest(
         )
         store.write_offsets(offsets)
         shard = int(store.attrs["shard_points"])
-        row_bytes = _spill_dtype(fields).itemsize - 8
-        if n_total * row_bytes <= config.ingest.memory_mb * 2**20:
-            _scatter_in_memory(staged, grid, offsets, store, fields, shard, chunk)
+        if in_memory:
+            # a stable sort by division keeps input order inside each division
+            order = np.argsort(ordinal, kind="stable")
+            del ordinal
+            _sorted_write(store, loaded, order, shard)
+            del order
         else:
             _scatter(staged, grid, offsets, store, fields, shard, chunk, tmp)
         stats = {
@@ -340,44 +434,6 @@ def _positions(d: np.ndarray, cursor: np.ndarray, n_div: int) -> np.ndarray:
     return pos
 
 
-def _scatter_in_memory(
-    sources: Sequence[Source],
-    grid: Grid,
-    offsets: np.ndarray,
-    store: TileStore,
-    fields: Sequence[str],
-    shard: int,
-    chunk: int,
-) -> None:
-    """Scatter straight into the sorted arrays (the scan fits the memory budget)."""
-    from .store import POINT_FIELDS
-
-    n_total = int(offsets[-1])
-    out = {f: np.empty((n_total, *POINT_FIELDS[f][1]), dtype=POINT_FIELDS[f][0]) for f in fields}
-    cursor = offsets[:-1].copy()
-    for si, s in enumerate(sources):
-        for ch in s.chunks(chunk):
-            n = len(ch)
-            pos = _positions(
-                grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1]), cursor, grid.n_divisions
-            )
-            out["xyz"][pos] = ch.xyz
-            if "rgb" in out:
-                out["rgb"][pos] = ch.rgb
-            if "intensity" in out:
-                out["intensity"][pos] = ch.intensity
-            if "label" in out:
-                out["label"][pos] = ch.label if ch.label is not None else -1
-            out["source"][pos] = si
-            out["index"][pos] = ch.start + np.arange(n)
-    if not np.array_equal(cursor, offsets[1:]):
-        raise InputError(
-            "the inputs changed while they were read (point counts of the two passes differ)"
-        )
-    for lo in range(0, n_total, shard):
-        store.write_ranges(lo, {f: a[lo : lo + shard] for f, a in out.items()})
-
-
 def _scatter(
     sources: Sequence[Source],
     grid: Grid,
@@ -388,43 +444,50 @@ def _scatter(
     chunk: int,
     tmp: Path,
 ) -> None:
+    """Scatter through disk: one spill file per (output shard, field), then whole shards."""
+    from .store import POINT_FIELDS
+
     n_total = int(offsets[-1])
     n_buckets = max(1, -(-n_total // shard))
-    dt = _spill_dtype(fields)
     cursor = offsets[:-1].copy()
-    handles: dict[int, Any] = {}
+    names = ["pos", *fields]
+    handles: dict[tuple[int, str], Any] = {}
+
+    def spill(k: int, name: str, data: np.ndarray) -> None:
+        fh = handles.get((k, name))
+        if fh is None:
+            if len(handles) >= 512:  # bound the open files
+                for h in handles.values():
+                    h.close()
+                handles.clear()
+            fh = handles[(k, name)] = open(tmp / f"bucket_{k:06d}_{name}.bin", "ab")
+        np.ascontiguousarray(data).tofile(fh)
+
     try:
         for si, s in enumerate(sources):
             for ch in s.chunks(chunk):
                 n = len(ch)
                 d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
                 pos = _positions(d, cursor, grid.n_divisions)
-                rec = np.empty(n, dtype=dt)
-                rec["pos"] = pos
-                rec["xyz"] = ch.xyz
-                if "rgb" in fields:
-                    rec["rgb"] = ch.rgb
-                if "intensity" in fields:
-                    rec["intensity"] = ch.intensity
-                if "label" in fields:
-                    rec["label"] = ch.label if ch.label is not None else -1
-                rec["source"] = si
-                rec["index"] = ch.start + np.arange(n)
                 bucket = pos // shard
                 border = np.argsort(bucket, kind="stable")
-                rec = rec[border]
                 bs = bucket[border]
                 cuts = np.flatnonzero(np.r_[True, bs[1:] != bs[:-1], True])
-                for a, b in itertools.pairwise(cuts):
-                    k = int(bs[a])
-                    fh = handles.get(k)
-                    if fh is None:
-                        fh = handles[k] = open(tmp / f"bucket_{k:06d}.bin", "ab")
-                    rec[a:b].tofile(fh)
-                    if len(handles) > 256:  # bound open files
-                        for h in handles.values():
-                            h.close()
-                        handles.clear()
+                cols: dict[str, np.ndarray] = {"pos": pos, "xyz": ch.xyz}
+                if "rgb" in fields:
+                    cols["rgb"] = np.asarray(ch.rgb)
+                if "intensity" in fields:
+                    cols["intensity"] = np.asarray(ch.intensity)
+                if "label" in fields:
+                    cols["label"] = (
+                        ch.label if ch.label is not None else np.full(n, -1, dtype=np.int32)
+                    )
+                cols["source"] = np.full(n, si, dtype=np.uint16)
+                cols["index"] = np.arange(ch.start, ch.start + n, dtype=np.int64)
+                for name in names:
+                    col = np.take(cols.pop(name), border, axis=0)
+                    for a, b in itertools.pairwise(cuts):
+                        spill(int(bs[a]), name, col[a:b])
     finally:
         for h in handles.values():
             h.close()
@@ -435,11 +498,20 @@ def _scatter(
     for k in range(n_buckets):
         lo = k * shard
         hi = min(n_total, lo + shard)
-        p = tmp / f"bucket_{k:06d}.bin"
-        rec = np.fromfile(p, dtype=dt)
-        p.unlink()
-        if rec.shape[0] != hi - lo:
-            raise InputError(f"internal: shard {k} got {rec.shape[0]} points, expected {hi - lo}")
-        out = np.empty(hi - lo, dtype=dt)
-        out[rec["pos"] - lo] = rec
-        store.write_ranges(lo, {name: np.ascontiguousarray(out[name]) for name in fields})
+        pp = tmp / f"bucket_{k:06d}_pos.bin"
+        local = np.fromfile(pp, dtype=np.int64) - lo
+        pp.unlink()
+        if local.shape[0] != hi - lo:
+            raise InputError(
+                f"internal: shard {k} got {local.shape[0]} points, expected {hi - lo}"
+            )
+        out: dict[str, np.ndarray] = {}
+        for name in fields:
+            dtype, tail = POINT_FIELDS[name]
+            fp = tmp / f"bucket_{k:06d}_{name}.bin"
+            data = np.fromfile(fp, dtype=np.dtype(dtype)).reshape(-1, *tail)
+            fp.unlink()
+            col = np.empty((hi - lo, *tail), dtype=dtype)
+            col[local] = data
+            out[name] = col
+        store.write_ranges(lo, out)

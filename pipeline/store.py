@@ -53,7 +53,7 @@ POINT_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "source": ("uint16", ()),
     "index": ("int64", ()),
 }
-INNER_CHUNK = 16384
+INNER_CHUNK = 65536
 
 
 def _compressor() -> zarr.codecs.BloscCodec:
@@ -209,6 +209,22 @@ class TileStore:
 
     def write_range(self, name: str, start: int, data: np.ndarray) -> None:
         self.points_array(name)[start : start + data.shape[0]] = data
+
+    def write_field_shards(self, name: str, data: np.ndarray, shard: int) -> None:
+        """Write a whole field, shard by shard, encoding the shards concurrently."""
+        arr = self.points_array(name)._async_array
+
+        async def gather() -> None:
+            await asyncio.gather(
+                *[
+                    arr.setitem(
+                        (slice(lo, min(lo + shard, data.shape[0])),), data[lo : lo + shard]
+                    )
+                    for lo in range(0, data.shape[0], shard)
+                ]
+            )
+
+        zarr_sync(gather())
 
     def write_ranges(self, start: int, data: dict[str, np.ndarray]) -> None:
         """Write several fields' rows ``start:start+n`` at once, encoded concurrently."""

@@ -15,6 +15,7 @@ which is what the CSR ``offsets`` array of length ``nx*ny + 1`` indexes.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -92,10 +93,11 @@ class Grid:
         side; points on (or beyond) the outer border belong to the edge division,
         so every point lands in exactly one division.
         """
-        ix = np.floor((np.asarray(x, dtype=np.float64) - self.x0) / self.dx)
-        iy = np.floor((np.asarray(y, dtype=np.float64) - self.y0) / self.dy)
-        ix = np.clip(ix, 0, self.nx - 1).astype(np.int64)
-        iy = np.clip(iy, 0, self.ny - 1).astype(np.int64)
+        fx = (np.asarray(x, dtype=np.float64) - self.x0) / self.dx
+        fy = (np.asarray(y, dtype=np.float64) - self.y0) / self.dy
+        # clip before the cast (no overflow); truncation equals floor once clipped at 0
+        ix = np.clip(fx, 0, self.nx - 1, out=fx).astype(np.int64)
+        iy = np.clip(fy, 0, self.ny - 1, out=fy).astype(np.int64)
         return ix, iy
 
     def ordinal(self, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
@@ -112,7 +114,21 @@ class Grid:
 
     def division_ordinal(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Block-major ordinal of the division holding each point (x, y)."""
-        return self.ordinal(*self.division_cells(x, y))
+        ix, iy = self.division_cells(x, y)
+        lut = self._ordinal_lut
+        if lut is None:
+            return self.ordinal(ix, iy)
+        iy *= self.nx
+        iy += ix
+        return lut[iy]
+
+    @cached_property
+    def _ordinal_lut(self) -> np.ndarray | None:
+        """Row-major cell -> block-major ordinal table (grids up to 2048 x 2048)."""
+        if self.n_divisions > 2048 * 2048:
+            return None
+        iy, ix = np.divmod(np.arange(self.n_divisions, dtype=np.int64), self.nx)
+        return self.ordinal(ix, iy)
 
     def ordinal_cells(self) -> tuple[np.ndarray, np.ndarray]:
         """(ix, iy) of every division, indexed by ordinal (length ``nx*ny``)."""

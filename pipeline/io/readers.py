@@ -133,7 +133,13 @@ class Source:
     def __init__(self, info: SourceInfo) -> None:
         self.info = info
 
-    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:  # pragma: no cover - abstract
+    def chunks(
+        self, chunk_points: int, fields: tuple[str, ...] | None = None
+    ) -> Iterator[PointChunk]:  # pragma: no cover - abstract
+        """Points in file order, ``chunk_points`` at a time.
+
+        ``fields`` limits what is decoded besides ``xyz`` (None: everything).
+        """
         raise NotImplementedError
 
     def _check_finite(self, chunk: PointChunk) -> None:
@@ -208,9 +214,12 @@ class LasSource(Source):
                 header.evlrs = reader.evlrs
             return header
 
-    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
+    def chunks(
+        self, chunk_points: int, fields: tuple[str, ...] | None = None
+    ) -> Iterator[PointChunk]:
         import laspy
 
+        want = set(fields) if fields is not None else {"rgb", "intensity", "label", "record"}
         start = 0
         try:
             with laspy.open(self.info.path) as reader:
@@ -223,7 +232,7 @@ class LasSource(Source):
                     xyz[:, 1] = pts.y
                     xyz[:, 2] = pts.z
                     rgb = None
-                    if self.info.has_rgb:
+                    if self.info.has_rgb and "rgb" in want:
                         rgb = np.stack(
                             [np.asarray(pts.red), np.asarray(pts.green), np.asarray(pts.blue)],
                             axis=1,
@@ -239,7 +248,8 @@ class LasSource(Source):
                         else None
                     )
                     # scaled integers: LAS coordinates are always finite
-                    yield PointChunk(start, xyz, rgb, inten, lab, record=pts)
+                    rec = pts if "record" in want else None
+                    yield PointChunk(start, xyz, rgb, inten, lab, record=rec)
                     start += n
         except InputError:
             raise
@@ -476,7 +486,9 @@ class AsciiSource(Source):
         self._check_finite(chunk)
         return chunk
 
-    def chunks(self, chunk_points: int) -> Iterator[PointChunk]:
+    def chunks(
+        self, chunk_points: int, fields: tuple[str, ...] | None = None
+    ) -> Iterator[PointChunk]:
         self.calibrate(chunk_points)
         for start, a in self.raw_chunks(chunk_points):
             yield self.convert(start, a)
