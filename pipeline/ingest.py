@@ -252,9 +252,10 @@ def _load_all(
     mins = np.full(3, np.inf)
     maxs = np.full(3, -np.inf)
     at = 0
+    want = tuple(f for f in ("rgb", "intensity", "label") if f in fields)
     for si, s in enumerate(sources):
         n_src = 0
-        for ch in s.chunks(chunk):
+        for ch in s.chunks(chunk, fields=want):
             n = len(ch)
             if at + n > n_hdr:
                 raise InputError(
@@ -463,9 +464,10 @@ def _scatter(
             fh = handles[(k, name)] = open(tmp / f"bucket_{k:06d}_{name}.bin", "ab")
         np.ascontiguousarray(data).tofile(fh)
 
+    want = tuple(f for f in ("rgb", "intensity", "label") if f in fields)
     try:
         for si, s in enumerate(sources):
-            for ch in s.chunks(chunk):
+            for ch in s.chunks(chunk, fields=want):
                 n = len(ch)
                 d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
                 pos = _positions(d, cursor, grid.n_divisions)

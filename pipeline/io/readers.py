@@ -71,7 +71,8 @@ class PointChunk:
     label : (n,) int32 or None
         Ground-truth code (LAS classification or an ASCII label column).
     record : laspy point record or None
-        The raw LAS records, so writers can copy every original dimension.
+        The raw LAS records, so writers can copy every original dimension
+        (complete only when the chunk was read with ``fields=None``).
     """
 
     start: int
@@ -220,9 +221,20 @@ class LasSource(Source):
         import laspy
 
         want = set(fields) if fields is not None else {"rgb", "intensity", "label", "record"}
+        sel = laspy.DecompressionSelection
+        if "record" in want:
+            selection = sel.all()
+        else:  # LAZ 1.4 (formats 6-10) decodes only the layers asked for
+            selection = sel.XY_RETURNS_CHANNEL | sel.Z
+            if "rgb" in want:
+                selection |= sel.RGB
+            if "intensity" in want:
+                selection |= sel.INTENSITY
+            if "label" in want:
+                selection |= sel.CLASSIFICATION
         start = 0
         try:
-            with laspy.open(self.info.path) as reader:
+            with laspy.open(self.info.path, decompression_selection=selection) as reader:
                 for pts in reader.chunk_iterator(chunk_points):
                     n = len(pts)
                     if n == 0:
@@ -248,8 +260,9 @@ class LasSource(Source):
                         else None
                     )
                     # scaled integers: LAS coordinates are always finite
-                    rec = pts if "record" in want else None
-                    yield PointChunk(start, xyz, rgb, inten, lab, record=rec)
+                    # the record: every dimension when asked for, else X/Y/Z (and the
+                    # decoded layers) for cheap integer bounds
+                    yield PointChunk(start, xyz, rgb, inten, lab, record=pts)
                     start += n
         except InputError:
             raise
