@@ -32,7 +32,7 @@ import numpy as np
 
 from .config import JobConfig
 from .errors import InputError
-from .io.readers import AsciiSource, AsciiStats, PointChunk, Source, open_source
+from .io.readers import AsciiSource, AsciiStats, LasSource, PointChunk, Source, open_source
 from .store import TileStore
 from .tiling import Grid, make_grid
 
@@ -254,6 +254,11 @@ def _load_all(
     at = 0
     want = tuple(f for f in ("rgb", "intensity", "label") if f in fields)
     for si, s in enumerate(sources):
+        if isinstance(s, LasSource):  # straight into the arrays: no chunk copies
+            n, lo, hi = s.read_into(out, at, chunk, source_index=si)
+            mins, maxs = np.minimum(mins, lo), np.maximum(maxs, hi)
+            at += n
+            continue
         n_src = 0
         for ch in s.chunks(chunk, fields=want):
             n = len(ch)

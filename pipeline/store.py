@@ -57,8 +57,8 @@ INNER_CHUNK = 65536
 
 
 def _compressor() -> zarr.codecs.BloscCodec:
-    # lz4 + byte shuffle: about zstd-3's size on point data at half its write time
-    return zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+    # lz4 level 1 + byte shuffle: about zstd-3's size on point data at a third of its write time
+    return zarr.codecs.BloscCodec(cname="lz4", clevel=1, shuffle="shuffle")
 
 
 def block_key(block: int) -> str:

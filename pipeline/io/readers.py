@@ -205,6 +205,84 @@ class LasSource(Source):
                     f"{header.point_count} points need {need} bytes"
                 )
 
+    def read_into(
+        self,
+        out: dict[str, np.ndarray],
+        at: int,
+        chunk_points: int,
+        *,
+        source_index: int,
+    ) -> tuple[int, np.ndarray, np.ndarray]:
+        """Stream the file straight into preallocated arrays at row ``at``.
+
+        ``out`` holds some of ``xyz`` (n, 3) float64, ``rgb`` (n, 3) uint16,
+        ``intensity``, ``label``, ``source`` and ``index``; only those layers are
+        decoded. Returns (points read, mins, maxs); the bounds come from the raw
+        integer coordinates.
+        """
+        import laspy
+
+        sel = laspy.DecompressionSelection
+        selection = sel.XY_RETURNS_CHANNEL | sel.Z
+        if "rgb" in out and self.info.has_rgb:
+            selection |= sel.RGB
+        if "intensity" in out and self.info.has_intensity:
+            selection |= sel.INTENSITY
+        if "label" in out:
+            selection |= sel.CLASSIFICATION
+        sc, of = np.asarray(self.info.scales), np.asarray(self.info.offsets)
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        n_read = 0
+        try:
+            with laspy.open(self.info.path, decompression_selection=selection) as reader:
+                for pts in reader.chunk_iterator(chunk_points):
+                    n = len(pts)
+                    if n == 0:
+                        break
+                    if at + n_read + n > out["xyz"].shape[0]:
+                        raise InputError(
+                            f"{self.info.path}: holds more points than its header says "
+                            f"({self.info.count}); rewrite the file (e.g. with laspy or PDAL)"
+                        )
+                    sl = slice(at + n_read, at + n_read + n)
+                    for j, dim in enumerate(("X", "Y", "Z")):
+                        raw = np.asarray(pts[dim])
+                        col = out["xyz"][sl, j]
+                        np.multiply(raw, sc[j], out=col)
+                        col += of[j]
+                        a, b = float(raw.min()) * sc[j] + of[j], float(raw.max()) * sc[j] + of[j]
+                        lo[j] = min(lo[j], a, b)
+                        hi[j] = max(hi[j], a, b)
+                    if "rgb" in out:
+                        if self.info.has_rgb:
+                            for j, dim in enumerate(("red", "green", "blue")):
+                                out["rgb"][sl, j] = pts[dim]
+                        else:
+                            out["rgb"][sl] = 0
+                    if "intensity" in out:
+                        out["intensity"][sl] = pts["intensity"] if self.info.has_intensity else 0
+                    if "label" in out:
+                        out["label"][sl] = pts["classification"] if self.info.has_label else -1
+                    if "source" in out:
+                        out["source"][sl] = source_index
+                    if "index" in out:
+                        out["index"][sl] = np.arange(n_read, n_read + n)
+                    n_read += n
+        except InputError:
+            raise
+        except Exception as exc:
+            raise InputError(
+                f"{self.info.path}: failed reading points after point {n_read} ({exc}); "
+                "the file is corrupt or truncated"
+            ) from exc
+        if n_read != self.info.count:
+            raise InputError(
+                f"{self.info.path}: read {n_read} points but the header says {self.info.count}; "
+                "the file is truncated or its header is wrong"
+            )
+        return n_read, lo, hi
+
     def header(self) -> Any:
         """The file's LAS header (with its EVLRs)."""
         import laspy
