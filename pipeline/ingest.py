@@ -184,25 +184,6 @@ def _spill_dtype(fields: Sequence[str]) -> np.dtype:
     return np.dtype(spec)
 
 
-def _histogram(
-    sources: Sequence[Source], grid: Grid, chunk: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    counts = np.zeros(grid.n_divisions, dtype=np.int64)
-    mins = np.full(3, np.inf)
-    maxs = np.full(3, -np.inf)
-    for s in sources:
-        n = 0
-        for ch in s.chunks(chunk, fields=("xyz",)):
-            d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
-            counts += np.bincount(d, minlength=grid.n_divisions)
-            mins = np.minimum(mins, ch.xyz.min(axis=0))
-            maxs = np.maximum(maxs, ch.xyz.max(axis=0))
-            n += len(ch)
-        if n == 0:
-            raise InputError(f"{s.info.path}: no points; an input needs at least one")
-    return counts, mins, maxs
-
-
 def _outside(
     grid: Grid, mins: np.ndarray, maxs: np.ndarray, amins: np.ndarray, amaxs: np.ndarray
 ) -> bool:
@@ -377,11 +358,14 @@ def ingest(
             ordinal = grid.division_ordinal(loaded["xyz"][:, 0], loaded["xyz"][:, 1])
             counts = np.bincount(ordinal, minlength=grid.n_divisions)
         else:
+            # one read of the inputs into division-range buckets on disk
+            budget_rows = max(4096, config.ingest.memory_mb * 2**20 // (row_bytes + 44))
+            spill = _BucketSpill(tmp / "buckets", fields, budget_rows)
             grid = _grid_for(config, mins, maxs, n_hdr)
-            counts, amins, amaxs = _histogram(staged, grid, chunk)
+            counts, amins, amaxs = spill.read(staged, grid, chunk, n_hdr)
             if _outside(grid, mins, maxs, amins, amaxs):
-                grid = _grid_for(config, amins, amaxs, n_hdr)
-                counts, amins, amaxs = _histogram(staged, grid, chunk)
+                grid = _grid_for(config, amins, amaxs, n_hdr)  # wrong headers: read again
+                counts, amins, amaxs = spill.read(staged, grid, chunk, n_hdr)
         n_total = int(counts.sum())
         offsets = np.zeros(grid.n_divisions + 1, dtype=np.int64)
         np.cumsum(counts, out=offsets[1:])
@@ -410,7 +394,7 @@ def ingest(
             _sorted_write(store, loaded, order, shard)
             del order
         else:
-            _scatter(staged, grid, offsets, store, fields, shard, chunk, tmp)
+            spill.write(store, offsets, shard)
         stats = {
             "points": n_total,
             "seconds": round(time.perf_counter() - t0, 3),
@@ -440,85 +424,192 @@ def _positions(d: np.ndarray, cursor: np.ndarray, n_div: int) -> np.ndarray:
     return pos
 
 
-def _scatter(
-    sources: Sequence[Source],
-    grid: Grid,
-    offsets: np.ndarray,
-    store: TileStore,
-    fields: Sequence[str],
-    shard: int,
-    chunk: int,
-    tmp: Path,
-) -> None:
-    """Scatter through disk: one spill file per (output shard, field), then whole shards."""
-    from .store import POINT_FIELDS
+class _ShardWriter:
+    """Appends rows in store order and writes them in whole shards."""
 
-    n_total = int(offsets[-1])
-    n_buckets = max(1, -(-n_total // shard))
-    cursor = offsets[:-1].copy()
-    names = ["pos", *fields]
-    handles: dict[tuple[int, str], Any] = {}
+    def __init__(self, store: TileStore, fields: Sequence[str], shard: int) -> None:
+        self.store = store
+        self.fields = list(fields)
+        self.shard = shard
+        self.buf: dict[str, list[np.ndarray]] = {f: [] for f in fields}
+        self.n_buf = 0
+        self.at = 0
 
-    def spill(k: int, name: str, data: np.ndarray) -> None:
-        fh = handles.get((k, name))
+    def append(self, cols: dict[str, np.ndarray]) -> None:
+        n = next(iter(cols.values())).shape[0]
+        for f in self.fields:
+            self.buf[f].append(cols[f])
+        self.n_buf += n
+        while self.n_buf >= self.shard:
+            self._flush(self.shard)
+
+    def _flush(self, n: int) -> None:
+        out: dict[str, np.ndarray] = {}
+        for f in self.fields:
+            data = np.concatenate(self.buf[f]) if len(self.buf[f]) > 1 else self.buf[f][0]
+            out[f] = data[:n]
+            self.buf[f] = [data[n:]] if data.shape[0] > n else []
+        self.store.write_ranges(self.at, out)
+        self.at += n
+        self.n_buf -= n
+
+    def close(self) -> int:
+        if self.n_buf:
+            self._flush(self.n_buf)
+        return self.at
+
+
+class _BucketSpill:
+    """Scatter through disk with one read of the inputs.
+
+    Points are appended, in input order, to bucket files by division-ordinal
+    range (one file per bucket and field). Each bucket then holds a contiguous
+    run of the sorted arrays: it is loaded, stably sorted by division and
+    streamed to a :class:`_ShardWriter`. A bucket larger than the memory budget
+    is split again by the (now known) division counts; a single division
+    larger than the budget is already in order and is streamed in pieces.
+    """
+
+    def __init__(self, root: Path, fields: Sequence[str], budget_rows: int) -> None:
+        from .store import POINT_FIELDS
+
+        self.root = root
+        self.fields = list(fields)
+        self.budget_rows = int(budget_rows)
+        self.spec = {"div": ("int64", ()), **{f: POINT_FIELDS[f] for f in fields}}
+        self._handles: dict[Path, Any] = {}
+        self._n = 0
+
+    # -- files
+    def _path(self, bucket: str, name: str) -> Path:
+        return self.root / f"{bucket}_{name}.bin"
+
+    def _append(self, path: Path, data: np.ndarray) -> None:
+        fh = self._handles.get(path)
         if fh is None:
-            if len(handles) >= 512:  # bound the open files
-                for h in handles.values():
-                    h.close()
-                handles.clear()
-            fh = handles[(k, name)] = open(tmp / f"bucket_{k:06d}_{name}.bin", "ab")
+            if len(self._handles) >= 512:  # bound the open files
+                self._close_all()
+            fh = self._handles[path] = open(path, "ab")
         np.ascontiguousarray(data).tofile(fh)
 
-    want = tuple(f for f in ("rgb", "intensity", "label") if f in fields)
-    try:
-        for si, s in enumerate(sources):
-            for ch in s.chunks(chunk, fields=want):
-                n = len(ch)
-                d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
-                pos = _positions(d, cursor, grid.n_divisions)
-                bucket = pos // shard
-                border = np.argsort(bucket, kind="stable")
-                bs = bucket[border]
-                cuts = np.flatnonzero(np.r_[True, bs[1:] != bs[:-1], True])
-                cols: dict[str, np.ndarray] = {"pos": pos, "xyz": ch.xyz}
-                if "rgb" in fields:
-                    cols["rgb"] = np.asarray(ch.rgb)
-                if "intensity" in fields:
-                    cols["intensity"] = np.asarray(ch.intensity)
-                if "label" in fields:
-                    cols["label"] = (
-                        ch.label if ch.label is not None else np.full(n, -1, dtype=np.int32)
-                    )
-                cols["source"] = np.full(n, si, dtype=np.uint16)
-                cols["index"] = np.arange(ch.start, ch.start + n, dtype=np.int64)
-                for name in names:
-                    col = np.take(cols.pop(name), border, axis=0)
-                    for a, b in itertools.pairwise(cuts):
-                        spill(int(bs[a]), name, col[a:b])
-    finally:
-        for h in handles.values():
+    def _close_all(self) -> None:
+        for h in self._handles.values():
             h.close()
-    if not np.array_equal(cursor, offsets[1:]):
-        raise InputError(
-            "the inputs changed while they were read (point counts of the two passes differ)"
-        )
-    for k in range(n_buckets):
-        lo = k * shard
-        hi = min(n_total, lo + shard)
-        pp = tmp / f"bucket_{k:06d}_pos.bin"
-        local = np.fromfile(pp, dtype=np.int64) - lo
-        pp.unlink()
-        if local.shape[0] != hi - lo:
-            raise InputError(
-                f"internal: shard {k} got {local.shape[0]} points, expected {hi - lo}"
-            )
-        out: dict[str, np.ndarray] = {}
-        for name in fields:
-            dtype, tail = POINT_FIELDS[name]
-            fp = tmp / f"bucket_{k:06d}_{name}.bin"
-            data = np.fromfile(fp, dtype=np.dtype(dtype)).reshape(-1, *tail)
-            fp.unlink()
-            col = np.empty((hi - lo, *tail), dtype=dtype)
-            col[local] = data
-            out[name] = col
-        store.write_ranges(lo, out)
+        self._handles.clear()
+
+    def _load(self, bucket: str, name: str, row0: int = 0, rows: int = -1) -> np.ndarray:
+        dtype, tail = self.spec[name]
+        per = int(np.prod(tail)) if tail else 1
+        item = np.dtype(dtype).itemsize * per
+        count = -1 if rows < 0 else rows * per
+        a = np.fromfile(self._path(bucket, name), dtype=dtype, count=count, offset=row0 * item)
+        return a.reshape(-1, *tail) if tail else a
+
+    def _spill(
+        self, bucket_of: np.ndarray, names: list[str], prefix: str, cols: dict[str, np.ndarray]
+    ) -> None:
+        order = np.argsort(bucket_of, kind="stable")
+        bs = bucket_of[order]
+        cuts = np.flatnonzero(np.r_[True, bs[1:] != bs[:-1], True])
+        for name in names:
+            col = np.take(cols.pop(name), order, axis=0)
+            for a, b in itertools.pairwise(cuts):
+                self._append(self._path(f"{prefix}{int(bs[a]):05d}", name), col[a:b])
+
+    # -- pass
+    def read(
+        self, sources: Sequence[Source], grid: Grid, chunk: int, n_hdr: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.root.exists():
+            shutil.rmtree(self.root)
+        self.root.mkdir(parents=True)
+        n_div = grid.n_divisions
+        nb = int(np.clip(np.ceil(4 * n_hdr / self.budget_rows), 1, 256))
+        self.edges = np.unique(np.linspace(0, n_div, nb + 1).round().astype(np.int64))
+        counts = np.zeros(n_div, dtype=np.int64)
+        mins = np.full(3, np.inf)
+        maxs = np.full(3, -np.inf)
+        want = tuple(f for f in ("rgb", "intensity", "label") if f in self.fields)
+        names = ["div", *self.fields]
+        try:
+            for si, s in enumerate(sources):
+                n_src = 0
+                for ch in s.chunks(chunk, fields=want):
+                    n = len(ch)
+                    d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
+                    counts += np.bincount(d, minlength=n_div)
+                    lo, hi = _chunk_bounds(ch, s)
+                    mins, maxs = np.minimum(mins, lo), np.maximum(maxs, hi)
+                    cols: dict[str, np.ndarray] = {"div": d, "xyz": ch.xyz}
+                    if "rgb" in self.fields:
+                        cols["rgb"] = (
+                            np.asarray(ch.rgb)
+                            if ch.rgb is not None
+                            else np.zeros((n, 3), np.uint16)
+                        )
+                    if "intensity" in self.fields:
+                        cols["intensity"] = (
+                            np.asarray(ch.intensity)
+                            if ch.intensity is not None
+                            else np.zeros(n, np.uint16)
+                        )
+                    if "label" in self.fields:
+                        cols["label"] = (
+                            ch.label if ch.label is not None else np.full(n, -1, np.int32)
+                        )
+                    cols["source"] = np.full(n, si, dtype=np.uint16)
+                    cols["index"] = np.arange(ch.start, ch.start + n, dtype=np.int64)
+                    b = np.searchsorted(self.edges, d, side="right") - 1
+                    self._spill(b, names, "b", cols)
+                    n_src += n
+                if n_src == 0:
+                    raise InputError(f"{s.info.path}: no points; an input needs at least one")
+        finally:
+            self._close_all()
+        self._n = int(counts.sum())
+        return counts, mins, maxs
+
+    # -- write
+    def write(self, store: TileStore, offsets: np.ndarray, shard: int) -> None:
+        writer = _ShardWriter(store, self.fields, shard)
+        for k in range(len(self.edges) - 1):
+            lo_d, hi_d = int(self.edges[k]), int(self.edges[k + 1])
+            self._emit(f"b{k:05d}", lo_d, hi_d, offsets, writer)
+        written = writer.close()
+        shutil.rmtree(self.root, ignore_errors=True)
+        if written != self._n:
+            raise InputError(f"internal: wrote {written} sorted points of {self._n}")
+
+    def _emit(
+        self, bucket: str, lo_d: int, hi_d: int, offsets: np.ndarray, writer: _ShardWriter
+    ) -> None:
+        n_rows = int(offsets[hi_d] - offsets[lo_d])
+        if n_rows == 0:
+            return
+        names = ["div", *self.fields]
+        if n_rows <= self.budget_rows:
+            div = self._load(bucket, "div")
+            order = np.argsort(div, kind="stable")  # input order kept inside a division
+            writer.append({f: np.take(self._load(bucket, f), order, axis=0) for f in self.fields})
+        elif hi_d - lo_d == 1:  # one division larger than the budget: already in order
+            for r0 in range(0, n_rows, self.budget_rows):
+                writer.append(
+                    {f: self._load(bucket, f, r0, self.budget_rows) for f in self.fields}
+                )
+        else:  # split by the division counts, re-spill, recurse
+            cum = offsets[lo_d : hi_d + 1] - offsets[lo_d]
+            step = max(1, self.budget_rows // 2)
+            cuts = np.searchsorted(cum, np.arange(step, n_rows, step), side="left")
+            sub = np.unique(np.r_[0, np.clip(cuts, 1, hi_d - lo_d - 1), hi_d - lo_d]) + lo_d
+            piece = max(1, self.budget_rows // 2)
+            try:
+                for r0 in range(0, n_rows, piece):
+                    cols = {nm: self._load(bucket, nm, r0, piece) for nm in names}
+                    b = np.searchsorted(sub, cols["div"], side="right") - 1
+                    self._spill(b, list(names), f"{bucket}_", cols)
+            finally:
+                self._close_all()
+            for j in range(len(sub) - 1):
+                self._emit(f"{bucket}_{j:05d}", int(sub[j]), int(sub[j + 1]), offsets, writer)
+        for nm in names:
+            self._path(bucket, nm).unlink(missing_ok=True)

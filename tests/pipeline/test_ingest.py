@@ -195,3 +195,24 @@ def test_inputs_with_different_crs_are_refused(tmp_path):
         pytest.skip("shared aerial samples absent")
     with pytest.raises(InputError, match="different CRSs"):
         ingest([a, b], tmp_path / "t.zarr", _cfg())
+
+
+def test_spill_splits_big_buckets_and_streams_a_huge_division(tmp_path, rng):
+    """memory_mb = 0: a 4096-row budget; one division holds 15 k points."""
+    hot = np.tile(np.round(rng.uniform(40, 41, (1, 3)), 3), (15_000, 1))
+    hot[:, 2] = np.round(rng.uniform(0, 5, 15_000), 3)  # one division, many heights
+    warm = np.round(rng.uniform(38, 45, (9_000, 3)), 3)  # a crowded bucket around it
+    rest = np.round(rng.uniform(0, 100, (6_000, 3)), 3)
+    xyz = rng.permutation(np.concatenate([hot, warm, rest]))
+    p = write_las(tmp_path / "skew.las", xyz)
+    for mb, name in ((0, "spill"), (768, "mem")):
+        cfg = _cfg(divisions=50, block=8, chunk=10_000, shard=4096, memory_mb=mb)
+        store = ingest([p], tmp_path / f"{name}.zarr", cfg).store
+        _check_store(store, [xyz])
+        assert store.attrs["ingest"]["max_division_points"] >= 15_000
+    a = TileStore.open(tmp_path / "spill.zarr")
+    b = TileStore.open(tmp_path / "mem.zarr")
+    for f in a.fields:
+        np.testing.assert_array_equal(
+            a.read_range(f, 0, a.n_points), b.read_range(f, 0, b.n_points)
+        )
