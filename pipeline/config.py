@@ -131,9 +131,9 @@ class IngestConfig(_Section):
     ascii_scale : float, metres, 1e-6..1, default 0.001
         Coordinate resolution of the LAS frame given to ASCII inputs.
     memory_mb : int, MiB, 0..1_048_576, default 768
-        Scans whose sorted arrays fit in this much memory (about 46 bytes a
-        point) are scattered in memory; larger ones spill shard buckets to disk
-        (0 = always spill).
+        Scans that fit in this much memory (about 90 bytes a point while
+        sorting) are sorted in memory; larger ones spill division-range
+        buckets to disk (0 = always spill).
     """
 
     SECTION = "ingest"

@@ -1,16 +1,18 @@
 """Streaming ingest of registered scans into ``tiles.zarr`` (thesis 5.5, divisions).
 
-Two passes over the inputs, memory bounded by ``[ingest] chunk_points`` and the
-shard length, never by the scan:
+The inputs are read once, in chunks; memory is bounded by ``[ingest] memory_mb``,
+``chunk_points`` and the shard length, never by the scan:
 
-1. *histogram*: the grid comes from the inputs' bounds (LAS headers; ASCII files
-   are first parsed once into a binary staging file, which also gives their
-   bounds); each chunk's division ordinals are counted.
-2. *scatter*: each point's final position is ``offsets[division] + its rank in
-   the division`` (a stable rank, so points keep input order inside a
-   division); records are appended to one spill file per output shard, then
-   every shard is assembled in memory and written whole, so zarr never
-   rewrites a shard.
+* the grid comes from the inputs' bounds (LAS headers, checked against the
+  points; ASCII files are first parsed once into a binary staging file, which
+  also gives their bounds and their colour/intensity scaling);
+* points are ordered by a *stable* sort on the block-major division ordinal,
+  so they keep their input order inside a division;
+* within the memory budget the sort happens in memory (LAS records stream
+  straight into the arrays) and every shard is written whole;
+* beyond it, points are spilled in the same read into bucket files by division
+  range (:class:`_BucketSpill`); each bucket is a contiguous run of the sorted
+  arrays, sorted on its own and streamed to a whole-shard writer.
 
 Every input point is stored exactly once, with its source file and index in it.
 """
