@@ -155,24 +155,14 @@ def _run_child(args: list[str]) -> dict[str, Any]:
 
 # --------------------------------------------------------------- generation
 def _las_header(origin_xy: tuple[float, float]) -> Any:
-    """The header of ``write_scans_las``: LAS 1.4, point format 7 + extra bytes."""
-    import laspy
+    """The header ``write_scans_las`` uses, with a frame around ``origin_xy``."""
     import numpy as np
 
-    header = laspy.LasHeader(point_format=7, version="1.4")
-    header.add_extra_dims(
-        [
-            laspy.ExtraBytesParams(name="plane_id", type=np.int32, description="plane id"),
-            laspy.ExtraBytesParams(name="row", type=np.int32, description="elevation index"),
-            laspy.ExtraBytesParams(name="col", type=np.int32, description="azimuth index"),
-            laspy.ExtraBytesParams(name="range", type=np.float32, description="range m"),
-        ]
-    )
-    header.offsets = np.array(
-        [math.floor(origin_xy[0]) - 100, math.floor(origin_xy[1]) - 100, -10]
-    )
-    header.scales = np.full(3, 0.001)
-    return header
+    sys.path.insert(0, str(ROOT))
+    from pipeline.simulate import scan_las_header
+
+    offsets = np.array([math.floor(origin_xy[0]) - 100, math.floor(origin_xy[1]) - 100, -10])
+    return scan_las_header(offsets, 0.001)
 
 
 def generate(n_points: int, workdir: Path, tile_points: int) -> dict[str, Any]:

@@ -1440,6 +1440,29 @@ def simulate_city_block(config: SceneConfig | None = None, **overrides: Any) -> 
     )
 
 
+def scan_las_header(offsets: np.ndarray, scale: float = 0.001) -> Any:
+    """The LAS header of a simulated scan file.
+
+    LAS 1.4, point format 7 (xyz, RGB, intensity, classification) plus the
+    extra-bytes dimensions ``plane_id``, ``row``, ``col`` (int32) and ``range``
+    (float32, metres); ``offsets`` and ``scale`` (metres) set the frame.
+    """
+    import laspy
+
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams(name="plane_id", type=np.int32, description="plane id"),
+            laspy.ExtraBytesParams(name="row", type=np.int32, description="elevation index"),
+            laspy.ExtraBytesParams(name="col", type=np.int32, description="azimuth index"),
+            laspy.ExtraBytesParams(name="range", type=np.float32, description="range m"),
+        ]
+    )
+    header.offsets = np.asarray(offsets, dtype=np.float64)
+    header.scales = np.full(3, float(scale))
+    return header
+
+
 def write_scans_las(
     scan: SyntheticScan, directory: str | pathlib.Path, *, scale: float = 0.001
 ) -> list[pathlib.Path]:
@@ -1477,18 +1500,8 @@ def write_scans_las(
     for k in range(scan.n_scans):
         m = scan.scan == k
         xyz = scan.xyz[m]
-        header = laspy.LasHeader(point_format=7, version="1.4")
-        header.add_extra_dims(
-            [
-                laspy.ExtraBytesParams(name="plane_id", type=np.int32, description="plane id"),
-                laspy.ExtraBytesParams(name="row", type=np.int32, description="elevation index"),
-                laspy.ExtraBytesParams(name="col", type=np.int32, description="azimuth index"),
-                laspy.ExtraBytesParams(name="range", type=np.float32, description="range m"),
-            ]
-        )
         offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
-        header.offsets = offsets
-        header.scales = np.full(3, float(scale))
+        header = scan_las_header(offsets, scale)
         if len(xyz) and np.max((xyz.max(axis=0) - offsets) / scale) >= 2**31 - 1:
             raise ConfigError(
                 f"write_scans_las scale={scale!r} is too fine for a {np.ptp(xyz, axis=0).max():.0f} m"

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import re
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -128,20 +129,20 @@ class SourceInfo:
         }
 
 
-class Source:
+class Source(ABC):
     """A readable input file; :meth:`chunks` streams its points."""
 
     def __init__(self, info: SourceInfo) -> None:
         self.info = info
 
+    @abstractmethod
     def chunks(
         self, chunk_points: int, fields: tuple[str, ...] | None = None
-    ) -> Iterator[PointChunk]:  # pragma: no cover - abstract
+    ) -> Iterator[PointChunk]:
         """Points in file order, ``chunk_points`` at a time.
 
         ``fields`` limits what is decoded besides ``xyz`` (None: everything).
         """
-        raise NotImplementedError
 
     def _check_finite(self, chunk: PointChunk) -> None:
         if np.isfinite(chunk.xyz.sum()):  # fast path: no NaN/inf anywhere
@@ -156,6 +157,23 @@ class Source:
 
 
 # --------------------------------------------------------------------- LAS/LAZ
+def _selection(want: set[str]) -> Any:
+    """The LAZ 1.4 layers to decode (formats 6-10 decode only these)."""
+    import laspy
+
+    sel = laspy.DecompressionSelection
+    if "record" in want:
+        return sel.all()
+    selection = sel.XY_RETURNS_CHANNEL | sel.Z
+    if "rgb" in want:
+        selection |= sel.RGB
+    if "intensity" in want:
+        selection |= sel.INTENSITY
+    if "label" in want:
+        selection |= sel.CLASSIFICATION
+    return selection
+
+
 class LasSource(Source):
     def __init__(self, path: Path) -> None:
         import laspy
@@ -222,14 +240,7 @@ class LasSource(Source):
         """
         import laspy
 
-        sel = laspy.DecompressionSelection
-        selection = sel.XY_RETURNS_CHANNEL | sel.Z
-        if "rgb" in out and self.info.has_rgb:
-            selection |= sel.RGB
-        if "intensity" in out and self.info.has_intensity:
-            selection |= sel.INTENSITY
-        if "label" in out:
-            selection |= sel.CLASSIFICATION
+        selection = _selection(set(out))
         sc, of = np.asarray(self.info.scales), np.asarray(self.info.offsets)
         lo = np.full(3, np.inf)
         hi = np.full(3, -np.inf)
@@ -299,17 +310,7 @@ class LasSource(Source):
         import laspy
 
         want = set(fields) if fields is not None else {"rgb", "intensity", "label", "record"}
-        sel = laspy.DecompressionSelection
-        if "record" in want:
-            selection = sel.all()
-        else:  # LAZ 1.4 (formats 6-10) decodes only the layers asked for
-            selection = sel.XY_RETURNS_CHANNEL | sel.Z
-            if "rgb" in want:
-                selection |= sel.RGB
-            if "intensity" in want:
-                selection |= sel.INTENSITY
-            if "label" in want:
-                selection |= sel.CLASSIFICATION
+        selection = _selection(want)
         start = 0
         try:
             with laspy.open(self.info.path, decompression_selection=selection) as reader:
