@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+
+from workers.covariance import region_covariance
+from workers.errors import ShapeError
+from workers.neighbours import knn
+from workers.normals import orient_mst, orient_up, tls_normals
+
+
+def _sphere(n, rng):
+    p = rng.normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1)[:, None]
+
+
+def test_tls_normal_of_a_tilted_plane():
+    rng = np.random.default_rng(0)
+    true = np.array([0.3, -0.2, 0.93])
+    true /= np.linalg.norm(true)
+    u = np.cross(true, [1.0, 0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(true, u)
+    st = rng.uniform(-5, 5, (2000, 2))
+    xyz = st[:, :1] * u + st[:, 1:] * v + rng.normal(0, 0.005, (2000, 1)) * true
+    rc = region_covariance(xyz, neighbourhoods=knn(xyz, k=30))
+    n = orient_up(tls_normals(rc.eigenvectors))
+    assert np.mean(np.sum((n - true) ** 2, axis=1)) < 1e-4
+    assert np.all(n[:, 2] >= 0)
+
+
+def test_mst_orients_a_sphere_outwards_and_a_facade_consistently():
+    rng = np.random.default_rng(1)
+    p = _sphere(3000, rng)
+    n = tls_normals(region_covariance(p, neighbourhoods=knn(p, k=12)).eigenvectors)
+    n = n * rng.choice([-1.0, 1.0], size=(3000, 1))
+    o = orient_mst(p, n, neighbourhoods=knn(p, k=8))
+    assert np.all(np.einsum("ij,ij->i", o, p) > 0)  # the top points up, so outwards
+    # an overhang: the underside of a sphere has n_z < 0, which "up" gets wrong
+    assert (orient_up(n)[p[:, 2] < -0.5, 2] >= 0).all()
+    assert (o[p[:, 2] < -0.5, 2] < 0).all()
+    # a vertical facade (n_z = 0): consistent in-plane sign
+    f = np.c_[rng.uniform(0, 10, 800), np.zeros(800), rng.uniform(0, 5, 800)]
+    nf = np.tile([0.0, 1.0, 0.0], (800, 1)) * rng.choice([-1.0, 1.0], size=(800, 1))
+    of = orient_mst(f, nf, neighbourhoods=knn(f, k=8))
+    assert np.abs(of[:, 1].sum()) == 800
+
+
+def test_components_are_oriented_separately_and_degenerate_inputs():
+    rng = np.random.default_rng(2)
+    a = _sphere(500, rng)
+    b = _sphere(500, rng) + [100.0, 0, 0]
+    p = np.r_[a, b]
+    n = np.r_[a, b - [100.0, 0, 0]] * rng.choice([-1.0, 1.0], size=(1000, 1))
+    o = orient_mst(p, n, neighbourhoods=knn(p, k=8))
+    assert np.all(np.einsum("ij,ij->i", o, np.r_[a, b - [100.0, 0, 0]]) > 0)
+    one = orient_mst(
+        np.zeros((1, 3)), np.array([[0, 0, -1.0]]), neighbourhoods=knn(np.zeros((1, 3)), k=4)
+    )
+    assert one.tolist() == [[0, 0, 1.0]]
+    assert orient_up(np.zeros((0, 3))).shape == (0, 3)
+    with pytest.raises(ShapeError):
+        orient_up(np.zeros((3, 2)))
+    assert orient_up(np.array([[1.0, 0, 0], [0, -1.0, 0]])).tolist() == [[1, 0, 0], [0, 1, 0]]
