@@ -51,13 +51,20 @@ class RegionCovariance:
 
 
 def _cov_sums(
-    xyz: np.ndarray, centres: np.ndarray, nb: Neighbourhoods, lo: int, hi: int
+    xyz: np.ndarray,
+    centres: np.ndarray,
+    nb: Neighbourhoods,
+    lo: int,
+    hi: int,
+    weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Covariance matrices and centroids of regions lo..hi (entries centred on p)."""
     a, b = int(nb.indptr[lo]), int(nb.indptr[hi])
     counts = np.diff(nb.indptr[lo : hi + 1])
     m = hi - lo
     k0 = int(counts[0]) if m else 0
+    if weights is not None:
+        return _weighted_cov(xyz, centres, nb, lo, hi, weights[a:b])
     if m and k0 > 0 and np.all(counts == k0):  # fixed k: dense (m, k, 3) is faster
         g = xyz[nb.indices[a:b]].reshape(m, k0, 3) - centres[lo:hi, None, :]
         mean = g.mean(axis=1)
@@ -82,6 +89,41 @@ def _cov_sums(
     k = np.maximum(counts, 1)[:, None]
     mean = sums[:, 0:3] / k
     s2 = sums[:, 3:9] / k
+    cov = np.empty((m, 3, 3))
+    cov[:, 0, 0] = s2[:, 0] - mean[:, 0] ** 2
+    cov[:, 1, 1] = s2[:, 1] - mean[:, 1] ** 2
+    cov[:, 2, 2] = s2[:, 2] - mean[:, 2] ** 2
+    cov[:, 0, 1] = cov[:, 1, 0] = s2[:, 3] - mean[:, 0] * mean[:, 1]
+    cov[:, 0, 2] = cov[:, 2, 0] = s2[:, 4] - mean[:, 0] * mean[:, 2]
+    cov[:, 1, 2] = cov[:, 2, 1] = s2[:, 5] - mean[:, 1] * mean[:, 2]
+    return cov, mean + centres[lo:hi], counts
+
+
+def _weighted_cov(
+    xyz: np.ndarray, centres: np.ndarray, nb: Neighbourhoods, lo: int, hi: int, w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted covariance (entry weights >= 0) of regions lo..hi."""
+    a, b = int(nb.indptr[lo]), int(nb.indptr[hi])
+    counts = np.diff(nb.indptr[lo : hi + 1])
+    m = hi - lo
+    owners = np.repeat(np.arange(m), counts)
+    d = xyz[nb.indices[a:b]] - centres[lo + owners]
+    prods = np.empty((b - a, 10))
+    prods[:, 0] = w
+    prods[:, 1:4] = d * w[:, None]
+    prods[:, 4] = w * d[:, 0] * d[:, 0]
+    prods[:, 5] = w * d[:, 1] * d[:, 1]
+    prods[:, 6] = w * d[:, 2] * d[:, 2]
+    prods[:, 7] = w * d[:, 0] * d[:, 1]
+    prods[:, 8] = w * d[:, 0] * d[:, 2]
+    prods[:, 9] = w * d[:, 1] * d[:, 2]
+    sums = np.zeros((m, 10))
+    nz = counts > 0
+    if nz.any():
+        sums[nz] = np.add.reduceat(prods, (nb.indptr[lo:hi] - a)[nz], axis=0)
+    sw = np.where(sums[:, 0] > 0, sums[:, 0], 1.0)[:, None]
+    mean = sums[:, 1:4] / sw
+    s2 = sums[:, 4:10] / sw
     cov = np.empty((m, 3, 3))
     cov[:, 0, 0] = s2[:, 0] - mean[:, 0] ** 2
     cov[:, 1, 1] = s2[:, 1] - mean[:, 1] ** 2
@@ -117,6 +159,7 @@ def region_covariance(
     *,
     neighbourhoods: Neighbourhoods,
     centres: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
     chunk: int = 131_072,
 ) -> RegionCovariance:
     """Region covariance of support regions (thesis 3.2).
@@ -132,6 +175,9 @@ def region_covariance(
         The region centres (default: ``xyz``, one region per point). Entries
         are centred on them before summing, which keeps float64 precision at
         large (UTM) coordinates.
+    weights : (nnz,) float array, >= 0, optional
+        A weight per neighbourhood entry (a weighted covariance, used by the
+        robust normals); default: all 1.
     chunk : int, default 131072
         Points processed at once (bounds memory, not the result).
 
@@ -151,13 +197,20 @@ def region_covariance(
     if nb.n != ctr.shape[0]:
         raise ShapeError(f"{nb.n} neighbourhoods for {ctr.shape[0]} regions")
     n = ctr.shape[0]
+    wts = None
+    if weights is not None:
+        wts = np.asarray(weights, dtype=np.float64)
+        if wts.shape != nb.indices.shape or (
+            wts.size and (wts.min() < 0 or not np.isfinite(wts).all())
+        ):
+            raise ShapeError(f"weights must be {nb.indices.shape} finite values >= 0")
     w = np.zeros((n, 3))
     v = np.zeros((n, 3, 3))
     cen = np.zeros((n, 3))
     cnt = np.zeros(n, dtype=np.int64)
     for lo in range(0, n, chunk):
         hi = min(n, lo + chunk)
-        cov, mean, counts = _cov_sums(pts, ctr, nb, lo, hi)
+        cov, mean, counts = _cov_sums(pts, ctr, nb, lo, hi, wts)
         wi, vi = eigh3(cov)
         w[lo:hi], v[lo:hi], cen[lo:hi], cnt[lo:hi] = wi, vi, mean, counts
     np.clip(w, 0.0, None, out=w)

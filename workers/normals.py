@@ -25,7 +25,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from .errors import ParameterError, ShapeError
 from .neighbours import Neighbourhoods
 
-__all__ = ["orient_mst", "orient_up", "tls_normals"]
+__all__ = ["orient_mst", "orient_up", "robust_tls_normals", "tls_normals"]
 
 
 def tls_normals(eigenvectors: np.ndarray) -> np.ndarray:
@@ -41,6 +41,62 @@ def tls_normals(eigenvectors: np.ndarray) -> np.ndarray:
     if v.ndim != 3 or v.shape[1:] != (3, 3):
         raise ShapeError(f"eigenvectors must have shape (n, 3, 3), got {v.shape}")
     return np.ascontiguousarray(v[:, :, 2])
+
+
+def robust_tls_normals(
+    xyz: np.ndarray,
+    *,
+    neighbourhoods: Neighbourhoods,
+    iterations: int = 5,
+    tukey_c: float = 4.685,
+) -> np.ndarray:
+    """TLS normals refined by iteratively reweighted least squares (unoriented).
+
+    Eq 3-3 on a support region that also holds clutter (thesis 3.2.2: a plane
+    with noise plus clutter) tilts the plane; reweighting each region's points
+    by Tukey's biweight of their distance to the current plane, with the scale
+    from the region's median absolute residual, keeps the plane's points and
+    drops the clutter. ``iterations = 0`` is plain TLS.
+
+    Parameters
+    ----------
+    xyz : (n, 3) float array
+    neighbourhoods : Neighbourhoods
+        One support region per point.
+    iterations : int, 0..50, default 5
+        Reweighting passes.
+    tukey_c : float, > 0, default 4.685
+        Tukey constant in units of the robust scale (4.685: 95 % efficiency).
+    """
+    from .covariance import region_covariance
+
+    if int(iterations) != iterations or not 0 <= iterations <= 50:
+        raise ParameterError(f"iterations={iterations!r} must be an integer in 0..50")
+    if not (np.isfinite(tukey_c) and tukey_c > 0):
+        raise ParameterError(f"tukey_c={tukey_c!r} must be > 0")
+    pts = np.asarray(xyz, dtype=np.float64)
+    nb = neighbourhoods
+    rc = region_covariance(pts, neighbourhoods=nb)
+    normal = rc.normals
+    if nb.indices.size == 0:
+        return normal
+    owner = nb.owners()
+    counts = nb.counts
+    for _ in range(int(iterations)):
+        res = np.abs(np.einsum("ij,ij->i", pts[nb.indices] - rc.centroid[owner], normal[owner]))
+        # per-region median of |residual|: sort entries by (region, |res|), take the middle
+        order = np.lexsort((res, owner))
+        mid = nb.indptr[:-1] + (counts - 1) // 2
+        med = np.zeros(nb.n)
+        has = counts > 0
+        med[has] = res[order][mid[has]]
+        scale = 1.4826 * med + 1e-12 * (1.0 + np.abs(pts).max())
+        u = res / (tukey_c * scale[owner])
+        wts = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
+        rc = region_covariance(pts, neighbourhoods=nb, weights=wts)
+        ok = rc.eigenvalues[:, 0] > 0
+        normal = np.where(ok[:, None], rc.normals, normal)
+    return normal
 
 
 def orient_up(normals: np.ndarray) -> np.ndarray:

@@ -60,3 +60,27 @@ def test_components_are_oriented_separately_and_degenerate_inputs():
     with pytest.raises(ShapeError):
         orient_up(np.zeros((3, 2)))
     assert orient_up(np.array([[1.0, 0, 0], [0, -1.0, 0]])).tolist() == [[1, 0, 0], [0, 1, 0]]
+
+
+def _thesis_plane_with_clutter(seed):
+    """Table 3-1 setting: 900 plane points, noise sd 0.05, clutter of variance 3."""
+    rng = np.random.default_rng(seed)
+    g = np.stack(np.meshgrid(np.arange(30.0), np.arange(30.0)), -1).reshape(-1, 2)
+    plane = np.c_[g + rng.uniform(-0.3, 0.3, (900, 2)), rng.normal(0, 0.05, 900)]
+    clutter = np.c_[rng.uniform(0, 30, (300, 2)), rng.normal(0, np.sqrt(3), 300)]
+    return np.r_[plane, clutter]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_thesis_table_3_1_tls_normals_mse(seed):
+    from workers.normals import robust_tls_normals
+
+    xyz = _thesis_plane_with_clutter(seed)
+    nb = knn(xyz, k=50)
+    plain = orient_up(robust_tls_normals(xyz, neighbourhoods=nb, iterations=0))[:900]
+    robust = orient_up(robust_tls_normals(xyz, neighbourhoods=nb, iterations=5))[:900]
+    mse_plain = np.mean((plain - [0, 0, 1]) ** 2)  # mean over points and components
+    mse = np.mean((robust - [0, 0, 1]) ** 2)
+    print(f"seed {seed}: TLS MSE {mse_plain:.2e}, reweighted TLS MSE {mse:.2e} (thesis 3.4e-5)")
+    assert mse <= 3.4e-5  # the thesis's TLS figure
+    assert mse < mse_plain / 10  # the clutter is what reweighting removes
