@@ -18,6 +18,7 @@ from typing import Any, Self
 from .errors import ConfigError
 
 __all__ = [
+    "FeaturesConfig",
     "GraphConfig",
     "GridConfig",
     "IngestConfig",
@@ -189,7 +190,7 @@ class GraphConfig(_Section):
     threads_per_worker: int = 1
     memory_limit: str = "auto"
     retries: int = 1
-    stages: tuple[str, ...] = ("division_stats", "normalised_rgb")
+    stages: tuple[str, ...] = ("division_stats", "normalised_rgb", "features")
     progress: bool = True
     connect_timeout: float = 20.0
 
@@ -227,6 +228,32 @@ class GraphConfig(_Section):
                 f"[graph] stages: unknown stage(s) {unknown}; valid: {sorted(STAGES)}"
             )
         object.__setattr__(self, "stages", stages)
+
+
+@dataclass(frozen=True)
+class FeaturesConfig(_Section):
+    """Per-point geometric features (thesis ch. 3) until super-voxels exist.
+
+    k : int, points, 3..256, default 16
+        Support region: the k nearest neighbours (thesis 3.2, region covariance).
+    robust_iterations : int, 0..20, default 0
+        Tukey reweighting passes of the TLS normal (0 = plain eq 3-3).
+    orientation : str, "up" or "mst", default "up"
+        Normal orientation (thesis 3.3): n_z >= 0, or Hoppe's MST propagation.
+    """
+
+    SECTION = "features"
+    k: int = 16
+    robust_iterations: int = 0
+    orientation: str = "up"
+
+    def __post_init__(self) -> None:
+        _check_int(self.SECTION, "k", self.k, 3, 256)
+        _check_int(self.SECTION, "robust_iterations", self.robust_iterations, 0, 20)
+        if self.orientation not in ("up", "mst"):
+            raise ConfigError(
+                f'[features] orientation = {self.orientation!r}; valid: "up" or "mst"'
+            )
 
 
 @dataclass(frozen=True)
@@ -276,6 +303,7 @@ _SECTIONS: dict[str, type[_Section]] = {
     "grid": GridConfig,
     "ingest": IngestConfig,
     "graph": GraphConfig,
+    "features": FeaturesConfig,
     "output": OutputConfig,
     "recording": RecordingConfig,
 }
@@ -293,6 +321,7 @@ class JobConfig:
     grid: GridConfig = field(default_factory=GridConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
 

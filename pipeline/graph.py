@@ -63,12 +63,18 @@ def task_key(store: TileStore, chain: str, block: int) -> str:
     return f"block-{token}-{block}"
 
 
+def stage_params(config: JobConfig) -> dict[str, Any]:
+    """The config sections the stages read (they travel with every task)."""
+    return {"features": config.features.to_dict()}
+
+
 def chain_fingerprint(store: TileStore, config: JobConfig, stages: Sequence[Stage]) -> str:
     key = {
         "store": store.attrs.get("fingerprint"),
         "stages": [s.name for s in stages],
         "halo": config.grid.halo,
         "seed": config.seed,
+        "params": stage_params(config),
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -212,6 +218,7 @@ def run_block(
     halo: float,
     seed: int,
     chain: str,
+    params: dict[str, Any] | None = None,
 ) -> BlockResult:
     """The Dask task: read a block with its halo, run the chain, write results."""
     t0 = time.perf_counter()
@@ -229,6 +236,7 @@ def run_block(
         n_core=n_core,
         fields=data,
         rng=np.random.default_rng([seed, block]),
+        params=dict(params or {}),
     )
     stage_seconds: dict[str, float] = {}
     out: dict[str, np.ndarray] = {}
@@ -346,6 +354,7 @@ def run_graph(
             todo,
             store_path=str(store.path),
             stage_names=names,
+            params=stage_params(config),
             halo=config.grid.halo,
             seed=config.seed,
             chain=chain,

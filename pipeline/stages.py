@@ -7,9 +7,10 @@ against the fields the store has and dry-runs it on an empty block before any
 task is submitted. Per-point outputs are computed for core and halo points and
 kept for the core points only; per-division outputs cover the block's divisions.
 
-Stages of the foundation: ``division_stats`` (count, bounds, density per
-division) and ``normalised_rgb`` (eq 2-3). Later chapters add super-voxels,
-features, the mCRF and RANSAC here.
+Stages: ``division_stats`` (count, bounds, density per division, 5.5),
+``normalised_rgb`` (eq 2-3) and ``features`` (TLS normals eq 3-3, normalised
+saliency eq 3-2, over k-NN regions until super-voxels exist). Later chapters
+add super-voxels, the mCRF and RANSAC here.
 """
 
 from __future__ import annotations
@@ -21,7 +22,11 @@ from typing import Any
 import numpy as np
 
 from workers.colour import normalised_rgb
+from workers.covariance import region_covariance
 from workers.divisions import division_statistics
+from workers.neighbours import knn
+from workers.normals import orient_mst, orient_up, robust_tls_normals
+from workers.saliency import normalised_saliency
 
 from .errors import StageError
 from .tiling import Grid
@@ -106,6 +111,39 @@ def _normalised_rgb(ctx: BlockContext) -> dict[str, np.ndarray]:
     return {"nrgb": normalised_rgb(ctx.fields["rgb"])}
 
 
+FEATURE_DIMS = ("normal_x", "normal_y", "normal_z", "clutterness", "surfaceness", "curveness")
+
+
+def _features(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """TLS normals (eq 3-3) and normalised saliency (eq 3-2) over k-NN regions.
+
+    The regions span core and halo points, so features near block borders see
+    across them. Super-voxel regions replace the k-NN ones once they exist.
+    """
+    p = ctx.params.get("features", {})
+    xyz = ctx.fields["xyz"]
+    n = xyz.shape[0]
+    if n == 0:
+        z = np.zeros(0, dtype=np.float32)
+        return {"normal": np.zeros((0, 3)), **{d: z for d in FEATURE_DIMS}}
+    nb = knn(xyz, k=int(p.get("k", 16)))
+    normal = robust_tls_normals(
+        xyz, neighbourhoods=nb, iterations=int(p.get("robust_iterations", 0))
+    )
+    if p.get("orientation", "up") == "mst":
+        normal = orient_mst(xyz, normal, neighbourhoods=knn(xyz, k=8))
+    else:
+        normal = orient_up(normal)
+    rc = region_covariance(xyz, neighbourhoods=nb)
+    sal = normalised_saliency(rc.eigenvalues, rc.radius)
+    out: dict[str, np.ndarray] = {"normal": normal}
+    for j, d in enumerate(FEATURE_DIMS[:3]):
+        out[d] = normal[:, j].astype(np.float32)
+    for j, d in enumerate(FEATURE_DIMS[3:]):
+        out[d] = sal[:, j].astype(np.float32)
+    return out
+
+
 STAGES: dict[str, Stage] = {
     "division_stats": Stage(
         name="division_stats",
@@ -120,6 +158,14 @@ STAGES: dict[str, Stage] = {
         provides=("nrgb",),
         run=_normalised_rgb,
         point_outputs=("nrgb",),
+    ),
+    "features": Stage(
+        name="features",
+        needs=("xyz",),
+        provides=("normal", *FEATURE_DIMS),
+        run=_features,
+        point_outputs=FEATURE_DIMS,
+        laz_dims=tuple((d, "float32") for d in FEATURE_DIMS),
     ),
 }
 

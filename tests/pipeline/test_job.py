@@ -254,3 +254,26 @@ def test_single_point_and_flat_scans(tmp_path, dask_client):
     rep = run_job([p], tmp_path / "o2", _cfg(), client=dask_client, log=lambda m: None)
     assert rep["points_out"] == 500
     shutil.rmtree(tmp_path / "o1")
+
+
+def test_feature_dimensions_in_points_laz(tmp_path, dask_client, rng):
+    """The output contract's feature dims: a ground plane gets n = +z, a wall n_z = 0."""
+    ground = np.c_[rng.uniform(0, 20, (6000, 2)), rng.normal(0, 0.01, 6000)]
+    wall = np.c_[rng.uniform(0, 20, 3000), np.full(3000, 25.0), rng.uniform(0, 8, 3000)]
+    xyz = np.round(np.r_[ground, wall], 3)
+    src = write_las(tmp_path / "scan.las", xyz)
+    rep = run_job([src], tmp_path / "o", _cfg(), client=dask_client, log=lambda m: None)
+    assert "features" in rep["stages"] and rep["stages"]["features"]["points_out"] == 9000
+    out = laspy.read(tmp_path / "o" / "points.laz")
+    dims = ("normal_x", "normal_y", "normal_z", "clutterness", "surfaceness", "curveness")
+    for d in dims:
+        assert np.isfinite(np.asarray(out[d])).all(), d
+    n = np.c_[out["normal_x"], out["normal_y"], out["normal_z"]]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
+    inner = (xyz[:6000, 0] > 1) & (xyz[:6000, 0] < 19) & (xyz[:6000, 1] > 1) & (xyz[:6000, 1] < 19)
+    assert np.median(n[:6000][inner, 2]) > 0.99
+    assert np.median(np.abs(n[6000:, 2])) < 0.05
+    # plane points: surface-ness dominates clutter-ness (eq 3-2)
+    s = np.asarray(out["surfaceness"])[:6000][inner]
+    c = np.asarray(out["clutterness"])[:6000][inner]
+    assert np.mean(s > c) > 0.95
