@@ -240,12 +240,16 @@ class FeaturesConfig(_Section):
         Tukey reweighting passes of the TLS normal (0 = plain eq 3-3).
     orientation : str, "up" or "mst", default "up"
         Normal orientation (thesis 3.3): n_z >= 0, or Hoppe's MST propagation.
+    backend : str, "pgeof" or "numpy", default "pgeof"
+        pgeof's C++ k-NN + PCA (fast, float32 on centred coordinates) or the
+        float64 numpy reference; ``robust_iterations > 0`` needs "numpy".
     """
 
     SECTION = "features"
     k: int = 16
     robust_iterations: int = 0
     orientation: str = "up"
+    backend: str = "pgeof"
 
     def __post_init__(self) -> None:
         _check_int(self.SECTION, "k", self.k, 3, 256)

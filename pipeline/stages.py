@@ -22,11 +22,8 @@ from typing import Any
 import numpy as np
 
 from workers.colour import normalised_rgb
-from workers.covariance import region_covariance
 from workers.divisions import division_statistics
-from workers.neighbours import knn
-from workers.normals import orient_mst, orient_up, robust_tls_normals
-from workers.saliency import normalised_saliency
+from workers.features import PointFeatureParams, point_features
 
 from .errors import StageError
 from .tiling import Grid
@@ -120,27 +117,13 @@ def _features(ctx: BlockContext) -> dict[str, np.ndarray]:
     The regions span core and halo points, so features near block borders see
     across them. Super-voxel regions replace the k-NN ones once they exist.
     """
-    p = ctx.params.get("features", {})
-    xyz = ctx.fields["xyz"]
-    n = xyz.shape[0]
-    if n == 0:
-        z = np.zeros(0, dtype=np.float32)
-        return {"normal": np.zeros((0, 3)), **{d: z for d in FEATURE_DIMS}}
-    nb = knn(xyz, k=int(p.get("k", 16)))
-    normal = robust_tls_normals(
-        xyz, neighbourhoods=nb, iterations=int(p.get("robust_iterations", 0))
-    )
-    if p.get("orientation", "up") == "mst":
-        normal = orient_mst(xyz, normal, neighbourhoods=knn(xyz, k=8))
-    else:
-        normal = orient_up(normal)
-    rc = region_covariance(xyz, neighbourhoods=nb)
-    sal = normalised_saliency(rc.eigenvalues, rc.radius)
-    out: dict[str, np.ndarray] = {"normal": normal}
+    params = PointFeatureParams.from_dict(dict(ctx.params.get("features", {})))
+    ef = point_features(ctx.fields["xyz"], params=params)
+    out: dict[str, np.ndarray] = {"normal": ef.normals}
     for j, d in enumerate(FEATURE_DIMS[:3]):
-        out[d] = normal[:, j].astype(np.float32)
+        out[d] = ef.normals[:, j].astype(np.float32)
     for j, d in enumerate(FEATURE_DIMS[3:]):
-        out[d] = sal[:, j].astype(np.float32)
+        out[d] = ef.saliency[:, j].astype(np.float32)
     return out
 
 

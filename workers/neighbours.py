@@ -27,7 +27,7 @@ class Neighbourhoods:
     ----------
     indptr : (n + 1,) int64
         Point ``i``'s neighbours are ``indices[indptr[i]:indptr[i + 1]]``.
-    indices : (nnz,) int64
+    indices : (nnz,) integer array (int64, or uint32 from the pgeof k-NN)
         Indices into the point array; each neighbourhood includes its point.
     radius : (n,) float64
         Region size r: distance from the point to its farthest neighbour
@@ -67,6 +67,7 @@ def knn(
     query: np.ndarray | None = None,
     tree: cKDTree | None = None,
     workers: int = 1,
+    backend: str = "scipy",
 ) -> Neighbourhoods:
     """The ``k`` nearest neighbours of each query point (itself included).
 
@@ -82,6 +83,10 @@ def knn(
         A tree already built over ``xyz``.
     workers : int, default 1
         Threads of the k-d tree query (-1: all cores).
+    backend : {"scipy", "pgeof"}, default "scipy"
+        ``"pgeof"``: its nanoflann k-NN in float32 on coordinates centred on
+        the points (4x faster here; ties between equidistant points may be
+        ordered differently).
 
     Returns
     -------
@@ -98,10 +103,24 @@ def knn(
         return Neighbourhoods(
             np.zeros(m + 1, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(m)
         )
-    t = tree if tree is not None else cKDTree(pts)
-    dist, idx = t.query(q, k=kk, workers=workers)
-    dist = np.asarray(dist).reshape(m, kk)
-    idx = np.asarray(idx, dtype=np.int64).reshape(m, kk)
+    if backend == "pgeof":
+        import pgeof
+
+        c = pts.mean(axis=0)
+        p32 = (pts - c).astype(np.float32)
+        q32 = p32 if query is None else (q - c).astype(np.float32)
+        idx32, d2 = pgeof.knn_search(p32, q32, kk)
+        # keep pgeof's uint32 indices (no 8-byte copy of m * k entries)
+        indptr = np.arange(0, (m + 1) * kk, kk, dtype=np.int64)
+        far = np.sqrt(np.asarray(d2)[:, -1].astype(np.float64))
+        return Neighbourhoods(indptr, np.asarray(idx32).reshape(-1), far)
+    elif backend == "scipy":
+        t = tree if tree is not None else cKDTree(pts)
+        dist, idx = t.query(q, k=kk, workers=workers)
+        dist = np.asarray(dist).reshape(m, kk)
+        idx = np.asarray(idx, dtype=np.int64).reshape(m, kk)
+    else:
+        raise ParameterError(f"backend={backend!r}; valid: 'scipy' or 'pgeof'")
     indptr = np.arange(0, (m + 1) * kk, kk, dtype=np.int64)
     return Neighbourhoods(indptr, idx.ravel(), dist[:, -1].astype(np.float64))
 

@@ -1,0 +1,111 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from workers.errors import ParameterError
+from workers.features import (
+    PointFeatureParams,
+    eigen_features,
+    feature_matrix,
+    local_ground,
+    point_features,
+)
+from workers.neighbours import knn
+from workers.spin_images import SpinImageParams, spin_image_names, spin_images
+
+
+def _scene(rng, n=3000):
+    plane = np.c_[rng.uniform(0, 20, (n, 2)), rng.normal(0, 0.01, n)]
+    clutter = rng.normal([10, 10, 3], 1.5, (n // 3, 3))
+    return np.r_[plane, clutter] + [500_000.0, 4_000_000.0, 50.0]
+
+
+def test_pgeof_backend_matches_the_float64_reference():
+    rng = np.random.default_rng(0)
+    xyz = _scene(rng)
+    nb = knn(xyz, k=16)
+    a = eigen_features(xyz, neighbourhoods=nb, backend="pgeof")
+    b = eigen_features(xyz, neighbourhoods=nb, backend="numpy")
+    # float32 PCA: errors of about 1e-7 of l1, so small l3 are good to a few 1e-3 relative
+    np.testing.assert_allclose(a.eigenvalues, b.eigenvalues, rtol=5e-3, atol=1e-7)
+    assert np.median(np.abs(np.einsum("ij,ij->i", a.normals, b.normals))) > 0.99999
+    np.testing.assert_allclose(a.saliency, b.saliency, atol=2e-3)
+
+
+def test_pgeof_knn_matches_scipy():
+    rng = np.random.default_rng(1)
+    xyz = rng.uniform(0, 10, (2000, 3)) + 1e5
+    a, b = knn(xyz, k=8, backend="pgeof"), knn(xyz, k=8, backend="scipy")
+    np.testing.assert_allclose(a.radius, b.radius, rtol=1e-4)
+    same = np.mean(np.sort(a.indices.reshape(-1, 8), 1) == np.sort(b.indices.reshape(-1, 8), 1))
+    assert same > 0.999
+
+
+def test_point_features_orient_and_plane_saliency():
+    rng = np.random.default_rng(2)
+    xyz = _scene(rng)
+    f = point_features(xyz)
+    assert np.all(f.normals[:, 2] >= 0)
+    inner = np.all(
+        (xyz[:3000, :2] - [500_000, 4_000_000] > 1) & (xyz[:3000, :2] - [500_000, 4_000_000] < 19),
+        1,
+    )
+    assert np.median(f.normals[:3000][inner, 2]) > 0.999
+    s = f.saliency
+    # plane points: surface-ness beats clutter-ness (eq 3-2); clutter: clutter-ness is larger
+    assert np.mean(s[:3000][inner, 1] > s[:3000][inner, 0]) > 0.95
+    assert np.median(s[3000:, 0]) > np.median(s[:3000, 0]) + 3
+
+
+def test_local_ground_quantile():
+    z = np.array([5.0, 1.0, 3.0, 10.0, 0.0, 2.0])
+    g = np.array([0, 0, 0, 1, 1, 2])
+    np.testing.assert_array_equal(local_ground(z, g, quantile=0.0), [1, 1, 1, 0, 0, 2])
+    np.testing.assert_array_equal(local_ground(z, g, quantile=1.0), [5, 5, 5, 10, 10, 2])
+    with pytest.raises(ParameterError):
+        local_ground(z, g, quantile=2.0)
+
+
+@given(
+    st.integers(1, 40), st.sampled_from(["dup", "line", "few", "random"]), st.integers(0, 2**31)
+)
+@settings(max_examples=30, deadline=None)
+def test_feature_matrix_is_finite_for_degenerate_neighbourhoods(n, kind, seed):
+    rng = np.random.default_rng(seed)
+    xyz = rng.normal(size=(n, 3))
+    if kind == "dup":
+        xyz[:] = xyz[0]
+    elif kind == "line":
+        xyz[:, 1:] = 0
+    elif kind == "few":
+        xyz = xyz[: min(n, 2)]
+    for backend in ("pgeof", "numpy"):
+        f = point_features(xyz, params=PointFeatureParams(k=16, backend=backend))
+        nb = knn(xyz, k=16)
+        sp = spin_images(xyz, f.normals, neighbourhoods=nb)
+        mat, names = feature_matrix(
+            features=f,
+            height=xyz[:, 2] - xyz[:, 2].min(initial=0),
+            nrgb=np.full((len(xyz), 3), 1 / 3),
+            intensity=np.zeros(len(xyz)),
+            spin=sp,
+            spin_names=spin_image_names(SpinImageParams()),
+        )
+        assert mat.shape == (len(xyz), len(names)) and np.isfinite(mat).all()
+        assert names[:3] == ["clutterness", "surfaceness", "curveness"] and "abs_nz" in names
+
+
+def test_params_validation_and_round_trip():
+    p = PointFeatureParams(k=20, backend="numpy", robust_iterations=3, orientation="mst")
+    assert PointFeatureParams.from_dict(p.to_dict()) == p
+    for bad in (
+        dict(k=2),
+        dict(backend="gpu"),
+        dict(robust_iterations=-1),
+        dict(orientation="down"),
+    ):
+        with pytest.raises(ParameterError):
+            PointFeatureParams(**bad)
+    with pytest.raises(ParameterError, match="robust_iterations > 0 needs"):
+        point_features(np.zeros((5, 3)), params=PointFeatureParams(robust_iterations=2))

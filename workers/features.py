@@ -1,0 +1,259 @@
+"""Per-point geometric features and the classifier's feature matrix (thesis ch. 3, 5).
+
+* eigen-features of support regions: eigenvalues l1 >= l2 >= l3, region size r
+  and the TLS normal (eq 3-3), by one of two backends:
+
+  - ``"pgeof"`` (default): pgeof's C++ k-NN and PCA, in float32 on coordinates
+    centred on the block; its outputs (sqrt-eigenvalue ratios with a 1e-3
+    stabiliser) are inverted back to the eigenvalues; float32 PCA leaves
+    errors of about 1e-7 of l1 (so a tiny l3 is good to a few 1e-3 relative,
+    tested against the float64 path);
+  - ``"numpy"``: :func:`workers.covariance.region_covariance` in float64, the
+    reference, and the only one that supports reweighted (robust) normals;
+
+* the saliency features (eqs 3-1, 3-2, :mod:`workers.saliency`);
+* height above the local ground (the lowest points of each group, e.g. the
+  division: a low quantile of z), |n_z|, normalised RGB (eq 2-3), intensity and
+  spin images (:mod:`workers.spin_images`), assembled by :func:`feature_matrix`
+  into one float32 matrix with named columns, finite everywhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import ParameterError, ShapeError
+from .neighbours import Neighbourhoods, knn
+from .normals import orient_mst, orient_up, robust_tls_normals
+from .saliency import SALIENCY_NAMES, normalised_saliency, saliency
+
+__all__ = [
+    "EigenFeatures",
+    "PointFeatureParams",
+    "eigen_features",
+    "feature_matrix",
+    "local_ground",
+    "point_features",
+]
+
+_PGEOF_EPS = 1e-3  # pgeof's stabiliser in linearity/scattering (include/pca.hpp)
+
+
+@dataclass(frozen=True)
+class EigenFeatures:
+    """Eigen-features of support regions.
+
+    Attributes
+    ----------
+    eigenvalues : (n, 3) float64, l1 >= l2 >= l3 >= 0 (m^2)
+    normals : (n, 3) float64, unit, unoriented (eq 3-3)
+    radius : (n,) float64, region size r (m)
+    saliency : (n, 3) float64, normalised saliency (eq 3-2)
+    """
+
+    eigenvalues: np.ndarray
+    normals: np.ndarray
+    radius: np.ndarray
+    saliency: np.ndarray
+
+
+@dataclass(frozen=True)
+class PointFeatureParams:
+    """Parameters of :func:`point_features`.
+
+    k : int, 3..256, default 16
+        k nearest neighbours of the support region (thesis 3.2).
+    backend : {"pgeof", "numpy"}, default "pgeof"
+        See the module notes; ``robust_iterations > 0`` needs ``"numpy"``.
+    robust_iterations : int, 0..20, default 0
+        Tukey reweighting passes of the TLS normal.
+    orientation : {"up", "mst"}, default "up"
+        n_z >= 0, or Hoppe's MST propagation (thesis 3.3).
+    """
+
+    k: int = 16
+    backend: str = "pgeof"
+    robust_iterations: int = 0
+    orientation: str = "up"
+
+    def __post_init__(self) -> None:
+        if int(self.k) != self.k or not 3 <= self.k <= 256:
+            raise ParameterError(f"k={self.k!r} must be an integer in 3..256")
+        if self.backend not in ("pgeof", "numpy"):
+            raise ParameterError(f"backend={self.backend!r}; valid: 'pgeof' or 'numpy'")
+        ri = self.robust_iterations
+        if int(ri) != ri or not 0 <= ri <= 20:
+            raise ParameterError(f"robust_iterations={ri!r} must be an integer in 0..20")
+        if self.orientation not in ("up", "mst"):
+            raise ParameterError(f"orientation={self.orientation!r}; valid: 'up' or 'mst'")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PointFeatureParams:
+        unknown = set(d) - {"k", "backend", "robust_iterations", "orientation"}
+        if unknown:
+            raise ParameterError(f"unknown PointFeatureParams keys {sorted(unknown)}")
+        return cls(**d)
+
+
+def _pgeof_eigen(xyz: np.ndarray, nb: Neighbourhoods) -> tuple[np.ndarray, np.ndarray]:
+    import pgeof
+
+    c = (xyz - xyz.mean(axis=0)).astype(np.float32)
+    if nb.indices.size >= 2**32:
+        raise ShapeError(f"{nb.indices.size} neighbourhood entries exceed pgeof's uint32 index")
+    f = pgeof.compute_features(
+        c, nb.indices.astype(np.uint32, copy=False), nb.indptr.astype(np.uint32), k_min=1
+    ).astype(np.float64)
+    length, lin, sca = f[:, 7], f[:, 0], f[:, 2]
+    s1 = length
+    s2 = np.clip(length - lin * (length + _PGEOF_EPS), 0.0, None)
+    s3 = np.clip(sca * (length + _PGEOF_EPS), 0.0, None)
+    w = np.stack([s1 * s1, s2 * s2, s3 * s3], axis=1)
+    w = -np.sort(-w, axis=1)  # float32 round-off can swap nearly equal ones
+    nrm = f[:, 4:7]
+    ln = np.linalg.norm(nrm, axis=1)
+    bad = ~(ln > 0)
+    nrm = np.where(bad[:, None], np.array([0.0, 0.0, 1.0]), nrm / np.where(bad, 1.0, ln)[:, None])
+    small = nb.counts < 2  # pgeof gives zeros for these; keep them defined
+    w[small] = 0.0
+    return w, nrm
+
+
+def eigen_features(
+    xyz: np.ndarray, *, neighbourhoods: Neighbourhoods, backend: str = "pgeof"
+) -> EigenFeatures:
+    """Eigenvalues, TLS normals, region size and normalised saliency of each region.
+
+    Parameters
+    ----------
+    xyz : (n, 3) float array
+    neighbourhoods : Neighbourhoods
+        One region per point of ``xyz``.
+    backend : {"pgeof", "numpy"}, default "pgeof"
+    """
+    pts = np.asarray(xyz, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ShapeError(f"xyz must have shape (n, 3), got {pts.shape}")
+    if neighbourhoods.n != pts.shape[0]:
+        raise ShapeError(f"{neighbourhoods.n} neighbourhoods for {pts.shape[0]} points")
+    if pts.shape[0] == 0:
+        z = np.zeros((0, 3))
+        return EigenFeatures(z, z, np.zeros(0), z)
+    if backend == "pgeof":
+        w, nrm = _pgeof_eigen(pts, neighbourhoods)
+    elif backend == "numpy":
+        from .covariance import region_covariance
+
+        rc = region_covariance(pts, neighbourhoods=neighbourhoods)
+        w, nrm = rc.eigenvalues, rc.normals
+    else:
+        raise ParameterError(f"backend={backend!r}; valid: 'pgeof' or 'numpy'")
+    r = np.asarray(neighbourhoods.radius, dtype=np.float64)
+    return EigenFeatures(w, nrm, r, normalised_saliency(w, r))
+
+
+def point_features(xyz: np.ndarray, *, params: PointFeatureParams | None = None) -> EigenFeatures:
+    """k-NN support regions, eigen-features and oriented normals of every point."""
+    p = params or PointFeatureParams()
+    pts = np.asarray(xyz, dtype=np.float64)
+    if p.robust_iterations and p.backend != "numpy":
+        raise ParameterError("robust_iterations > 0 needs backend='numpy'")
+    nb = knn(pts, k=p.k, backend="pgeof" if p.backend == "pgeof" else "scipy")
+    ef = eigen_features(pts, neighbourhoods=nb, backend=p.backend)
+    nrm = ef.normals
+    if p.robust_iterations:
+        nrm = robust_tls_normals(pts, neighbourhoods=nb, iterations=p.robust_iterations)
+    if p.orientation == "mst" and pts.shape[0]:
+        nrm = orient_mst(pts, nrm, neighbourhoods=knn(pts, k=min(8, p.k), backend="scipy"))
+    else:
+        nrm = orient_up(nrm)
+    return EigenFeatures(ef.eigenvalues, nrm, ef.radius, ef.saliency)
+
+
+def local_ground(z: np.ndarray, groups: np.ndarray, *, quantile: float = 0.02) -> np.ndarray:
+    """Ground height of each point's group: the ``quantile`` of the group's z.
+
+    Parameters
+    ----------
+    z : (n,) float array, metres
+    groups : (n,) int array
+        A group id per point, e.g. the division ordinal.
+    quantile : float, 0..1, default 0.02
+        0 is the lowest point; a low quantile ignores a few points below ground.
+    """
+    zz = np.asarray(z, dtype=np.float64)
+    g = np.asarray(groups)
+    if zz.ndim != 1 or g.shape != zz.shape:
+        raise ShapeError(f"z and groups must be (n,) arrays, got {zz.shape} and {g.shape}")
+    if not 0 <= quantile <= 1:
+        raise ParameterError(f"quantile={quantile!r} must be in 0..1")
+    if zz.size == 0:
+        return zz.copy()
+    order = np.lexsort((zz, g))
+    sg = g[order]
+    start = np.flatnonzero(np.r_[True, sg[1:] != sg[:-1]])
+    size = np.diff(np.r_[start, sg.size])
+    pick = start + np.floor(quantile * (size - 1)).astype(np.int64)
+    ground_of_run = zz[order][pick]
+    run = np.repeat(np.arange(start.size), size)
+    out = np.empty_like(zz)
+    out[order] = ground_of_run[run]
+    return out
+
+
+def feature_matrix(
+    *,
+    features: EigenFeatures,
+    height: np.ndarray,
+    nrgb: np.ndarray | None = None,
+    intensity: np.ndarray | None = None,
+    spin: np.ndarray | None = None,
+    spin_names: list[str] | None = None,
+) -> tuple[np.ndarray, list[str]]:
+    """The classifier's features as one float32 matrix with named columns.
+
+    Columns: normalised saliency (eq 3-2: clutterness, surfaceness, curveness),
+    log(1 + plain saliency / median) (eq 3-1, scaled per tile), ``abs_nz``,
+    ``height`` (m above the local ground), then ``nr, ng, nb`` (eq 2-3),
+    ``intensity`` (0..1) and the spin-image bins when given. Non-finite
+    values are replaced by 0 so the matrix is finite everywhere.
+    """
+    n = features.eigenvalues.shape[0]
+    cols: list[np.ndarray] = []
+    names: list[str] = []
+    for j, nm in enumerate(SALIENCY_NAMES):
+        cols.append(features.saliency[:, j])
+        names.append(nm)
+    plain = saliency(features.eigenvalues)
+    scale = np.median(plain, axis=0) if n else np.ones(3)
+    scale = np.where(scale > 0, scale, 1.0)
+    for j, nm in enumerate(SALIENCY_NAMES):
+        cols.append(np.log1p(np.maximum(plain[:, j], 0.0) / scale[j]))
+        names.append(f"plain_{nm}")
+    cols.append(np.abs(features.normals[:, 2]))
+    names.append("abs_nz")
+    h = np.asarray(height, dtype=np.float64)
+    if h.shape != (n,):
+        raise ShapeError(f"height must have shape ({n},), got {h.shape}")
+    cols.append(h)
+    names.append("height")
+    if nrgb is not None:
+        c = np.asarray(nrgb, dtype=np.float64).reshape(n, 3)
+        cols += [c[:, 0], c[:, 1], c[:, 2]]
+        names += ["nr", "ng", "nb"]
+    if intensity is not None:
+        cols.append(np.asarray(intensity, dtype=np.float64).reshape(n) / 65535.0)
+        names.append("intensity")
+    if spin is not None:
+        s = np.asarray(spin, dtype=np.float64).reshape(n, -1)
+        cols += list(s.T)
+        names += spin_names or [f"spin_{i}" for i in range(s.shape[1])]
+    mat = np.stack(cols, axis=1) if cols else np.zeros((n, 0))
+    mat = np.where(np.isfinite(mat), mat, 0.0).astype(np.float32)
+    return mat, names
