@@ -49,3 +49,39 @@ def test_normalised_saliency_is_invariant_to_the_support_radius():
     # curve-ness of a plane: (l1 - l2)/r is flat in r, l1 - l2 is not (measured: 4.2x)
     assert abs(normed[2.0][2] - normed[0.5][2]) < 0.1
     assert plain[2.0][2] / plain[0.5][2] > 3.0
+
+
+def _section_3_2_2(seed):
+    """Thesis 3.2.2: 600 planar points (noise variance 0.05), 600 clutter (variance 3)."""
+    rng = np.random.default_rng(seed)
+    plane = np.c_[rng.uniform(0, 20, (600, 2)), rng.normal(0, np.sqrt(0.05), 600)]
+    clutter = rng.normal([30.0, 10.0, 0.0], np.sqrt(3.0), (600, 3))
+    return np.r_[plane, clutter], np.r_[np.zeros(600, int), np.ones(600, int)]
+
+
+def _right(features, label):
+    """Fraction of points whose largest saliency is the right one (plane: surface)."""
+    top = np.argmax(features, axis=1)
+    ok = np.where(label == 0, top == 1, top == 0)
+    return ok.mean(), ok[label == 0].mean(), ok[label == 1].mean()
+
+
+def test_normalised_saliency_separates_plane_and_clutter_better():
+    from workers.neighbours import knn
+
+    rows = []
+    for seed in range(3):
+        xyz, label = _section_3_2_2(seed)
+        rc = region_covariance(xyz, neighbourhoods=knn(xyz, k=16))
+        plain = _right(saliency(rc.eigenvalues), label)
+        normed = _right(normalised_saliency(rc.eigenvalues, rc.radius), label)
+        rows.append((plain, normed))
+        print(
+            f"seed {seed}: right-largest fraction plain {plain[0]:.3f} "
+            f"(plane {plain[1]:.3f}, clutter {plain[2]:.3f}); normalised {normed[0]:.3f} "
+            f"(plane {normed[1]:.3f}, clutter {normed[2]:.3f})"
+        )
+    plain_all = np.mean([r[0][0] for r in rows])
+    normed_all = np.mean([r[1][0] for r in rows])
+    assert normed_all > plain_all + 0.03
+    assert np.mean([r[1][2] for r in rows]) > np.mean([r[0][2] for r in rows]) + 0.1  # clutter
