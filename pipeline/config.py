@@ -243,13 +243,19 @@ class FeaturesConfig(_Section):
     backend : str, "pgeof" or "numpy", default "pgeof"
         pgeof's C++ k-NN + PCA (fast, float32 on centred coordinates) or the
         float64 numpy reference; ``robust_iterations > 0`` needs "numpy".
+    k_max : int, 0 or k+1..256, default 40
+        Adaptive regions: per point the k in k..k_max (step ``k_step``) of least
+        eigen-entropy (pgeof backend); 0 = fixed k.
+    k_step : int, 1..64, default 5
     """
 
     SECTION = "features"
-    k: int = 16
+    k: int = 10
     robust_iterations: int = 0
     orientation: str = "up"
     backend: str = "pgeof"
+    k_max: int = 40
+    k_step: int = 5
 
     def __post_init__(self) -> None:
         _check_int(self.SECTION, "k", self.k, 3, 256)

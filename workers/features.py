@@ -72,12 +72,21 @@ class PointFeatureParams:
         Tukey reweighting passes of the TLS normal.
     orientation : {"up", "mst"}, default "up"
         n_z >= 0, or Hoppe's MST propagation (thesis 3.3).
+    k_max : int, 0 or k+1..256, default 0
+        Adaptive support regions: each point takes the k in ``k, k + k_step,
+        ..., k_max`` whose region has the least eigen-entropy (Weinmann et al.
+        2015; pgeof backend). 0 = a fixed k. Super-voxel radii (ch. 4) replace
+        this adaptive size once they exist.
+    k_step : int, 1..64, default 5
+        Step of the adaptive search.
     """
 
     k: int = 16
     backend: str = "pgeof"
     robust_iterations: int = 0
     orientation: str = "up"
+    k_max: int = 0
+    k_step: int = 5
 
     def __post_init__(self) -> None:
         if int(self.k) != self.k or not 3 <= self.k <= 256:
@@ -89,27 +98,40 @@ class PointFeatureParams:
             raise ParameterError(f"robust_iterations={ri!r} must be an integer in 0..20")
         if self.orientation not in ("up", "mst"):
             raise ParameterError(f"orientation={self.orientation!r}; valid: 'up' or 'mst'")
+        if int(self.k_max) != self.k_max or not (self.k_max == 0 or self.k < self.k_max <= 256):
+            raise ParameterError(f"k_max={self.k_max!r} must be 0 or an integer in k+1..256")
+        if int(self.k_step) != self.k_step or not 1 <= self.k_step <= 64:
+            raise ParameterError(f"k_step={self.k_step!r} must be an integer in 1..64")
+        if self.k_max and self.backend != "pgeof":
+            raise ParameterError("adaptive regions (k_max > 0) need backend='pgeof'")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PointFeatureParams:
-        unknown = set(d) - {"k", "backend", "robust_iterations", "orientation"}
+        unknown = set(d) - {"k", "backend", "robust_iterations", "orientation", "k_max", "k_step"}
         if unknown:
             raise ParameterError(f"unknown PointFeatureParams keys {sorted(unknown)}")
         return cls(**d)
 
 
-def _pgeof_eigen(xyz: np.ndarray, nb: Neighbourhoods) -> tuple[np.ndarray, np.ndarray]:
+def _pgeof_eigen(
+    xyz: np.ndarray, nb: Neighbourhoods, f: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues and normals from pgeof's features (computed here unless given)."""
     import pgeof
 
-    c = (xyz - xyz.mean(axis=0)).astype(np.float32)
-    if nb.indices.size >= 2**32:
-        raise ShapeError(f"{nb.indices.size} neighbourhood entries exceed pgeof's uint32 index")
-    f = pgeof.compute_features(
-        c, nb.indices.astype(np.uint32, copy=False), nb.indptr.astype(np.uint32), k_min=1
-    ).astype(np.float64)
+    if f is None:
+        c = (xyz - xyz.mean(axis=0)).astype(np.float32)
+        if nb.indices.size >= 2**32:
+            raise ShapeError(
+                f"{nb.indices.size} neighbourhood entries exceed pgeof's uint32 index"
+            )
+        f = pgeof.compute_features(
+            c, nb.indices.astype(np.uint32, copy=False), nb.indptr.astype(np.uint32), k_min=1
+        )
+    f = np.asarray(f, dtype=np.float64)
     length, lin, sca = f[:, 7], f[:, 0], f[:, 2]
     s1 = length
     s2 = np.clip(length - lin * (length + _PGEOF_EPS), 0.0, None)
@@ -158,14 +180,41 @@ def eigen_features(
     return EigenFeatures(w, nrm, r, normalised_saliency(w, r))
 
 
+def _adaptive(pts: np.ndarray, p: PointFeatureParams) -> tuple[EigenFeatures, Neighbourhoods]:
+    """Eigen-entropy-optimal k per point (pgeof), with r at that k."""
+    import pgeof
+
+    n = pts.shape[0]
+    kk = min(p.k_max, n)
+    c = (pts - pts.mean(axis=0)).astype(np.float32)
+    idx, d2 = pgeof.knn_search(c, c, kk)
+    ptr = np.arange(0, (n + 1) * kk, kk, dtype=np.uint32)
+    f = pgeof.compute_features_optimal(
+        c, np.asarray(idx).reshape(-1), ptr, k_min=1, k_step=p.k_step, k_min_search=min(p.k, kk)
+    )
+    k_opt = np.clip(np.asarray(f[:, 11]).astype(np.int64), 1, kk)
+    radius = np.sqrt(np.asarray(d2, dtype=np.float64)[np.arange(n), k_opt - 1])
+    nb_opt = Neighbourhoods(
+        np.r_[0, np.cumsum(k_opt)].astype(np.int64), np.zeros(0, np.int64), radius
+    )
+    # the regions actually used: the first k_opt neighbours of each point
+    keep = np.arange(kk)[None, :] < k_opt[:, None]
+    nb_opt = Neighbourhoods(nb_opt.indptr, np.asarray(idx)[keep].astype(np.int64), radius)
+    w, nrm = _pgeof_eigen(pts, nb_opt, f=np.asarray(f)[:, :11])
+    return EigenFeatures(w, nrm, radius, normalised_saliency(w, radius)), nb_opt
+
+
 def point_features(xyz: np.ndarray, *, params: PointFeatureParams | None = None) -> EigenFeatures:
-    """k-NN support regions, eigen-features and oriented normals of every point."""
+    """Support regions (fixed or adaptive k-NN), eigen-features and oriented normals."""
     p = params or PointFeatureParams()
     pts = np.asarray(xyz, dtype=np.float64)
     if p.robust_iterations and p.backend != "numpy":
         raise ParameterError("robust_iterations > 0 needs backend='numpy'")
-    nb = knn(pts, k=p.k, backend="pgeof" if p.backend == "pgeof" else "scipy")
-    ef = eigen_features(pts, neighbourhoods=nb, backend=p.backend)
+    if p.k_max and pts.shape[0] > 1:
+        ef, nb = _adaptive(pts, p)
+    else:
+        nb = knn(pts, k=p.k, backend="pgeof" if p.backend == "pgeof" else "scipy")
+        ef = eigen_features(pts, neighbourhoods=nb, backend=p.backend)
     nrm = ef.normals
     if p.robust_iterations:
         nrm = robust_tls_normals(pts, neighbourhoods=nb, iterations=p.robust_iterations)

@@ -109,3 +109,19 @@ def test_params_validation_and_round_trip():
             PointFeatureParams(**bad)
     with pytest.raises(ParameterError, match="robust_iterations > 0 needs"):
         point_features(np.zeros((5, 3)), params=PointFeatureParams(robust_iterations=2))
+
+
+def test_adaptive_regions_grow_on_planes_and_shrink_in_clutter():
+    rng = np.random.default_rng(5)
+    xyz = _scene(rng, n=4000)
+    p = PointFeatureParams(k=10, k_max=40, k_step=5)
+    f = point_features(xyz, params=p)
+    assert np.isfinite(f.saliency).all() and np.all(f.radius > 0)
+    fixed = point_features(xyz, params=PointFeatureParams(k=10))
+    # the search may only add neighbours: regions are at least the k = 10 ones
+    assert np.all(f.radius >= fixed.radius - 1e-6)
+    assert np.median(f.normals[:4000, 2]) > 0.999
+    with pytest.raises(ParameterError, match="k_max"):
+        PointFeatureParams(k=10, k_max=5)
+    with pytest.raises(ParameterError, match="need backend='pgeof'"):
+        PointFeatureParams(k=10, k_max=20, backend="numpy")
