@@ -84,3 +84,19 @@ def test_thesis_table_3_1_tls_normals_mse(seed):
     print(f"seed {seed}: TLS MSE {mse_plain:.2e}, reweighted TLS MSE {mse:.2e} (thesis 3.4e-5)")
     assert mse <= 3.4e-5  # the thesis's TLS figure
     assert mse < mse_plain / 10  # the clutter is what reweighting removes
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_thesis_table_3_1_bdb_is_worse_than_tls(seed):
+    """Table 3-1: TLS 3.4e-5 against BDB 0.071; the same ordering here."""
+    from workers.bdb import bdb_normals
+    from workers.normals import robust_tls_normals
+
+    xyz = _thesis_plane_with_clutter(seed)
+    tls = orient_up(robust_tls_normals(xyz, neighbourhoods=knn(xyz, k=50), iterations=5))[:900]
+    bdb = bdb_normals(xyz)
+    ok = bdb.valid[:900]
+    mse_tls = np.mean((tls - [0, 0, 1]) ** 2)
+    mse_bdb = np.mean((bdb.normals[:900][ok] - [0, 0, 1]) ** 2)
+    print(f"seed {seed}: MSE TLS {mse_tls:.2e}, BDB {mse_bdb:.2e} on {ok.mean():.0%} of the plane")
+    assert mse_bdb > 100 * mse_tls
