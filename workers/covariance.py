@@ -71,32 +71,7 @@ def _cov_sums(
         g -= mean[:, None, :]
         cov = np.einsum("nki,nkj->nij", g, g, optimize=True) / k0
         return cov, mean + centres[lo:hi], counts
-    owners = np.repeat(np.arange(lo, hi), counts)
-    d = xyz[nb.indices[a:b]] - centres[owners]  # centred on p: no cancellation at UTM sizes
-    prods = np.empty((b - a, 9))
-    prods[:, 0:3] = d
-    prods[:, 3] = d[:, 0] * d[:, 0]
-    prods[:, 4] = d[:, 1] * d[:, 1]
-    prods[:, 5] = d[:, 2] * d[:, 2]
-    prods[:, 6] = d[:, 0] * d[:, 1]
-    prods[:, 7] = d[:, 0] * d[:, 2]
-    prods[:, 8] = d[:, 1] * d[:, 2]
-    sums = np.zeros((m, 9))
-    nz = counts > 0
-    if nz.any():
-        starts = (nb.indptr[lo:hi] - a)[nz]
-        sums[nz] = np.add.reduceat(prods, starts, axis=0)
-    k = np.maximum(counts, 1)[:, None]
-    mean = sums[:, 0:3] / k
-    s2 = sums[:, 3:9] / k
-    cov = np.empty((m, 3, 3))
-    cov[:, 0, 0] = s2[:, 0] - mean[:, 0] ** 2
-    cov[:, 1, 1] = s2[:, 1] - mean[:, 1] ** 2
-    cov[:, 2, 2] = s2[:, 2] - mean[:, 2] ** 2
-    cov[:, 0, 1] = cov[:, 1, 0] = s2[:, 3] - mean[:, 0] * mean[:, 1]
-    cov[:, 0, 2] = cov[:, 2, 0] = s2[:, 4] - mean[:, 0] * mean[:, 2]
-    cov[:, 1, 2] = cov[:, 2, 1] = s2[:, 5] - mean[:, 1] * mean[:, 2]
-    return cov, mean + centres[lo:hi], counts
+    return _weighted_cov(xyz, centres, nb, lo, hi, np.ones(b - a))
 
 
 def _weighted_cov(
