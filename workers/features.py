@@ -117,13 +117,16 @@ class PointFeatureParams:
 
 
 def _pgeof_eigen(
-    xyz: np.ndarray, nb: Neighbourhoods, f: np.ndarray | None = None
+    xyz: np.ndarray,
+    nb: Neighbourhoods,
+    f: np.ndarray | None = None,
+    centred32: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues and normals from pgeof's features (computed here unless given)."""
     import pgeof
 
     if f is None:
-        c = (xyz - xyz.mean(axis=0)).astype(np.float32)
+        c = centred32 if centred32 is not None else (xyz - xyz.mean(axis=0)).astype(np.float32)
         if nb.indices.size >= 2**32:
             raise ShapeError(
                 f"{nb.indices.size} neighbourhood entries exceed pgeof's uint32 index"
@@ -131,19 +134,30 @@ def _pgeof_eigen(
         f = pgeof.compute_features(
             c, nb.indices.astype(np.uint32, copy=False), nb.indptr.astype(np.uint32), k_min=1
         )
-    f = np.asarray(f, dtype=np.float64)
-    length, lin, sca = f[:, 7], f[:, 0], f[:, 2]
-    s1 = length
-    s2 = np.clip(length - lin * (length + _PGEOF_EPS), 0.0, None)
-    s3 = np.clip(sca * (length + _PGEOF_EPS), 0.0, None)
-    w = np.stack([s1 * s1, s2 * s2, s3 * s3], axis=1)
-    w = -np.sort(-w, axis=1)  # float32 round-off can swap nearly equal ones
-    nrm = f[:, 4:7]
-    ln = np.linalg.norm(nrm, axis=1)
-    bad = ~(ln > 0)
-    nrm = np.where(bad[:, None], np.array([0.0, 0.0, 1.0]), nrm / np.where(bad, 1.0, ln)[:, None])
-    small = nb.counts < 2  # pgeof gives zeros for these; keep them defined
-    w[small] = 0.0
+    n = f.shape[0]
+    # only the 4 columns used, converted once; then in-place arithmetic (fresh
+    # temporaries cost more than the arithmetic on this kind of machine)
+    w = np.empty((n, 3))
+    s1 = w[:, 0]
+    s1[:] = f[:, 7]  # length = sqrt(l1)
+    tmp = s1 + _PGEOF_EPS
+    s2 = w[:, 1]
+    np.multiply(f[:, 0], tmp, out=s2)  # linearity (s1 - s2)/(s1 + eps)
+    np.subtract(s1, s2, out=s2)
+    s3 = w[:, 2]
+    np.multiply(f[:, 2], tmp, out=s3)  # scattering s3/(s1 + eps)
+    np.maximum(w, 0.0, out=w)
+    np.square(w, out=w)
+    # float32 round-off can swap nearly equal l2, l3 (l2 <= l1 holds by construction)
+    hi = np.maximum(w[:, 1], w[:, 2])
+    np.minimum(w[:, 1], w[:, 2], out=w[:, 2])
+    w[:, 1] = hi
+    nrm = np.asarray(f[:, 4:7], dtype=np.float64)  # unit to ~5e-7, n_z >= 0 (pgeof)
+    counts = nb.counts
+    small = counts < 2  # pgeof gives zeros for these; keep them defined
+    if counts.size and (counts.min() < 2):
+        w[small] = 0.0
+        nrm[small] = (0.0, 0.0, 1.0)
     return w, nrm
 
 
@@ -212,6 +226,20 @@ def point_features(xyz: np.ndarray, *, params: PointFeatureParams | None = None)
         raise ParameterError("robust_iterations > 0 needs backend='numpy'")
     if p.k_max and pts.shape[0] > 1:
         ef, nb = _adaptive(pts, p)
+    elif p.backend == "pgeof" and pts.shape[0]:
+        # one float32 centring shared by pgeof's k-NN and PCA
+        import pgeof
+
+        n = pts.shape[0]
+        kk = min(p.k, n)
+        c32 = (pts - pts.mean(axis=0)).astype(np.float32)
+        idx, d2 = pgeof.knn_search(c32, c32, kk)
+        radius = np.sqrt(np.asarray(d2)[:, -1].astype(np.float64))
+        nb = Neighbourhoods(
+            np.arange(0, (n + 1) * kk, kk, dtype=np.int64), np.asarray(idx).reshape(-1), radius
+        )
+        w, nrm0 = _pgeof_eigen(pts, nb, centred32=c32)
+        ef = EigenFeatures(w, nrm0, radius, normalised_saliency(w, radius))
     else:
         nb = knn(pts, k=p.k, backend="pgeof" if p.backend == "pgeof" else "scipy")
         ef = eigen_features(pts, neighbourhoods=nb, backend=p.backend)

@@ -104,8 +104,15 @@ def orient_up(normals: np.ndarray) -> np.ndarray:
     n = np.asarray(normals, dtype=np.float64)
     if n.ndim != 2 or n.shape[1] != 3:
         raise ShapeError(f"normals must have shape (n, 3), got {n.shape}")
-    key = np.where(n[:, 2] != 0, n[:, 2], np.where(n[:, 1] != 0, n[:, 1], n[:, 0]))
-    return np.where((key < 0)[:, None], -n, n)
+    flip = n[:, 2] < 0
+    flat = np.flatnonzero(n[:, 2] == 0)  # horizontal normals: few, handled apart
+    if flat.size:
+        f = n[flat]
+        key = np.where(f[:, 1] != 0, f[:, 1], f[:, 0])
+        flip[flat] = key < 0
+    out = n.copy()
+    out[flip] *= -1.0
+    return out
 
 
 def orient_mst(

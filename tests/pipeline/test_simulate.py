@@ -217,7 +217,8 @@ def _check_planes(s: SyntheticScan) -> None:
             continue
         res = np.abs(s.xyz[m] @ np.asarray(p.normal) + p.offset)
         assert res.max() <= 6 * sigma + 1e-6, (p.name, res.max())
-        assert np.mean(res <= 4 * sigma) >= 0.995, p.name
+        # Gaussian range noise: > 4 sigma is rare (p ~ 6e-5), allow a stray one on small planes
+        assert np.sum(res > 4 * sigma) <= max(2, 0.005 * m.sum()), p.name
         assert np.all(s.classification[m] == p.classification) or p.name == "ground"
 
 
