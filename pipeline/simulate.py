@@ -55,6 +55,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -575,12 +576,13 @@ def _z_slab(
     return t_in, t_out, dz < 0
 
 
-class _Object:
+class _Object(ABC):
     """A ray-castable object: bounding cylinder for the angular window + intersect."""
 
     bound: tuple[float, float, float, float, float]  # cx, cy, radius, z0, z1
     salt: int = 0
 
+    @abstractmethod
     def intersect(
         self,
         o: np.ndarray,
@@ -589,7 +591,7 @@ class _Object:
         dz: np.ndarray,
         block: _RayBlock | None,
     ) -> tuple[np.ndarray, np.ndarray | int]:
-        raise NotImplementedError
+        """Ray parameter of the first hit (inf for none) and the surface hit."""
 
 
 class _Ground(_Object):
