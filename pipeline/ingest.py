@@ -226,19 +226,29 @@ def _sorted_write(
 
 
 def _load_all(
-    sources: Sequence[Source], fields: Sequence[str], n_hdr: int, chunk: int
-) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """Every point of every source, in input order, into preallocated arrays."""
+    sources: Sequence[Source], fields: Sequence[str], n_hdr: int, chunk: int, grid: Grid
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """Every point of every source, in input order, into preallocated arrays.
+
+    The division ordinals on ``grid`` are computed chunk by chunk while the
+    chunk is still in cache; returns (fields, ordinals, mins, maxs).
+    """
     from .store import POINT_FIELDS
 
     out = {f: np.empty((n_hdr, *POINT_FIELDS[f][1]), dtype=POINT_FIELDS[f][0]) for f in fields}
+    ordinal = np.empty(n_hdr, dtype=np.int64)
+
+    def ordinals(sl: slice) -> None:
+        xyz = out["xyz"][sl]
+        ordinal[sl] = grid.division_ordinal(xyz[:, 0], xyz[:, 1])
+
     mins = np.full(3, np.inf)
     maxs = np.full(3, -np.inf)
     at = 0
     want = tuple(f for f in ("rgb", "intensity", "label") if f in fields)
     for si, s in enumerate(sources):
         if isinstance(s, LasSource):  # straight into the arrays: no chunk copies
-            n, lo, hi = s.read_into(out, at, chunk, source_index=si)
+            n, lo, hi = s.read_into(out, at, chunk, source_index=si, on_chunk=ordinals)
             mins, maxs = np.minimum(mins, lo), np.maximum(maxs, hi)
             at += n
             continue
@@ -260,6 +270,7 @@ def _load_all(
                 out["label"][sl] = ch.label if ch.label is not None else -1
             out["source"][sl] = si
             out["index"][sl] = np.arange(ch.start, ch.start + n)
+            ordinals(sl)
             lo, hi = _chunk_bounds(ch, s)
             mins = np.minimum(mins, lo)
             maxs = np.maximum(maxs, hi)
@@ -269,7 +280,7 @@ def _load_all(
             raise InputError(f"{s.info.path}: no points; an input needs at least one")
     if at != n_hdr:
         raise InputError(f"read {at} points but the headers say {n_hdr}; an input is truncated")
-    return out, mins, maxs
+    return out, ordinal, mins, maxs
 
 
 def _grid_for(config: JobConfig, mins: np.ndarray, maxs: np.ndarray, n_points: int) -> Grid:
@@ -353,11 +364,11 @@ def ingest(
         in_memory = n_hdr * (row_bytes + 44) <= config.ingest.memory_mb * 2**20
         loaded: dict[str, np.ndarray] = {}
         if in_memory:
-            loaded, amins, amaxs = _load_all(staged, fields, n_hdr, chunk)
             grid = _grid_for(config, mins, maxs, n_hdr)
+            loaded, ordinal, amins, amaxs = _load_all(staged, fields, n_hdr, chunk, grid)
             if _outside(grid, mins, maxs, amins, amaxs):
                 grid = _grid_for(config, amins, amaxs, n_hdr)  # the headers' bounds were wrong
-            ordinal = grid.division_ordinal(loaded["xyz"][:, 0], loaded["xyz"][:, 1])
+                ordinal = grid.division_ordinal(loaded["xyz"][:, 0], loaded["xyz"][:, 1])
             counts = np.bincount(ordinal, minlength=grid.n_divisions)
         else:
             # one read of the inputs into division-range buckets on disk

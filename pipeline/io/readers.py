@@ -22,7 +22,7 @@ from __future__ import annotations
 import os
 import re
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -230,13 +230,15 @@ class LasSource(Source):
         chunk_points: int,
         *,
         source_index: int,
+        on_chunk: Callable[[slice], None] | None = None,
     ) -> tuple[int, np.ndarray, np.ndarray]:
         """Stream the file straight into preallocated arrays at row ``at``.
 
         ``out`` holds some of ``xyz`` (n, 3) float64, ``rgb`` (n, 3) uint16,
         ``intensity``, ``label``, ``source`` and ``index``; only those layers are
-        decoded. Returns (points read, mins, maxs); the bounds come from the raw
-        integer coordinates.
+        decoded. ``on_chunk(rows)`` is called after each chunk is filled (while
+        it is in cache). Returns (points read, mins, maxs); the bounds come
+        from the raw integer coordinates.
         """
         import laspy
 
@@ -279,6 +281,8 @@ class LasSource(Source):
                         out["source"][sl] = source_index
                     if "index" in out:
                         out["index"][sl] = np.arange(n_read, n_read + n)
+                    if on_chunk is not None:
+                        on_chunk(sl)
                     n_read += n
         except InputError:
             raise

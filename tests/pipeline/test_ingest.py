@@ -216,3 +216,20 @@ def test_spill_splits_big_buckets_and_streams_a_huge_division(tmp_path, rng):
         np.testing.assert_array_equal(
             a.read_range(f, 0, a.n_points), b.read_range(f, 0, b.n_points)
         )
+
+
+@pytest.mark.parametrize("memory_mb", [0, 768], ids=["spill-to-disk", "in-memory"])
+def test_wrong_header_bounds_are_corrected(tmp_path, rng, memory_mb):
+    """A LAS header whose bounds are too small: the grid is rebuilt from the points."""
+    import struct
+
+    xyz = np.round(rng.uniform(0, 100, (5000, 3)), 3)
+    p = write_las(tmp_path / "bad_hdr.las", xyz)
+    raw = bytearray(p.read_bytes())
+    struct.pack_into("<d", raw, 179, 50.0)  # max X
+    struct.pack_into("<d", raw, 195, 50.0)  # max Y
+    p.write_bytes(bytes(raw))
+    store = ingest([p], tmp_path / "t.zarr", _cfg(divisions=20, memory_mb=memory_mb)).store
+    _check_store(store, [xyz])
+    _, _, x1, y1 = store.grid.extent
+    assert x1 >= xyz[:, 0].max() and y1 >= xyz[:, 1].max()
