@@ -67,8 +67,8 @@ def open_sources(paths: Sequence[str | os.PathLike[str]], config: JobConfig) -> 
 
 def _check_crs(las: Sequence[Source]) -> None:
     """Every LAS input of a job has the same CRS, or none has one."""
-    if not las:
-        return
+    if not any(s.info.crs_wkt for s in las):
+        return  # no CRS anywhere: nothing to compare (and no pyproj import)
     import pyproj
 
     ref = las[0]

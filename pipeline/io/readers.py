@@ -188,12 +188,14 @@ class LasSource(Source):
             header.evlrs = evlrs
         dims = tuple(header.point_format.dimension_names)
         crs_wkt = None
-        try:
-            crs = header.parse_crs()  # WKT or GeoTIFF keys, in VLRs or EVLRs
-        except Exception as exc:
-            raise InputError(f"{path}: its CRS records cannot be parsed ({exc})") from exc
-        if crs is not None:
-            crs_wkt = crs.to_wkt()
+        records = list(header.vlrs) + list(getattr(header, "evlrs", None) or [])
+        if any(getattr(v, "record_id", None) in (2112, 34735) for v in records):
+            try:
+                crs = header.parse_crs()  # WKT or GeoTIFF keys, in VLRs or EVLRs
+            except Exception as exc:
+                raise InputError(f"{path}: its CRS records cannot be parsed ({exc})") from exc
+            if crs is not None:
+                crs_wkt = crs.to_wkt()
         info = SourceInfo(
             path=path,
             kind="las",
