@@ -54,6 +54,20 @@ def write_las(
     return path
 
 
+def tilted_plane(
+    normal: np.ndarray, n: int, *, extent: float, noise: float, rng: np.random.Generator
+) -> np.ndarray:
+    """``n`` points on the plane through the origin with unit ``normal``, over a
+    square of side ``2 * extent``, with Gaussian noise of sd ``noise`` along it."""
+    nt = np.asarray(normal, dtype=np.float64)
+    nt = nt / np.linalg.norm(nt)
+    e1 = np.cross(nt, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(nt, e1)
+    uv = rng.uniform(-extent, extent, (n, 2))
+    return uv[:, :1] * e1 + uv[:, 1:] * e2 + rng.normal(0, noise, (n, 1)) * nt
+
+
 @pytest.fixture(scope="session")
 def dask_client():
     """One in-process-free LocalCluster (2 worker processes) for the session."""

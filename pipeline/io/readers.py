@@ -225,6 +225,31 @@ class LasSource(Source):
                     f"{header.point_count} points need {need} bytes"
                 )
 
+    def _records(self, selection: Any, chunk_points: int) -> Iterator[tuple[int, Any]]:
+        """(start, laspy records) in file order; read errors and short files named."""
+        import laspy
+
+        start = 0
+        try:
+            with laspy.open(self.info.path, decompression_selection=selection) as reader:
+                for pts in reader.chunk_iterator(chunk_points):
+                    if len(pts) == 0:
+                        break
+                    yield start, pts
+                    start += len(pts)
+        except InputError:
+            raise
+        except Exception as exc:
+            raise InputError(
+                f"{self.info.path}: failed reading points after point {start} ({exc}); "
+                "the file is corrupt or truncated"
+            ) from exc
+        if start != self.info.count:
+            raise InputError(
+                f"{self.info.path}: read {start} points but the header says {self.info.count}; "
+                "the file is truncated or its header is wrong"
+            )
+
     def read_into(
         self,
         out: dict[str, np.ndarray],
@@ -242,62 +267,44 @@ class LasSource(Source):
         it is in cache). Returns (points read, mins, maxs); the bounds come
         from the raw integer coordinates.
         """
-        import laspy
-
         selection = _selection(set(out))
         sc, of = np.asarray(self.info.scales), np.asarray(self.info.offsets)
         lo = np.full(3, np.inf)
         hi = np.full(3, -np.inf)
         n_read = 0
-        try:
-            with laspy.open(self.info.path, decompression_selection=selection) as reader:
-                for pts in reader.chunk_iterator(chunk_points):
-                    n = len(pts)
-                    if n == 0:
-                        break
-                    if at + n_read + n > out["xyz"].shape[0]:
-                        raise InputError(
-                            f"{self.info.path}: holds more points than its header says "
-                            f"({self.info.count}); rewrite the file (e.g. with laspy or PDAL)"
-                        )
-                    sl = slice(at + n_read, at + n_read + n)
-                    for j, dim in enumerate(("X", "Y", "Z")):
-                        raw = np.asarray(pts[dim])
-                        col = out["xyz"][sl, j]
-                        np.multiply(raw, sc[j], out=col)
-                        col += of[j]
-                        a, b = float(raw.min()) * sc[j] + of[j], float(raw.max()) * sc[j] + of[j]
-                        lo[j] = min(lo[j], a, b)
-                        hi[j] = max(hi[j], a, b)
-                    if "rgb" in out:
-                        if self.info.has_rgb:
-                            for j, dim in enumerate(("red", "green", "blue")):
-                                out["rgb"][sl, j] = pts[dim]
-                        else:
-                            out["rgb"][sl] = 0
-                    if "intensity" in out:
-                        out["intensity"][sl] = pts["intensity"] if self.info.has_intensity else 0
-                    if "label" in out:
-                        out["label"][sl] = pts["classification"] if self.info.has_label else -1
-                    if "source" in out:
-                        out["source"][sl] = source_index
-                    if "index" in out:
-                        out["index"][sl] = np.arange(n_read, n_read + n)
-                    if on_chunk is not None:
-                        on_chunk(sl)
-                    n_read += n
-        except InputError:
-            raise
-        except Exception as exc:
-            raise InputError(
-                f"{self.info.path}: failed reading points after point {n_read} ({exc}); "
-                "the file is corrupt or truncated"
-            ) from exc
-        if n_read != self.info.count:
-            raise InputError(
-                f"{self.info.path}: read {n_read} points but the header says {self.info.count}; "
-                "the file is truncated or its header is wrong"
-            )
+        for start, pts in self._records(selection, chunk_points):
+            n = len(pts)
+            if at + start + n > out["xyz"].shape[0]:
+                raise InputError(
+                    f"{self.info.path}: holds more points than its header says "
+                    f"({self.info.count}); rewrite the file (e.g. with laspy or PDAL)"
+                )
+            sl = slice(at + start, at + start + n)
+            for j, dim in enumerate(("X", "Y", "Z")):
+                raw = np.asarray(pts[dim])
+                col = out["xyz"][sl, j]
+                np.multiply(raw, sc[j], out=col)
+                col += of[j]
+                a, b = float(raw.min()) * sc[j] + of[j], float(raw.max()) * sc[j] + of[j]
+                lo[j] = min(lo[j], a, b)
+                hi[j] = max(hi[j], a, b)
+            if "rgb" in out:
+                if self.info.has_rgb:
+                    for j, dim in enumerate(("red", "green", "blue")):
+                        out["rgb"][sl, j] = pts[dim]
+                else:
+                    out["rgb"][sl] = 0
+            if "intensity" in out:
+                out["intensity"][sl] = pts["intensity"] if self.info.has_intensity else 0
+            if "label" in out:
+                out["label"][sl] = pts["classification"] if self.info.has_label else -1
+            if "source" in out:
+                out["source"][sl] = source_index
+            if "index" in out:
+                out["index"][sl] = np.arange(start, start + n)
+            if on_chunk is not None:
+                on_chunk(sl)
+            n_read = start + n
         return n_read, lo, hi
 
     def header(self) -> Any:
@@ -313,54 +320,27 @@ class LasSource(Source):
     def chunks(
         self, chunk_points: int, fields: tuple[str, ...] | None = None
     ) -> Iterator[PointChunk]:
-        import laspy
-
         want = set(fields) if fields is not None else {"rgb", "intensity", "label", "record"}
-        selection = _selection(want)
-        start = 0
-        try:
-            with laspy.open(self.info.path, decompression_selection=selection) as reader:
-                for pts in reader.chunk_iterator(chunk_points):
-                    n = len(pts)
-                    if n == 0:
-                        break
-                    xyz = np.empty((n, 3), dtype=np.float64)
-                    xyz[:, 0] = pts.x
-                    xyz[:, 1] = pts.y
-                    xyz[:, 2] = pts.z
-                    rgb = None
-                    if self.info.has_rgb and "rgb" in want:
-                        rgb = np.stack(
-                            [np.asarray(pts.red), np.asarray(pts.green), np.asarray(pts.blue)],
-                            axis=1,
-                        ).astype(np.uint16, copy=False)
-                    inten = (
-                        np.asarray(pts.intensity, dtype=np.uint16)
-                        if self.info.has_intensity
-                        else None
-                    )
-                    lab = (
-                        np.asarray(pts.classification, dtype=np.int32)
-                        if self.info.has_label
-                        else None
-                    )
-                    # scaled integers: LAS coordinates are always finite
-                    # the record: every dimension when asked for, else X/Y/Z (and the
-                    # decoded layers) for cheap integer bounds
-                    yield PointChunk(start, xyz, rgb, inten, lab, record=pts)
-                    start += n
-        except InputError:
-            raise
-        except Exception as exc:
-            raise InputError(
-                f"{self.info.path}: failed reading points after point {start} ({exc}); "
-                "the file is corrupt or truncated"
-            ) from exc
-        if start != self.info.count:
-            raise InputError(
-                f"{self.info.path}: read {start} points but the header says {self.info.count}; "
-                "the file is truncated or its header is wrong"
-            )
+        for start, pts in self._records(_selection(want), chunk_points):
+            n = len(pts)
+            xyz = np.empty((n, 3), dtype=np.float64)  # scaled integers: always finite
+            xyz[:, 0] = pts.x
+            xyz[:, 1] = pts.y
+            xyz[:, 2] = pts.z
+            rgb = None
+            if self.info.has_rgb and "rgb" in want:
+                rgb = np.stack(
+                    [np.asarray(pts.red), np.asarray(pts.green), np.asarray(pts.blue)], axis=1
+                ).astype(np.uint16, copy=False)
+            inten = None
+            if self.info.has_intensity and "intensity" in want:
+                inten = np.asarray(pts.intensity, dtype=np.uint16)
+            lab = None
+            if self.info.has_label and "label" in want:
+                lab = np.asarray(pts.classification, dtype=np.int32)
+            # the record: every dimension when asked for, else X/Y/Z (and the decoded
+            # layers) for cheap integer bounds
+            yield PointChunk(start, xyz, rgb, inten, lab, record=pts)
 
 
 # ----------------------------------------------------------------------- ASCII

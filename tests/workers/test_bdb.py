@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import tilted_plane
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -81,11 +82,7 @@ def test_tilted_plane_normal_and_orientation():
     rng = np.random.default_rng(7)
     nt = np.array([0.3, -0.4, 0.8])
     nt /= np.linalg.norm(nt)
-    e1 = np.cross(nt, [1.0, 0.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(nt, e1)
-    uv = rng.uniform(-5, 5, (900, 2))
-    xyz = uv[:, :1] * e1 + uv[:, 1:] * e2 + rng.normal(0, 0.05, (900, 1)) * nt + [10, 20, 3]
+    xyz = tilted_plane(nt, 900, extent=5, noise=0.05, rng=rng) + [10, 20, 3]
     up = bdb_normals(xyz)
     m = mse(up.normals[up.valid], nt)
     print(

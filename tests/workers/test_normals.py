@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from conftest import tilted_plane
 
 from workers.covariance import region_covariance
 from workers.errors import ShapeError
@@ -16,11 +17,7 @@ def test_tls_normal_of_a_tilted_plane():
     rng = np.random.default_rng(0)
     true = np.array([0.3, -0.2, 0.93])
     true /= np.linalg.norm(true)
-    u = np.cross(true, [1.0, 0, 0])
-    u /= np.linalg.norm(u)
-    v = np.cross(true, u)
-    st = rng.uniform(-5, 5, (2000, 2))
-    xyz = st[:, :1] * u + st[:, 1:] * v + rng.normal(0, 0.005, (2000, 1)) * true
+    xyz = tilted_plane(true, 2000, extent=5, noise=0.005, rng=rng)
     rc = region_covariance(xyz, neighbourhoods=knn(xyz, k=30))
     n = orient_up(tls_normals(rc.eigenvectors))
     assert np.mean(np.sum((n - true) ** 2, axis=1)) < 1e-4
