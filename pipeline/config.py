@@ -8,6 +8,7 @@ once, then frozen and recorded in the store and the report. Every key of
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 from collections.abc import Mapping
@@ -190,7 +191,7 @@ class GraphConfig(_Section):
     threads_per_worker: int = 1
     memory_limit: str = "auto"
     retries: int = 1
-    stages: tuple[str, ...] = ("division_stats", "normalised_rgb", "features")
+    stages: tuple[str, ...] = ("division_stats", "normalised_rgb", "supervoxels", "features")
     progress: bool = True
     connect_timeout: float = 20.0
 
@@ -267,6 +268,55 @@ class FeaturesConfig(_Section):
 
 
 @dataclass(frozen=True)
+class SupervoxelsConfig(_Section):
+    """Super-voxels (thesis 4.3, Algorithm 4-1, eqs 4-1 .. 4-4).
+
+    k0 : int, points, 2..256, default 15
+        Initial neighbourhood size (thesis: 15).
+    max_iterations : int, 1..100, default 10
+        Radius refinements per seed (thesis: at most 10).
+    k_threshold : int, points, k0..4096, default 300
+        Stop when k_new (eq 4-4) exceeds it; bounds a super-voxel's size.
+    sigma : float, metres, (0, 10], default 0.0063
+        Sensor noise constant of eq 4-3 (``urbanmodel calibrate``).
+    d1, d2 : float, >= 0, defaults 1.56, 42.8
+        Constants of eq 4-3, fitted by eq 4-6 (``urbanmodel calibrate``).
+    eps : float, (0, 1], default 0.1
+        Chebyshev bound (eq 4-5).
+    damp : float, (0, 1], default 0.2
+        Damping of the radius update (eq 4-3).
+    colour : bool, default True
+        The colour-variance factor of eq 4-3 (when the scan has RGB).
+    r_max : float, metres, >= 0, default 0
+        Radius cap; 0 = none.
+    cell : float, metres, >= 0, default 0
+        Grid cell of the batched seed rounds (0 = automatic); seed order only.
+    """
+
+    SECTION = "supervoxels"
+    k0: int = 15
+    max_iterations: int = 10
+    k_threshold: int = 300
+    sigma: float = 0.0063
+    d1: float = 1.56
+    d2: float = 42.8
+    eps: float = 0.1
+    damp: float = 0.2
+    colour: bool = True
+    r_max: float = 0.0
+    cell: float = 0.0
+
+    def __post_init__(self) -> None:
+        from workers.errors import ParameterError
+        from workers.supervoxels import SupervoxelParams
+
+        try:
+            SupervoxelParams.from_dict(self.to_dict())
+        except (ParameterError, TypeError) as exc:
+            raise ConfigError(f"[supervoxels] {exc}") from exc
+
+
+@dataclass(frozen=True)
 class OutputConfig(_Section):
     """Output files.
 
@@ -295,24 +345,52 @@ class RecordingConfig(_Section):
         Points shown (uniform random decimation with the job seed).
     grid_every : int, 1..4096, default 0 (auto)
         Draw every n-th division line; 0 picks n so that at most ~100 lines show.
+    supervoxel_region : list of 4 float, metres, default [] (auto)
+        ``[xmin, ymin, xmax, ymax]`` (scan coordinates) whose super-voxels are
+        shown; empty = a square around the scan's centre holding about
+        ``supervoxel_budget`` of them.
+    supervoxel_budget : int, 0..1_000_000, default 3000
+        Most super-voxels shown (0 = none).
     """
 
     SECTION = "recording"
     enabled: bool = True
     point_budget: int = 200_000
     grid_every: int = 0
+    supervoxel_region: tuple[float, ...] = ()
+    supervoxel_budget: int = 3000
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
             raise ConfigError(f"[recording] enabled = {self.enabled!r} must be true or false")
         _check_int(self.SECTION, "point_budget", self.point_budget, 0, 10_000_000)
         _check_int(self.SECTION, "grid_every", self.grid_every, 0, 4096)
+        _check_int(self.SECTION, "supervoxel_budget", self.supervoxel_budget, 0, 1_000_000)
+        reg = self.supervoxel_region
+        if not isinstance(reg, list | tuple):
+            raise ConfigError(
+                f"[recording] supervoxel_region = {reg!r}; valid: [] or [xmin, ymin, xmax, ymax]"
+            )
+        vals = tuple(reg)
+        ok = len(vals) in (0, 4) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in vals
+        )
+        if ok and len(vals) == 4:
+            ok = vals[0] < vals[2] and vals[1] < vals[3]
+        if not ok:
+            raise ConfigError(
+                f"[recording] supervoxel_region = {list(vals)!r}; valid: [] or "
+                "[xmin, ymin, xmax, ymax] with xmin < xmax and ymin < ymax (metres)"
+            )
+        object.__setattr__(self, "supervoxel_region", tuple(float(v) for v in vals))
 
 
 _SECTIONS: dict[str, type[_Section]] = {
     "grid": GridConfig,
     "ingest": IngestConfig,
     "graph": GraphConfig,
+    "supervoxels": SupervoxelsConfig,
     "features": FeaturesConfig,
     "output": OutputConfig,
     "recording": RecordingConfig,
@@ -331,6 +409,7 @@ class JobConfig:
     grid: GridConfig = field(default_factory=GridConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
+    supervoxels: SupervoxelsConfig = field(default_factory=SupervoxelsConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)

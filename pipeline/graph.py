@@ -65,7 +65,7 @@ def task_key(store: TileStore, chain: str, block: int) -> str:
 
 def stage_params(config: JobConfig) -> dict[str, Any]:
     """The config sections the stages read (they travel with every task)."""
-    return {"features": config.features.to_dict()}
+    return {"features": config.features.to_dict(), "supervoxels": config.supervoxels.to_dict()}
 
 
 def chain_fingerprint(store: TileStore, config: JobConfig, stages: Sequence[Stage]) -> str:
@@ -164,6 +164,9 @@ def read_block(
 ) -> tuple[dict[str, np.ndarray], int]:
     """A block's points (core first) plus its halo; returns (fields, n_core).
 
+    Besides the requested ``fields`` the result holds ``division`` (each
+    point's division ordinal), ``pid`` (its index in the store) and ``core``.
+
     The halo is the square band of width ``halo`` metres around the block's
     core area; it is read only from the divisions that can hold such points,
     with all reads of a block decoded concurrently.
@@ -191,6 +194,7 @@ def read_block(
     got = iter(store.read_ranges(reqs))
     parts: dict[str, list[np.ndarray]] = {f: [] for f in fields}
     parts["division"] = [_division_ids(off, first, last)]
+    parts["pid"] = [np.arange(a, b, dtype=np.int64)]
     if "xyz" in parts:
         parts["xyz"].append(xyzs[0])
     for f in others:
@@ -203,6 +207,7 @@ def read_block(
         for f in others:
             parts[f].append(next(got)[m])
         parts["division"].append(_division_ids(off, d0, d1)[m])
+        parts["pid"].append(np.arange(spans[i][2], spans[i][3], dtype=np.int64)[m])
     out = {k: np.concatenate(v) if len(v) > 1 else v[0] for k, v in parts.items()}
     core = np.zeros(out["division"].shape[0], dtype=bool)
     core[:n_core] = True

@@ -26,7 +26,7 @@ from .config import JobConfig
 from .errors import JobError
 from .graph import GraphResult, plan_blocks, raise_for_failures, run_graph
 from .ingest import ingest, open_sources
-from .outputs import merge_divisions, write_points
+from .outputs import merge_divisions, merge_tables, supervoxel_summary, write_points
 from .stages import check_chain
 from .store import TileStore
 
@@ -159,6 +159,7 @@ def run_job(
     blocks = plan_blocks(store)
     t = time.perf_counter()
     merge_divisions(store, stages, blocks)
+    tables = merge_tables(store, stages, blocks)
     timings["merge"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -195,6 +196,8 @@ def run_job(
         "recording": "recording.rrd" if config.recording.enabled else None,
     }
     report["recording"] = report_rec
+    if tables.get("supervoxels") is not None:
+        report["supervoxels"] = supervoxel_summary(store, blocks)
     report["timings"] = {k: round(v, 4) for k, v in timings.items()}
     report["throughput_points_per_s"] = round(points_in / max(timings["total"], 1e-9), 1)
     worker_rss = max((r.max_rss_kb for r in gres.done), default=0)

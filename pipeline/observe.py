@@ -9,6 +9,11 @@ What a job recording holds (entity paths):
                         the inputs carry thesis class codes
 ``world/grid``          the division grid at the scan's lowest z; ``world/grid/blocks``
                         the block borders
+``world/supervoxels``   the super-voxels of a region (``[recording] supervoxel_region``,
+                        or about ``supervoxel_budget`` of them around the scan's
+                        centre): ``spheres`` (seed and radius, wireframe) and
+                        ``members`` (the region's points coloured by primary
+                        super-voxel, the same colour as its sphere)
 ``blocks/...``          per-block seconds and points/s on the ``block`` and
                         ``job_time`` timelines; failed blocks as error events
 ``report``              the job summary as markdown
@@ -62,6 +67,69 @@ def _height_colours(z: np.ndarray) -> np.ndarray:
     )
 
 
+def id_colours(ids: np.ndarray) -> np.ndarray:
+    """A stable, well-spread colour per integer id (uint8 RGB)."""
+    h = (np.asarray(ids, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)
+    rgb = np.stack([(h >> np.uint64(s)) & np.uint64(0xFF) for s in (0, 8, 16)], axis=1)
+    return (60 + (rgb.astype(np.int64) * 195) // 255).astype(np.uint8)
+
+
+def supervoxel_region(
+    store: TileStore, region: tuple[float, ...], budget: int
+) -> dict[str, np.ndarray] | None:
+    """The super-voxels shown (seeds in ``region``, at most ``budget``) and their points."""
+    import zarr
+
+    g: Any = zarr.open_group(str(store.path), mode="r")
+    if budget <= 0 or "supervoxels" not in g or "seed" not in g["supervoxels"]:
+        return None
+    t: Any = g["supervoxels"]
+    seed = np.asarray(t["seed"][...]).reshape(-1, 3)
+    if seed.shape[0] == 0:
+        return None
+    ids = np.asarray(t["id"][...])
+    radius = np.asarray(t["radius"][...])
+    if region:
+        x0, y0, x1, y1 = region
+        inside = (seed[:, 0] >= x0) & (seed[:, 0] <= x1) & (seed[:, 1] >= y0) & (seed[:, 1] <= y1)
+        pick = np.flatnonzero(inside)
+        if pick.size > budget:  # nearest the region's centre first
+            c = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+            d = np.abs(seed[pick, :2] - c).max(axis=1)
+            pick = pick[np.argsort(d, kind="stable")[:budget]]
+    else:
+        c = (seed[:, :2].min(axis=0) + seed[:, :2].max(axis=0)) / 2
+        d = np.abs(seed[:, :2] - c).max(axis=1)
+        pick = np.argsort(d, kind="stable")[:budget]
+    if pick.size == 0:
+        return None
+    pick.sort()
+    lo = seed[pick, :2].min(axis=0)
+    hi = seed[pick, :2].max(axis=0)
+    grid = store.grid
+    off = store.offsets()
+    chosen = set(ids[pick].tolist())
+    xyz_l, sv_l = [], []
+    for b in grid.blocks_touching((float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))):
+        b = int(b)
+        st = store.block_state(b)
+        if not st or st.get("state") != "done" or "supervoxel" not in store.block_arrays(b):
+            continue
+        f, last = grid.block_divisions(b)
+        xyz = store.read_range("xyz", int(off[f]), int(off[last]))
+        sv = store.read_block(b, "supervoxel")
+        keep = np.isin(sv, list(chosen))
+        xyz_l.append(xyz[keep])
+        sv_l.append(sv[keep])
+    return {
+        "seed": seed[pick],
+        "radius": radius[pick],
+        "id": ids[pick],
+        "member_xyz": np.concatenate(xyz_l) if xyz_l else np.zeros((0, 3)),
+        "member_sv": np.concatenate(sv_l) if sv_l else np.zeros(0, np.int64),
+    }
+
+
 def write_job_recording(
     path: str | os.PathLike[str], store: TileStore, config: JobConfig, gres: GraphResult
 ) -> dict[str, Any]:
@@ -103,6 +171,17 @@ def write_job_recording(
             block=(grid.bx, grid.by),
         )
         logged["grid_every"] = every
+        reg = supervoxel_region(store, rc.supervoxel_region, rc.supervoxel_budget)
+        if reg is not None:
+            logged["supervoxels"] = rec.log_spheres(
+                "world/supervoxels/spheres", reg["seed"], reg["radius"],
+                colours=id_colours(reg["id"]),
+            )  # fmt: skip
+            logged["supervoxel_members"] = rec.log_points(
+                "world/supervoxels/members",
+                reg["member_xyz"],
+                rgb=id_colours(reg["member_sv"]),
+            )
         states = store.block_states()
         ids = np.array(sorted(states), dtype=np.int64)
         if ids.size:

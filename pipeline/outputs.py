@@ -94,6 +94,101 @@ def merge_divisions(
     return {n: int(a.shape[0]) for n, a in merged.items()}
 
 
+# -------------------------------------------------------------------- tables
+TABLE_GROUPS = {"sv_": "supervoxels"}  # block table prefix -> job-wide group in the store
+
+
+def merge_tables(
+    store: TileStore, stages: Sequence[Stage], blocks: Sequence[int]
+) -> dict[str, int]:
+    """Gather the blocks' table outputs into job-wide arrays of the store.
+
+    ``sv_<name>`` arrays of every block become ``supervoxels/<name>``, in block
+    order (a super-voxel belongs to the block owning its seed, so each appears
+    once). Returns the rows of each group.
+    """
+    import zarr
+
+    names = [n for st in stages for n in st.table_outputs]
+    for group in TABLE_GROUPS.values():  # tables of an earlier chain must not look current
+        old = store.path / group
+        if old.exists():
+            shutil.rmtree(old)
+    if not names:
+        return {}
+    parts: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    for b in blocks:
+        have = set(store.block_arrays(b))
+        for n in names:
+            if n in have:
+                parts[n].append(store.read_block(b, n))
+    g = zarr.open_group(str(store.path), mode="r+")
+    rows: dict[str, int] = {}
+    for n, arrs in parts.items():
+        prefix = next((p for p in TABLE_GROUPS if n.startswith(p)), None)
+        if prefix is None or not arrs:
+            continue
+        a = np.concatenate(arrs)
+        if a.shape[0] == 0 and n != "sv_id":
+            continue  # e.g. super-voxel features of a chain without super-voxels
+        group = TABLE_GROUPS[prefix]
+        g.create_array(
+            f"{group}/{n.removeprefix(prefix)}",
+            shape=a.shape,
+            dtype=a.dtype,
+            chunks=(max(1, min(a.shape[0], 1 << 18)), *a.shape[1:]),
+            overwrite=True,
+        )[...] = a
+        rows[group] = int(a.shape[0])
+    return rows
+
+
+def supervoxel_summary(store: TileStore, blocks: Sequence[int]) -> dict[str, Any]:
+    """Counts, sizes and (with ground-truth labels) class purity of the super-voxels.
+
+    Purity is over the points' primary super-voxels: the share of points whose
+    label is the majority label of their primary super-voxel (each point counted
+    once). Points labelled 0 (never classified) count like any other label.
+    """
+    import zarr
+
+    g: Any = zarr.open_group(str(store.path), mode="r")
+    if "supervoxels" not in g:
+        return {}
+    t: Any = g["supervoxels"]
+    radius = np.asarray(t["radius"][...])
+    count = np.asarray(t["count"][...])
+    n_points = store.n_points
+    out: dict[str, Any] = {
+        "supervoxels": int(radius.shape[0]),
+        "points": int(n_points),
+        "reduction": float(radius.shape[0] / max(n_points, 1)),
+        "radius_mean_m": float(radius.mean()) if radius.size else 0.0,
+        "radius_median_m": float(np.median(radius)) if radius.size else 0.0,
+        "members_mean": float(count.mean()) if count.size else 0.0,
+    }
+    if "label" not in store.fields:
+        return out
+    grid = store.grid
+    off = store.offsets()
+    sv_parts, lab_parts = [], []
+    for b in blocks:
+        f, last = grid.block_divisions(b)
+        sv_parts.append(store.read_block(b, "supervoxel"))
+        lab_parts.append(store.read_range("label", int(off[f]), int(off[last])))
+    sv = np.concatenate(sv_parts) if sv_parts else np.zeros(0, np.int64)
+    lab = np.concatenate(lab_parts).astype(np.int64) if lab_parts else np.zeros(0, np.int64)
+    covered = sv >= 0
+    out["uncovered_points"] = int((~covered).sum())
+    if covered.any():
+        _, svi = np.unique(sv[covered], return_inverse=True)
+        _, lbi = np.unique(lab[covered], return_inverse=True)
+        nl = int(lbi.max()) + 1
+        pair = np.bincount(svi * nl + lbi, minlength=(int(svi.max()) + 1) * nl)
+        out["purity"] = float(pair.reshape(-1, nl).max(axis=1).sum() / covered.sum())
+    return out
+
+
 # -------------------------------------------------------------------- header
 CRS_RECORD_IDS = {2111, 2112, 34735, 34736, 34737}  # LASF_Projection: WKT and GeoTIFF keys
 WRITER_VLRS = {("laszip encoded", 22204), ("LASF_Spec", 4)}  # LAZ and extra-bytes records

@@ -595,6 +595,67 @@ class Recording:
             static=True,
         )
 
+    def log_spheres(
+        self,
+        entity: str,
+        centres: np.ndarray,
+        radii: np.ndarray,
+        *,
+        colours: np.ndarray | None = None,
+        labels: Sequence[str] | None = None,
+    ) -> int:
+        """Log spheres (static) as wireframe ellipsoids, e.g. super-voxels.
+
+        Parameters
+        ----------
+        entity : str
+        centres : ndarray, shape (N, 3)
+            Finite centres in source coordinates.
+        radii : ndarray, shape (N,)
+            Finite radii >= 0 (metres).
+        colours : ndarray, shape (N, 3), uint8 values, optional
+        labels : sequence of N str, optional
+
+        Returns
+        -------
+        int
+            Spheres logged.
+        """
+        self._check_open()
+        _check_entity(entity)
+        c = np.asarray(centres, dtype=np.float64)
+        r = np.asarray(radii, dtype=np.float64)
+        if c.ndim != 2 or c.shape[1] != 3 or r.shape != (c.shape[0],):
+            raise ValueError(
+                f"{entity}: centres {c.shape} and radii {r.shape} must be (N, 3) and (N,)"
+            )
+        if not (np.isfinite(c).all() and np.isfinite(r).all()) or (r < 0).any():
+            raise ValueError(f"{entity}: centres must be finite and radii finite and >= 0")
+        n = c.shape[0]
+        kwargs: dict[str, Any] = {}
+        if colours is not None:
+            kwargs["colors"] = _as_rgb(colours, n, entity)
+        if labels is not None:
+            if len(labels) != n:
+                raise ValueError(f"{entity}: {len(labels)} labels for {n} spheres")
+            kwargs["labels"] = [str(s) for s in labels]
+        if n and self._origin is None:
+            self.set_origin(np.floor(c.min(axis=0)))
+        o = self._world_origin()
+        half = np.repeat(r[:, None], 3, axis=1).astype(np.float32)
+        self._log(
+            entity,
+            rr.Ellipsoids3D(
+                centers=(c - o).astype(np.float32),
+                half_sizes=half,
+                fill_mode="MajorWireframe",
+                line_radii=rr.Radius.ui_points(0.5),
+                **kwargs,
+            ),
+            static=True,
+        )
+        return int(n)
+
     # --- reports -------------------------------------------------------------
 
     def log_block_timings(

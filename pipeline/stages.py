@@ -8,9 +8,16 @@ task is submitted. Per-point outputs are computed for core and halo points and
 kept for the core points only; per-division outputs cover the block's divisions.
 
 Stages: ``division_stats`` (count, bounds, density per division, 5.5),
-``normalised_rgb`` (eq 2-3) and ``features`` (TLS normals eq 3-3, normalised
-saliency eq 3-2, over k-NN regions until super-voxels exist). Later chapters
-add super-voxels, the mCRF and RANSAC here.
+``normalised_rgb`` (eq 2-3), ``supervoxels`` (Algorithm 4-1, eqs 4-1 .. 4-4)
+and ``features`` (TLS normals eq 3-3, normalised saliency eq 3-2, over each
+super-voxel when the chain has them, else over adaptive k-NN regions). Later
+chapters add the mCRF and RANSAC here.
+
+Super-voxels across block borders: a block grows super-voxels from seeds in
+its own (core) area only, over its points and its halo, until every core
+point is covered. Members may be halo points, but each super-voxel belongs to
+the one block that owns its seed, so none is lost or counted twice. Its id is
+the store index of its seed point (unique across the job, stable for a seed).
 """
 
 from __future__ import annotations
@@ -22,8 +29,13 @@ from typing import Any
 import numpy as np
 
 from workers.colour import normalised_rgb
+from workers.covariance import region_covariance
 from workers.divisions import division_statistics
 from workers.features import PointFeatureParams, point_features
+from workers.neighbours import Neighbourhoods, knn
+from workers.normals import orient_mst, orient_up
+from workers.saliency import normalised_saliency
+from workers.supervoxels import SupervoxelParams, Supervoxels, supervoxels
 
 from .errors import StageError
 from .tiling import Grid
@@ -35,10 +47,12 @@ __all__ = ["STAGES", "BlockContext", "Stage", "check_chain", "empty_context", "r
 class BlockContext:
     """A block's points (core first, then halo) and what stages added.
 
-    ``fields`` always holds ``xyz`` (n, 3), ``core`` (n,) bool and
+    ``fields`` always holds ``xyz`` (n, 3), ``core`` (n,) bool,
     ``division`` (n,) int64 (block-major ordinal; halo points carry their own
-    division's ordinal), plus whichever of ``rgb``, ``intensity``, ``label``
-    the store has.
+    division's ordinal) and ``pid`` (n,) int64 (each point's index in the
+    store), plus whichever of ``rgb``, ``intensity``, ``label`` the store
+    has. ``extras`` carries results that are not per point (the super-voxels)
+    from one stage to the next.
     """
 
     block: int
@@ -47,6 +61,7 @@ class BlockContext:
     fields: dict[str, np.ndarray]
     rng: np.random.Generator
     params: dict[str, Any] = field(default_factory=dict)
+    extras: dict[str, Any] = field(default_factory=dict)
 
     @property
     def divisions(self) -> tuple[int, int]:
@@ -73,8 +88,12 @@ class Stage:
         Per-division arrays (length = the block's divisions) stored.
     laz_dims : tuple of (name, dtype)
         Point outputs written as extra dimensions of ``points.laz``.
+    table_outputs : tuple of str
+        Arrays of any length (one row per item the block owns, e.g. its
+        super-voxels) stored in the block group and gathered into a job-wide
+        table after the graph (``pipeline.outputs.merge_tables``).
     run : callable
-        ``run(ctx) -> dict`` of the provided and division outputs.
+        ``run(ctx) -> dict`` of the provided, division and table outputs.
     """
 
     name: str
@@ -84,6 +103,7 @@ class Stage:
     point_outputs: tuple[str, ...] = ()
     division_outputs: tuple[str, ...] = ()
     laz_dims: tuple[tuple[str, str], ...] = ()
+    table_outputs: tuple[str, ...] = ()
 
 
 # ------------------------------------------------------------------ stages
@@ -108,22 +128,94 @@ def _normalised_rgb(ctx: BlockContext) -> dict[str, np.ndarray]:
     return {"nrgb": normalised_rgb(ctx.fields["rgb"])}
 
 
+SUPERVOXEL_TABLE = (
+    "sv_id",
+    "sv_seed",
+    "sv_radius",
+    "sv_count",
+    "sv_division",
+    "sv_iterations",
+)
+SV_FEATURE_TABLE = ("sv_normal", "sv_saliency", "sv_eigenvalues")
+
+
+def _supervoxels(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """Algorithm 4-1 over the block and its halo, seeded from core points only."""
+    prm = SupervoxelParams.from_dict(dict(ctx.params.get("supervoxels", {})))
+    f = ctx.fields
+    sv = supervoxels(f["xyz"], f.get("rgb"), params=prm, eligible=f["core"], rng=ctx.rng)
+    ctx.extras["supervoxels"] = sv
+    ids = f["pid"][sv.seeds]
+    primary = np.full(sv.primary.shape[0], -1, dtype=np.int64)
+    has = sv.primary >= 0
+    primary[has] = ids[sv.primary[has]]
+    return {
+        "supervoxel": primary,
+        "sv_id": ids,
+        "sv_seed": f["xyz"][sv.seeds],
+        "sv_radius": sv.radius,
+        "sv_count": sv.counts.astype(np.int64),
+        "sv_division": f["division"][sv.seeds],
+        "sv_iterations": sv.iterations,
+    }
+
+
 FEATURE_DIMS = ("normal_x", "normal_y", "normal_z", "clutterness", "surfaceness", "curveness")
 
 
-def _features(ctx: BlockContext) -> dict[str, np.ndarray]:
-    """TLS normals (eq 3-3) and normalised saliency (eq 3-2) over k-NN regions.
+def supervoxel_features(
+    xyz: np.ndarray, sv: Supervoxels, params: PointFeatureParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues, oriented TLS normals and normalised saliency of each super-voxel.
 
-    The regions span core and halo points, so features near block borders see
-    across them. Super-voxel regions replace the k-NN ones once they exist.
+    The super-voxel is the support region (thesis 3.2 with the adaptive size
+    of ch. 4): its members' covariance, centred on its seed, and r its radius.
+    """
+    nb = Neighbourhoods(sv.indptr, sv.members, sv.radius)
+    seeds = xyz[sv.seeds]
+    rc = region_covariance(xyz, neighbourhoods=nb, centres=seeds)
+    w = rc.eigenvalues
+    nrm = rc.normals
+    if params.orientation == "mst" and sv.n_supervoxels > 1:
+        nrm = orient_mst(seeds, nrm, neighbourhoods=knn(seeds, k=min(8, sv.n_supervoxels)))
+    else:
+        nrm = orient_up(nrm)
+    return w, nrm, normalised_saliency(w, sv.radius)
+
+
+def _features(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """TLS normals (eq 3-3) and normalised saliency (eq 3-2) of every point.
+
+    With super-voxels (an earlier ``supervoxels`` stage) each super-voxel is a
+    support region and each point takes the features of its primary
+    super-voxel; halo points no super-voxel of the block covers get NaN (they
+    are never stored). Without them the regions are adaptive k-NN ones
+    spanning core and halo points. Either way features near block borders see
+    across them.
     """
     params = PointFeatureParams.from_dict(dict(ctx.params.get("features", {})))
-    ef = point_features(ctx.fields["xyz"], params=params)
-    out: dict[str, np.ndarray] = {"normal": ef.normals}
+    sv: Supervoxels | None = ctx.extras.get("supervoxels")
+    out: dict[str, np.ndarray] = {}
+    if sv is not None:
+        w, nrm_sv, sal_sv = supervoxel_features(ctx.fields["xyz"], sv, params)
+        out["sv_normal"] = nrm_sv.astype(np.float32)
+        out["sv_saliency"] = sal_sv.astype(np.float32)
+        out["sv_eigenvalues"] = w
+        has = sv.primary >= 0
+        normals = np.full((sv.primary.shape[0], 3), np.nan)
+        sal = np.full((sv.primary.shape[0], 3), np.nan)
+        normals[has] = nrm_sv[sv.primary[has]]
+        sal[has] = sal_sv[sv.primary[has]]
+    else:
+        ef = point_features(ctx.fields["xyz"], params=params)
+        normals, sal = ef.normals, ef.saliency
+        z = np.zeros((0, 3), dtype=np.float32)
+        out.update(sv_normal=z, sv_saliency=z, sv_eigenvalues=np.zeros((0, 3)))
+    out["normal"] = normals
     for j, d in enumerate(FEATURE_DIMS[:3]):
-        out[d] = ef.normals[:, j].astype(np.float32)
+        out[d] = normals[:, j].astype(np.float32)
     for j, d in enumerate(FEATURE_DIMS[3:]):
-        out[d] = ef.saliency[:, j].astype(np.float32)
+        out[d] = sal[:, j].astype(np.float32)
     return out
 
 
@@ -142,6 +234,15 @@ STAGES: dict[str, Stage] = {
         run=_normalised_rgb,
         point_outputs=("nrgb",),
     ),
+    "supervoxels": Stage(
+        name="supervoxels",
+        needs=("xyz", "core", "pid", "division"),
+        provides=("supervoxel",),
+        run=_supervoxels,
+        point_outputs=("supervoxel",),
+        laz_dims=(("supervoxel", "int64"),),
+        table_outputs=SUPERVOXEL_TABLE,
+    ),
     "features": Stage(
         name="features",
         needs=("xyz",),
@@ -149,10 +250,11 @@ STAGES: dict[str, Stage] = {
         run=_features,
         point_outputs=FEATURE_DIMS,
         laz_dims=tuple((d, "float32") for d in FEATURE_DIMS),
+        table_outputs=SV_FEATURE_TABLE,
     ),
 }
 
-BASE_FIELDS = ("xyz", "core", "division")
+BASE_FIELDS = ("xyz", "core", "division", "pid")
 
 
 def check_chain(
@@ -204,6 +306,10 @@ def run_chain(stages: Sequence[Stage], ctx: BlockContext) -> dict[str, np.ndarra
             out[k] = np.ascontiguousarray(res[k][: ctx.n_core])
         for k in st.division_outputs:
             out[k] = res[k]
+        for k in st.table_outputs:
+            if k not in res:
+                raise StageError(f"stage {st.name!r} did not return its table {k!r}")
+            out[k] = np.ascontiguousarray(res[k])
     return out
 
 
@@ -213,6 +319,7 @@ def empty_context(grid: Grid, store_fields: Sequence[str], block: int = 0) -> Bl
         "xyz": np.zeros((0, 3)),
         "core": np.zeros(0, dtype=bool),
         "division": np.zeros(0, dtype=np.int64),
+        "pid": np.zeros(0, dtype=np.int64),
     }
     if "rgb" in store_fields:
         f["rgb"] = np.zeros((0, 3), dtype=np.uint16)

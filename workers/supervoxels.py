@@ -1,0 +1,610 @@
+"""Super-voxels: adaptive-scale over-segmentation (thesis 4.3, Algorithm 4-1).
+
+Spheres centred on seed points whose radius is refined by the 3-D scale theory
+of eqs 4-1 .. 4-4 (:mod:`workers.scale`), repeated from uncovered seeds until
+every point belongs to at least one sphere. Spheres may overlap.
+
+Algorithm 4-1, per seed p (k starts at ``k0`` = 15)::
+
+    iterate at most ``max_iterations`` (10) times:
+        r = distance from p to its k-th nearest neighbour (k >= 2)
+        d = distance from p to the least-squares plane of p and its k neighbours
+        mu = mean distance from p to those neighbours
+        rho, kappa, r_new, k_new by eqs 4-1 .. 4-4
+        stop when k_new > k_threshold or k_new == k (saturation)
+    the points within r_new of p form the super-voxel
+
+Batched evaluation (speed by design). The thesis picks one random uncovered
+point at a time. Here each *round* draws a random priority for every uncovered
+point, takes the highest-priority point of every cell of a grid (cell side
+about one super-voxel diameter) as a candidate, refines all candidates at once
+(k-d tree queries and plane fits in batches, grouped by k), and then accepts
+candidates in priority order exactly as the sequential algorithm would: a
+candidate is dropped when an accepted, higher-priority sphere of the round
+covers it. A sphere's radius depends only on the points, never on coverage, so
+a round gives exactly the spheres Algorithm 4-1 gives when it visits seeds in
+that order. The one deviation is the seed order: random, but stratified over
+the cells (no two candidates of a round share a cell) instead of uniform over
+all uncovered points. ``tests/workers/test_supervoxels.py`` checks that the
+statistics (counts, radii, coverage) match the one-seed-at-a-time reference
+:func:`supervoxels_sequential`.
+
+Two bounds keep every sphere finite: when k_new exceeds ``k_threshold`` the
+radius is cut to the one holding ``k_threshold`` points at the sphere's
+density (sqrt(k_threshold / (pi rho))), and ``r_max`` (if > 0) caps it. A
+sphere of radius 0 (duplicate points) holds the points at its seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .colour import normalised_rgb
+from .errors import ParameterError, ShapeError
+from .scale import scale_step
+
+__all__ = [
+    "SupervoxelParams",
+    "Supervoxels",
+    "supervoxels",
+    "supervoxels_sequential",
+]
+
+_CELL_FACTOR = 4.0  # automatic cell side, in median radii
+_QUERY_ENTRIES = 1 << 23  # prefix-sum values per batch of seeds (64 MB of float64)
+
+
+@dataclass(frozen=True)
+class SupervoxelParams:
+    """Parameters of Algorithm 4-1.
+
+    k0 : int, 2..256, default 15
+        Initial neighbourhood size (thesis: 15).
+    max_iterations : int, 1..100, default 10
+        Radius refinements per seed (thesis: at most 10).
+    k_threshold : int, k0..4096, default 300
+        Stop when k_new exceeds it; the sphere then holds about this many points.
+    sigma : float, metres, (0, 10], default 0.0063
+        Sensor noise constant (eq 4-3); ``urbanmodel calibrate`` estimates it.
+    d1, d2 : float, >= 0, defaults 1.56 and 42.8
+        Constants of eq 4-3 (eq 4-6); ``urbanmodel calibrate`` estimates them.
+        The defaults (and sigma's) are ``urbanmodel calibrate`` on the 1 M point
+        synthetic city block (range noise 0.01 m, seed 0).
+    eps : float, (0, 1], default 0.1
+        Chebyshev bound (eq 4-5).
+    damp : float, (0, 1], default 0.2
+        Damping of the radius update (eq 4-3).
+    colour : bool, default True
+        Use the colour-variance factor of eq 4-3 when colours are given.
+    r_max : float, metres, >= 0, default 0
+        Cap of the radius; 0 = none (``k_threshold`` bounds it anyway).
+    cell : float, metres, >= 0, default 0
+        Grid cell of the batched seed rounds; 0 = automatic (twice the median
+        radius of the previous round). It changes the seed order only.
+    """
+
+    k0: int = 15
+    max_iterations: int = 10
+    k_threshold: int = 300
+    sigma: float = 0.0063
+    d1: float = 1.56
+    d2: float = 42.8
+    eps: float = 0.1
+    damp: float = 0.2
+    colour: bool = True
+    r_max: float = 0.0
+    cell: float = 0.0
+
+    def __post_init__(self) -> None:
+        def number(v: Any) -> bool:  # a real number, not a bool or a string
+            real = isinstance(v, int | float | np.integer | np.floating)
+            return real and not isinstance(v, bool)
+
+        def integer(name: str, lo: int, hi: int) -> None:
+            v = getattr(self, name)
+            if not (number(v) and np.isfinite(v) and int(v) == v and lo <= v <= hi):
+                raise ParameterError(f"{name}={v!r} must be an integer in {lo}..{hi}")
+            object.__setattr__(self, name, int(v))
+
+        integer("k0", 2, 256)
+        integer("max_iterations", 1, 100)
+        integer("k_threshold", self.k0, 4096)
+        for name, hi in (("sigma", 10.0), ("eps", 1.0), ("damp", 1.0)):
+            v = getattr(self, name)
+            if not (number(v) and np.isfinite(v) and 0 < v <= hi):
+                raise ParameterError(f"{name}={v!r} must be a number in (0, {hi}]")
+            object.__setattr__(self, name, float(v))
+        for name in ("d1", "d2", "r_max", "cell"):
+            v = getattr(self, name)
+            if not (number(v) and np.isfinite(v) and v >= 0):
+                raise ParameterError(f"{name}={v!r} must be a finite number >= 0")
+            object.__setattr__(self, name, float(v))
+        if self.d1 == 0 and self.d2 == 0:
+            raise ParameterError("d1 and d2 cannot both be 0 (every radius would shrink to 0)")
+        if not isinstance(self.colour, bool):
+            raise ParameterError(f"colour={self.colour!r} must be true or false")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SupervoxelParams:
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ParameterError(f"unknown SupervoxelParams keys {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Supervoxels:
+    """The over-segmentation of a point set.
+
+    Attributes
+    ----------
+    seeds : (m,) int64
+        Index of each super-voxel's seed point.
+    radius : (m,) float64
+        Final radius r_new (metres).
+    iterations : (m,) int64
+        Refinements used (1..max_iterations).
+    indptr : (m + 1,) int64
+    members : (nnz,) int64
+        Super-voxel ``s`` holds ``members[indptr[s]:indptr[s + 1]]`` (sorted).
+    point_indptr : (n + 1,) int64
+    point_supervoxels : (nnz,) int64
+        Point ``i`` is in ``point_supervoxels[point_indptr[i]:point_indptr[i + 1]]``.
+    primary : (n,) int64
+        Each point's primary super-voxel: the covering one with the nearest seed
+        (ties: the lower id); -1 for a point no super-voxel covers (only points
+        outside ``eligible`` can be uncovered).
+    """
+
+    seeds: np.ndarray
+    radius: np.ndarray
+    iterations: np.ndarray
+    indptr: np.ndarray
+    members: np.ndarray
+    point_indptr: np.ndarray
+    point_supervoxels: np.ndarray
+    primary: np.ndarray
+
+    @property
+    def n_supervoxels(self) -> int:
+        return int(self.seeds.shape[0])
+
+    @property
+    def counts(self) -> np.ndarray:
+        return np.diff(self.indptr)
+
+
+# ------------------------------------------------------------------ checks
+def _check_inputs(
+    xyz: np.ndarray, rgb: np.ndarray | None, eligible: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    p = np.asarray(xyz, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ShapeError(f"xyz must have shape (n, 3), got {p.shape}")
+    if p.size and not np.isfinite(p).all():
+        bad = int(np.flatnonzero(~np.isfinite(p).all(axis=1))[0])
+        raise ShapeError(f"xyz holds non-finite coordinates (first at point {bad})")
+    n = p.shape[0]
+    nrgb = None
+    if rgb is not None:
+        c = np.asarray(rgb)
+        if c.shape != (n, 3):
+            raise ShapeError(f"rgb must have shape ({n}, 3), got {c.shape}")
+        nrgb = normalised_rgb(c)
+    if eligible is None:
+        el = np.ones(n, dtype=bool)
+    else:
+        el = np.asarray(eligible)
+        if el.shape != (n,) or el.dtype != bool:
+            raise ShapeError(f"eligible must be a ({n},) bool array, got {el.shape} {el.dtype}")
+    return p, nrgb, el
+
+
+# --------------------------------------------------------------- refinement
+def _levels(k0: int, kcap: int) -> list[int]:
+    """Neighbour counts fetched per seed: 2 k0 (at least 32), x4 each level, up to kcap."""
+    out = []
+    kk = max(2 * k0, 32)
+    while kk < kcap:
+        out.append(kk)
+        kk *= 4
+    out.append(kcap)
+    return out
+
+
+def _prefix_sums(
+    tree: cKDTree,
+    p: np.ndarray,
+    cols: np.ndarray,
+    seed_idx: np.ndarray,
+    kf: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative sums over each seed's ``kf`` nearest neighbours (the seed first).
+
+    ``cols`` holds the point attributes channel-first: x, y, z and, with
+    colours, the normalised R, G, B. Channels of the result (channel-first,
+    shape (ch, m, kf + 1)): the offset from the seed (3), its products xx, xy,
+    xz, yy, yz, zz (6), the distance (1), and with colours R, G, B and their
+    squares (6). Entry ``j`` of a seed sums its first ``j + 1`` points (the
+    seed and ``j`` neighbours), so any k <= kf costs one lookup.
+    """
+    dist, nbr = tree.query(p[seed_idx], k=kf + 1)
+    m = seed_idx.size
+    dist = np.asarray(dist, dtype=np.float64).reshape(m, kf + 1)
+    nbr = np.asarray(nbr, dtype=np.int64).reshape(m, kf + 1)
+    colour = cols.shape[0] > 3
+    s = np.empty((16 if colour else 10, m, kf + 1))
+    for j in range(3):
+        np.take(cols[j], nbr, out=s[j])
+        s[j] -= cols[j][seed_idx][:, None]
+    np.multiply(s[0], s[0], out=s[3])
+    np.multiply(s[0], s[1], out=s[4])
+    np.multiply(s[0], s[2], out=s[5])
+    np.multiply(s[1], s[1], out=s[6])
+    np.multiply(s[1], s[2], out=s[7])
+    np.multiply(s[2], s[2], out=s[8])
+    s[9] = dist
+    if colour:
+        for j in range(3):
+            np.take(cols[3 + j], nbr, out=s[10 + j])
+            np.multiply(s[10 + j], s[10 + j], out=s[13 + j])
+    np.cumsum(s, axis=2, out=s)
+    return s, dist
+
+
+def _step(
+    s: np.ndarray, kq: np.ndarray, r: np.ndarray, prm: SupervoxelParams, colour: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One iteration of eqs 4-1 .. 4-4 from the prefix sums at k = ``kq``.
+
+    Returns r_new (bounded), k_new (float) and whether k_new exceeds the threshold.
+    """
+    cnt = (kq + 1).astype(np.float64)
+    mean = (s[0:3] / cnt).T
+    xx, xy, xz, yy, yz, zz = (s[j] / cnt for j in range(3, 9))
+    cov = np.empty((kq.size, 3, 3))
+    cov[:, 0, 0] = xx - mean[:, 0] * mean[:, 0]
+    cov[:, 0, 1] = cov[:, 1, 0] = xy - mean[:, 0] * mean[:, 1]
+    cov[:, 0, 2] = cov[:, 2, 0] = xz - mean[:, 0] * mean[:, 2]
+    cov[:, 1, 1] = yy - mean[:, 1] * mean[:, 1]
+    cov[:, 1, 2] = cov[:, 2, 1] = yz - mean[:, 1] * mean[:, 2]
+    cov[:, 2, 2] = zz - mean[:, 2] * mean[:, 2]
+    _, vec = np.linalg.eigh(cov)
+    d = np.abs(np.einsum("mi,mi->m", mean, vec[:, :, 0]))  # the seed (origin) to the plane
+    mu = s[9] / kq
+    cvar = None
+    if colour:
+        cm = s[10:13] / cnt
+        cvar = np.clip((s[13:16] / cnt - cm * cm).max(axis=0), 0.0, 1.0)
+    st = scale_step(
+        r, kq, d, mu, sigma=prm.sigma, d1=prm.d1, d2=prm.d2, eps=prm.eps, damp=prm.damp,
+        colour_var=cvar,
+    )  # fmt: skip
+    over = st.k_new > prm.k_threshold
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r_thr = np.where(np.isinf(st.rho), 0.0, np.sqrt(prm.k_threshold / (np.pi * st.rho)))
+    r_new = np.where(over, np.minimum(st.r_new, r_thr), st.r_new)
+    if prm.r_max > 0:
+        r_new = np.minimum(r_new, prm.r_max)
+    return r_new, st.k_new, over
+
+
+def _columns(p: np.ndarray, nrgb: np.ndarray | None, prm: SupervoxelParams) -> np.ndarray:
+    """x, y, z (and normalised R, G, B when the colour term is on), channel-first."""
+    if nrgb is not None and prm.colour:
+        return np.ascontiguousarray(np.concatenate([p, nrgb], axis=1).T)
+    return np.ascontiguousarray(p.T)
+
+
+def _refine(
+    tree: cKDTree,
+    p: np.ndarray,
+    cols: np.ndarray,
+    seeds: np.ndarray,
+    prm: SupervoxelParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Final radius and iterations used of each seed (eqs 4-1 .. 4-4, batched).
+
+    Each seed's neighbours are fetched once per level (2 k0, then x4, up to the
+    k threshold) and turned into prefix sums, so an iteration at any k is a
+    lookup; a seed whose k outgrows its level moves on to the next one with
+    its state (k, iterations done).
+    """
+    n = p.shape[0]
+    m = seeds.shape[0]
+    radius = np.zeros(m)
+    iters = np.zeros(m, dtype=np.int64)
+    if n < 2 or m == 0:
+        return radius, np.ones(m, dtype=np.int64)
+    kcap = min(int(prm.k_threshold), n - 1)
+    k = np.full(m, min(max(int(prm.k0), 2), n - 1), dtype=np.int64)
+    colour = cols.shape[0] > 3
+    ch = 16 if colour else 10
+    pending = np.arange(m)
+    for kf in _levels(int(prm.k0), kcap):
+        if pending.size == 0:
+            break
+        moved: list[np.ndarray] = []
+        step = max(1, _QUERY_ENTRIES // ((kf + 1) * ch))
+        for c0 in range(0, pending.size, step):
+            chunk = pending[c0 : c0 + step]
+            s, dist = _prefix_sums(tree, p, cols, seeds[chunk], kf)
+            rows = np.arange(chunk.size)
+            live = np.ones(chunk.size, dtype=bool)
+            while live.any():
+                a = np.flatnonzero(live)
+                kq = k[chunk[a]]
+                up = kq > kf
+                if up.any():
+                    moved.append(chunk[a[up]])
+                    live[a[up]] = False
+                    a, kq = a[~up], kq[~up]
+                    if a.size == 0:
+                        break
+                sa = s[:, rows[a], kq]
+                r = dist[rows[a], kq]  # distance to the k-th neighbour
+                r_new, k_new, over = _step(sa, kq, r, prm, colour)
+                g = chunk[a]
+                iters[g] += 1
+                knew = np.clip(np.minimum(k_new, kcap), 2, kcap).astype(np.int64)
+                stop = over | (knew == kq) | (r <= 0) | (iters[g] >= prm.max_iterations)
+                radius[g] = r_new
+                k[g] = knew
+                live[a[stop]] = False
+                # seeds that go on keep their new k (and may need the next level)
+        pending = np.concatenate(moved) if moved else np.zeros(0, dtype=np.int64)
+    return radius, np.maximum(iters, 1)
+
+
+# ----------------------------------------------------------------- assembly
+def _ball_members(
+    tree: cKDTree, p: np.ndarray, seeds: np.ndarray, radius: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """CSR (indptr, members) of the points within each seed's radius."""
+    if seeds.size == 0:
+        return np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    lists = tree.query_ball_point(p[seeds], radius, return_sorted=True)
+    lens = np.fromiter((len(x) for x in lists), dtype=np.int64, count=seeds.size)
+    flat = np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(lens.sum()))
+    return np.r_[0, np.cumsum(lens)].astype(np.int64), flat
+
+
+def _accept(
+    p: np.ndarray,
+    cand: np.ndarray,
+    pri: np.ndarray,
+    radius: np.ndarray,
+    covered: np.ndarray,
+) -> np.ndarray:
+    """Candidates Algorithm 4-1 would visit, in priority order (bool per candidate).
+
+    Candidate j is rejected when an accepted candidate i of higher priority
+    (smaller ``pri``) has j within its sphere; ``covered`` (from earlier
+    rounds) never holds a candidate.
+    """
+    m = cand.size
+    if m <= 1:
+        return np.ones(m, dtype=bool)
+    t = cKDTree(p[cand])
+    lists = t.query_ball_point(p[cand], radius, return_sorted=False)
+    lens = np.fromiter((len(x) for x in lists), dtype=np.int64, count=m)
+    coverer = np.repeat(np.arange(m), lens)
+    covered_c = np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(lens.sum()))
+    keep = (coverer != covered_c) & (pri[coverer] < pri[covered_c])
+    coverer, covered_c = coverer[keep], covered_c[keep]
+    state = np.zeros(m, dtype=np.int8)  # 0 undecided, 1 accepted, -1 rejected
+    while True:
+        und = state == 0
+        if not und.any():
+            break
+        live = state[coverer] >= 0  # coverers not rejected
+        # a candidate covered by an accepted coverer is rejected
+        rej = np.zeros(m, dtype=bool)
+        rej[covered_c[live & (state[coverer] == 1)]] = True
+        # a candidate with no undecided or accepted coverer is accepted
+        blocked = np.zeros(m, dtype=bool)
+        blocked[covered_c[live]] = True
+        newly_acc = und & ~blocked
+        newly_rej = und & rej
+        if not (newly_acc.any() or newly_rej.any()):  # cannot happen (priorities are total)
+            raise RuntimeError("super-voxel acceptance did not progress")
+        state[newly_acc] = 1
+        state[newly_rej] = -1
+    return state == 1
+
+
+def _cell_candidates(p: np.ndarray, unc: np.ndarray, cell: float) -> np.ndarray:
+    """The first point of ``unc`` (listed in visiting order) in every grid cell."""
+    q = np.floor((p[unc] - p[unc].min(axis=0)) / cell).astype(np.int64)
+    span = q.max(axis=0) + 1
+    key = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
+    _, first = np.unique(key, return_index=True)
+    first.sort()  # keep the visiting order
+    return unc[first]
+
+
+def _finish(
+    n: int,
+    p: np.ndarray,
+    seeds: np.ndarray,
+    radius: np.ndarray,
+    iters: np.ndarray,
+    indptr: np.ndarray,
+    members: np.ndarray,
+) -> Supervoxels:
+    m = seeds.size
+    owner = np.repeat(np.arange(m, dtype=np.int64), np.diff(indptr))
+    order = np.argsort(members, kind="stable")  # by point, then super-voxel id
+    pt_sv = owner[order]
+    pt_counts = np.bincount(members, minlength=n)
+    point_indptr = np.r_[0, np.cumsum(pt_counts)].astype(np.int64)
+    primary = np.full(n, -1, dtype=np.int64)
+    if members.size:
+        d2 = np.sum((p[members] - p[seeds[owner]]) ** 2, axis=1)
+        o2 = np.lexsort((owner, d2, members))
+        firsts = np.r_[True, members[o2][1:] != members[o2][:-1]]
+        primary[members[o2][firsts]] = owner[o2][firsts]
+    return Supervoxels(
+        seeds=seeds,
+        radius=radius,
+        iterations=iters,
+        indptr=indptr,
+        members=members,
+        point_indptr=point_indptr,
+        point_supervoxels=pt_sv,
+        primary=primary,
+    )
+
+
+def _concat_csr(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    if not parts:
+        return np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    counts = np.concatenate([np.diff(ip) for ip, _ in parts])
+    members = np.concatenate([mb for _, mb in parts])
+    return np.r_[0, np.cumsum(counts)].astype(np.int64), members
+
+
+# --------------------------------------------------------------------- API
+def supervoxels(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None = None,
+    *,
+    params: SupervoxelParams | None = None,
+    eligible: np.ndarray | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> Supervoxels:
+    """Over-segment points into super-voxels (Algorithm 4-1, batched rounds).
+
+    Parameters
+    ----------
+    xyz : (n, 3) float array
+        Points (metres); all of them are neighbours and possible members.
+    rgb : (n, 3) array of non-negative numbers, optional
+        Colours for the colour-variance factor of eq 4-3 (normalised here).
+    params : SupervoxelParams, optional
+    eligible : (n,) bool array, optional
+        Points that may seed a super-voxel and that must all end up covered
+        (default: all). A tiled job passes its core points, so halo points are
+        members but never seeds.
+    rng : numpy.random.Generator or int, optional
+        Source of the random seed order; the same seed gives the same result.
+
+    Returns
+    -------
+    Supervoxels
+        Every eligible point is in at least one super-voxel.
+    """
+    prm = params or SupervoxelParams()
+    p, nrgb, el = _check_inputs(xyz, rgb, eligible)
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    n = p.shape[0]
+    if n == 0 or not el.any():
+        z = np.zeros(0, dtype=np.int64)
+        return _finish(n, p, z, np.zeros(0), z, np.zeros(1, dtype=np.int64), z)
+    tree = cKDTree(p)
+    cols = _columns(p, nrgb, prm)
+    covered = np.zeros(n, dtype=bool)
+    seeds_l: list[np.ndarray] = []
+    radius_l: list[np.ndarray] = []
+    iters_l: list[np.ndarray] = []
+    csr_l: list[tuple[np.ndarray, np.ndarray]] = []
+    cell = float(prm.cell)
+    if cell <= 0:  # first guess from the median k0-NN distance of a sample
+        smp = gen.choice(np.flatnonzero(el), size=min(int(el.sum()), 512), replace=False)
+        kk = min(int(prm.k0), n - 1)
+        if kk >= 1:
+            dd, _ = tree.query(p[smp], k=kk + 1)
+            cell = _CELL_FACTOR * float(np.median(np.asarray(dd).reshape(smp.size, -1)[:, -1]))
+    visit = gen.permutation(np.flatnonzero(el))  # the random visiting order
+    while True:
+        unc = visit[~covered[visit]]  # uncovered eligible points, in visiting order
+        if unc.size == 0:
+            break
+        visit = unc
+        if cell > 0 and np.isfinite(cell) and unc.size > 1:
+            cand = _cell_candidates(p, unc, cell)
+        else:  # all points at one spot, or a single point: one seed covers them
+            cand = unc[:1]
+        cpri = np.arange(cand.size)  # candidates are in visiting order
+        r, it = _refine(tree, p, cols, cand, prm)
+        acc = _accept(p, cand, cpri, r, covered)
+        s, rr, ii = cand[acc], r[acc], it[acc]
+        ip, mb = _ball_members(tree, p, s, rr)
+        covered[mb] = True
+        covered[s] = True  # a seed is always in its own sphere
+        seeds_l.append(s)
+        radius_l.append(rr)
+        iters_l.append(ii)
+        csr_l.append((ip, mb))
+        if prm.cell <= 0 and rr.size:
+            med = float(np.median(rr))
+            if med > 0:
+                cell = _CELL_FACTOR * med
+    indptr, members = _concat_csr(csr_l)
+    return _finish(
+        n,
+        p,
+        np.concatenate(seeds_l),
+        np.concatenate(radius_l),
+        np.concatenate(iters_l),
+        indptr,
+        members,
+    )
+
+
+def supervoxels_sequential(
+    xyz: np.ndarray,
+    rgb: np.ndarray | None = None,
+    *,
+    params: SupervoxelParams | None = None,
+    eligible: np.ndarray | None = None,
+    rng: np.random.Generator | int | None = None,
+) -> Supervoxels:
+    """Algorithm 4-1 one seed at a time, as the thesis runs it (reference; slow).
+
+    Same parameters and result as :func:`supervoxels`; the seed is a uniformly
+    random uncovered eligible point each time.
+    """
+    prm = params or SupervoxelParams()
+    p, nrgb, el = _check_inputs(xyz, rgb, eligible)
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    n = p.shape[0]
+    tree = cKDTree(p) if n else None
+    cols = _columns(p, nrgb, prm)
+    covered = np.zeros(n, dtype=bool)
+    seeds: list[int] = []
+    radii: list[float] = []
+    iters: list[int] = []
+    csr: list[tuple[np.ndarray, np.ndarray]] = []
+    while n:
+        unc = np.flatnonzero(el & ~covered)
+        if unc.size == 0:
+            break
+        s = np.array([unc[gen.integers(unc.size)]])
+        assert tree is not None
+        r, it = _refine(tree, p, cols, s, prm)
+        ip, mb = _ball_members(tree, p, s, r)
+        covered[mb] = True
+        covered[s] = True
+        seeds.append(int(s[0]))
+        radii.append(float(r[0]))
+        iters.append(int(it[0]))
+        csr.append((ip, mb))
+    indptr, members = _concat_csr(csr)
+    return _finish(
+        n,
+        p,
+        np.asarray(seeds, dtype=np.int64),
+        np.asarray(radii, dtype=np.float64),
+        np.asarray(iters, dtype=np.int64),
+        indptr,
+        members,
+    )
