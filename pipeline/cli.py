@@ -4,6 +4,7 @@
                    [--halo M] [--scheduler ADDR] [--workers K] [--seed S]
     urbanmodel demo --out DIR [--points N] [...the run options]
     urbanmodel info INPUT...
+    urbanmodel calibrate LABELLED... --out CONFIG [--config FILE] [--plane-dim NAME]
 
 Configuration precedence: defaults < TOML file (``--config``) < flags.
 """
@@ -65,6 +66,21 @@ def _parser() -> argparse.ArgumentParser:
         "--pedestrians", action="store_true", help="add pedestrians moving between two scans"
     )
     _add_job_options(demo)
+    cal = sub.add_parser(
+        "calibrate",
+        help="estimate the super-voxel constants sigma, d1, d2 (eqs 4-5, 4-6) from "
+        "scans with ground-truth plane ids and write them into a config",
+    )
+    cal.add_argument("inputs", nargs="+", type=Path, help="labelled LAS/LAZ scans")
+    cal.add_argument("--out", required=True, type=Path, help="config file to write (TOML)")
+    cal.add_argument("--config", type=Path, help="base config (default: the defaults)")
+    cal.add_argument(
+        "--plane-dim", default="plane_id", help="integer dimension holding plane ids (< 0: none)"
+    )
+    cal.add_argument("--samples", type=int, default=4000, help="plane points fitted (eq 4-6)")
+    cal.add_argument("--min-points", type=int, default=200, help="smallest plane used (points)")
+    cal.add_argument("--sigma", type=float, help="known noise constant (metres) to keep")
+    cal.add_argument("--seed", type=int, help="seed of the sample")
     info = sub.add_parser("info", help="points, bounds, fields and CRS of inputs")
     info.add_argument("inputs", nargs="+", type=Path)
     info.add_argument("--json", action="store_true", help="print JSON")
@@ -123,6 +139,36 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from .calibrate import calibrate_scans, calibration_dict
+
+    base = load_config(args.config, {"seed": args.seed})
+    if args.samples < 2 or args.min_points < 3:
+        raise ConfigError(
+            f"--samples {args.samples} / --min-points {args.min_points}: need >= 2 and >= 3"
+        )
+    if args.sigma is not None and not args.sigma > 0:
+        raise ConfigError(f"--sigma {args.sigma}: must be > 0 metres")
+    new, cal = calibrate_scans(
+        args.inputs,
+        base,
+        dim=args.plane_dim,
+        samples=args.samples,
+        min_points=args.min_points,
+        sigma=args.sigma,
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    header = (
+        "# written by `urbanmodel calibrate` from "
+        + ", ".join(str(p) for p in args.inputs)
+        + "\n# [supervoxels] sigma, d1, d2: thesis eqs 4-3, 4-5, 4-6 (see configs/default.toml)\n"
+    )
+    args.out.write_text(header + new.to_toml())
+    print(json.dumps(calibration_dict(cal), indent=2))
+    _say(f"calibrate: sigma {cal.sigma:.5f} m, d1 {cal.d1:.4g}, d2 {cal.d2:.4g} -> {args.out}")
+    return 0
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     from .io.readers import open_source
 
@@ -164,7 +210,8 @@ def cmd_info(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return {"run": cmd_run, "demo": cmd_demo, "info": cmd_info}[args.command](args)
+        cmds = {"run": cmd_run, "demo": cmd_demo, "info": cmd_info, "calibrate": cmd_calibrate}
+        return cmds[args.command](args)
     except ConfigError as exc:
         print(f"urbanmodel: config error: {exc}", file=sys.stderr)
         return 2

@@ -279,7 +279,7 @@ class SupervoxelsConfig(_Section):
         Stop when k_new (eq 4-4) exceeds it; bounds a super-voxel's size.
     sigma : float, metres, (0, 10], default 0.0063
         Sensor noise constant of eq 4-3 (``urbanmodel calibrate``).
-    d1, d2 : float, >= 0, defaults 1.56, 42.8
+    d1, d2 : float, >= 0, defaults 1.63, 41.1
         Constants of eq 4-3, fitted by eq 4-6 (``urbanmodel calibrate``).
     eps : float, (0, 1], default 0.1
         Chebyshev bound (eq 4-5).
@@ -298,8 +298,8 @@ class SupervoxelsConfig(_Section):
     max_iterations: int = 10
     k_threshold: int = 300
     sigma: float = 0.0063
-    d1: float = 1.56
-    d2: float = 42.8
+    d1: float = 1.63
+    d2: float = 41.1
     eps: float = 0.1
     damp: float = 0.2
     colour: bool = True

@@ -24,9 +24,11 @@ squares of r_opt^3 = (1/kappa) (d1 sigma / sqrt(eps rho) + d2 sigma^2) over
 points whose best radius r_opt (the one whose TLS normal is closest to the
 ground-truth normal) is known.
 
-Guards: r <= 0 (duplicate points) gives r_new = 0; kappa is floored at
-``KAPPA_FLOOR`` (a perfect plane has d = 0, so 1/kappa would be infinite) and
-rho at ``RHO_FLOOR``, so every value stays finite; the caller bounds r_new by its
+Guards: r <= 0 (duplicate points) gives r_new = 0, k_new = k and rho = inf
+(the one non-finite value, which marks such spheres for the caller); kappa
+is floored at ``KAPPA_FLOOR`` (a perfect plane has d = 0, so 1/kappa would be
+infinite) and rho is clipped to [``RHO_FLOOR``, 1/``RHO_FLOOR``] inside eq 4-3,
+so r_new, k_new and kappa are always finite; the caller bounds r_new by its
 k threshold.
 """
 

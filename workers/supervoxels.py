@@ -38,6 +38,8 @@ sphere of radius 0 (duplicate points) holds the points at its seed.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from functools import cached_property
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -70,10 +72,11 @@ class SupervoxelParams:
         Stop when k_new exceeds it; the sphere then holds about this many points.
     sigma : float, metres, (0, 10], default 0.0063
         Sensor noise constant (eq 4-3); ``urbanmodel calibrate`` estimates it.
-    d1, d2 : float, >= 0, defaults 1.56 and 42.8
+    d1, d2 : float, >= 0, defaults 1.63 and 41.1
         Constants of eq 4-3 (eq 4-6); ``urbanmodel calibrate`` estimates them.
-        The defaults (and sigma's) are ``urbanmodel calibrate`` on the 1 M point
-        synthetic city block (range noise 0.01 m, seed 0).
+        The defaults (and sigma's) are ``urbanmodel calibrate`` on the scans of
+        ``urbanmodel demo`` (the 1 M point synthetic city block, range noise
+        0.01 m, seed 0).
     eps : float, (0, 1], default 0.1
         Chebyshev bound (eq 4-5).
     damp : float, (0, 1], default 0.2
@@ -83,16 +86,16 @@ class SupervoxelParams:
     r_max : float, metres, >= 0, default 0
         Cap of the radius; 0 = none (``k_threshold`` bounds it anyway).
     cell : float, metres, >= 0, default 0
-        Grid cell of the batched seed rounds; 0 = automatic (twice the median
-        radius of the previous round). It changes the seed order only.
+        Grid cell of the batched seed rounds; 0 = automatic (four times the
+        median radius of the previous round). It changes the seed order only.
     """
 
     k0: int = 15
     max_iterations: int = 10
     k_threshold: int = 300
     sigma: float = 0.0063
-    d1: float = 1.56
-    d2: float = 42.8
+    d1: float = 1.63
+    d2: float = 41.1
     eps: float = 0.1
     damp: float = 0.2
     colour: bool = True
@@ -169,9 +172,24 @@ class Supervoxels:
     iterations: np.ndarray
     indptr: np.ndarray
     members: np.ndarray
-    point_indptr: np.ndarray
-    point_supervoxels: np.ndarray
     primary: np.ndarray
+
+    @cached_property
+    def _transpose(self) -> tuple[np.ndarray, np.ndarray]:
+        owner = np.repeat(np.arange(self.n_supervoxels, dtype=np.int64), np.diff(self.indptr))
+        order = np.argsort(self.members, kind="stable")  # by point, then super-voxel id
+        counts = np.bincount(self.members, minlength=self.primary.shape[0])
+        return np.r_[0, np.cumsum(counts)].astype(np.int64), owner[order]
+
+    @property
+    def point_indptr(self) -> np.ndarray:
+        """(n + 1,) int64 (computed on first use)."""
+        return self._transpose[0]
+
+    @property
+    def point_supervoxels(self) -> np.ndarray:
+        """(nnz,) int64, each point's super-voxels in id order (computed on first use)."""
+        return self._transpose[1]
 
     @property
     def n_supervoxels(self) -> int:
@@ -183,6 +201,17 @@ class Supervoxels:
 
 
 # ------------------------------------------------------------------ checks
+def _params(params: Any) -> SupervoxelParams:
+    if params is None:
+        return SupervoxelParams()
+    if not isinstance(params, SupervoxelParams):
+        raise ParameterError(
+            f"params must be a SupervoxelParams, got {type(params).__name__} "
+            "(use SupervoxelParams.from_dict for a dict)"
+        )
+    return params
+
+
 def _check_inputs(
     xyz: np.ndarray, rgb: np.ndarray | None, eligible: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
@@ -260,6 +289,52 @@ def _prefix_sums(
     return s, dist
 
 
+def _smallest_eigvec(c: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of symmetric 3x3 matrices.
+
+    ``c = (xx, xy, xz, yy, yz, zz)``, each (m,). Closed form: the eigenvalues by
+    the trigonometric method (Smith 1961), the eigenvector as the largest cross
+    product of two rows of A - l3 I; matrices where that is ill-conditioned (a
+    repeated smallest eigenvalue, e.g. collinear or isotropic points) fall back
+    to LAPACK.
+    """
+    xx, xy, xz, yy, yz, zz = c
+    m = xx.shape[0]
+    q = (xx + yy + zz) / 3.0
+    a, b, f = xx - q, yy - q, zz - q
+    p1 = xy * xy + xz * xz + yz * yz
+    p2 = a * a + b * b + f * f + 2.0 * p1
+    pp = np.sqrt(p2 / 6.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(pp > 0, 1.0 / pp, 0.0)
+    # det(B) / 2 with B = (A - q I) / p
+    det = a * (b * f - yz * yz) - xy * (xy * f - yz * xz) + xz * (xy * yz - b * xz)
+    rr = np.clip(det * inv * inv * inv / 2.0, -1.0, 1.0)
+    phi = np.arccos(rr) / 3.0
+    l3 = q + 2.0 * pp * np.cos(phi + 2.0 * np.pi / 3.0)  # the smallest
+    r0 = np.stack([xx - l3, xy, xz], axis=1)
+    r1 = np.stack([xy, yy - l3, yz], axis=1)
+    r2 = np.stack([xz, yz, zz - l3], axis=1)
+    c01, c02, c12 = np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)
+    n01, n02, n12 = (np.einsum("ij,ij->i", v, v) for v in (c01, c02, c12))
+    best = np.where(n01 >= n02, np.where(n01 >= n12, 0, 2), np.where(n02 >= n12, 1, 2))
+    vec = np.where((best == 0)[:, None], c01, np.where((best == 1)[:, None], c02, c12))
+    nrm = np.sqrt(np.maximum(np.maximum(n01, n02), n12))
+    scale = np.maximum(p2, 1e-300)  # |A - q I|^2: the cross products scale as its square
+    bad = ~(nrm > 1e-10 * scale) | ~np.isfinite(nrm)
+    out = np.empty((m, 3))
+    good = ~bad
+    out[good] = vec[good] / nrm[good, None]
+    if bad.any():
+        cov = np.empty((int(bad.sum()), 3, 3))
+        cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2] = xx[bad], yy[bad], zz[bad]
+        cov[:, 0, 1] = cov[:, 1, 0] = xy[bad]
+        cov[:, 0, 2] = cov[:, 2, 0] = xz[bad]
+        cov[:, 1, 2] = cov[:, 2, 1] = yz[bad]
+        out[bad] = np.linalg.eigh(cov)[1][:, :, 0]
+    return out
+
+
 def _step(
     s: np.ndarray, kq: np.ndarray, r: np.ndarray, prm: SupervoxelParams, colour: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -268,17 +343,13 @@ def _step(
     Returns r_new (bounded), k_new (float) and whether k_new exceeds the threshold.
     """
     cnt = (kq + 1).astype(np.float64)
-    mean = (s[0:3] / cnt).T
+    mx, my, mz = (s[j] / cnt for j in range(3))
     xx, xy, xz, yy, yz, zz = (s[j] / cnt for j in range(3, 9))
-    cov = np.empty((kq.size, 3, 3))
-    cov[:, 0, 0] = xx - mean[:, 0] * mean[:, 0]
-    cov[:, 0, 1] = cov[:, 1, 0] = xy - mean[:, 0] * mean[:, 1]
-    cov[:, 0, 2] = cov[:, 2, 0] = xz - mean[:, 0] * mean[:, 2]
-    cov[:, 1, 1] = yy - mean[:, 1] * mean[:, 1]
-    cov[:, 1, 2] = cov[:, 2, 1] = yz - mean[:, 1] * mean[:, 2]
-    cov[:, 2, 2] = zz - mean[:, 2] * mean[:, 2]
-    _, vec = np.linalg.eigh(cov)
-    d = np.abs(np.einsum("mi,mi->m", mean, vec[:, :, 0]))  # the seed (origin) to the plane
+    normal = _smallest_eigvec(
+        (xx - mx * mx, xy - mx * my, xz - mx * mz, yy - my * my, yz - my * mz, zz - mz * mz)
+    )
+    # the seed (the origin) to the least-squares plane through the centroid
+    d = np.abs(mx * normal[:, 0] + my * normal[:, 1] + mz * normal[:, 2])
     mu = s[9] / kq
     cvar = None
     if colour:
@@ -299,9 +370,12 @@ def _step(
 
 def _columns(p: np.ndarray, nrgb: np.ndarray | None, prm: SupervoxelParams) -> np.ndarray:
     """x, y, z (and normalised R, G, B when the colour term is on), channel-first."""
-    if nrgb is not None and prm.colour:
-        return np.ascontiguousarray(np.concatenate([p, nrgb], axis=1).T)
-    return np.ascontiguousarray(p.T)
+    use = nrgb is not None and prm.colour
+    cols = np.empty((6 if use else 3, p.shape[0]))
+    cols[:3] = p.T
+    if use:
+        cols[3:] = np.asarray(nrgb).T
+    return cols
 
 
 def _refine(
@@ -372,8 +446,8 @@ def _ball_members(
     if seeds.size == 0:
         return np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
     lists = tree.query_ball_point(p[seeds], radius, return_sorted=True)
-    lens = np.fromiter((len(x) for x in lists), dtype=np.int64, count=seeds.size)
-    flat = np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(lens.sum()))
+    lens = np.fromiter(map(len, lists), dtype=np.int64, count=seeds.size)
+    flat = np.fromiter(chain.from_iterable(lists), dtype=np.int64, count=int(lens.sum()))
     return np.r_[0, np.cumsum(lens)].astype(np.int64), flat
 
 
@@ -395,9 +469,9 @@ def _accept(
         return np.ones(m, dtype=bool)
     t = cKDTree(p[cand])
     lists = t.query_ball_point(p[cand], radius, return_sorted=False)
-    lens = np.fromiter((len(x) for x in lists), dtype=np.int64, count=m)
+    lens = np.fromiter(map(len, lists), dtype=np.int64, count=m)
     coverer = np.repeat(np.arange(m), lens)
-    covered_c = np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(lens.sum()))
+    covered_c = np.fromiter(chain.from_iterable(lists), dtype=np.int64, count=int(lens.sum()))
     keep = (coverer != covered_c) & (pri[coverer] < pri[covered_c])
     coverer, covered_c = coverer[keep], covered_c[keep]
     state = np.zeros(m, dtype=np.int8)  # 0 undecided, 1 accepted, -1 rejected
@@ -421,47 +495,49 @@ def _accept(
     return state == 1
 
 
-def _cell_candidates(p: np.ndarray, unc: np.ndarray, cell: float) -> np.ndarray:
-    """The first point of ``unc`` (listed in visiting order) in every grid cell."""
-    q = np.floor((p[unc] - p[unc].min(axis=0)) / cell).astype(np.int64)
-    span = q.max(axis=0) + 1
-    key = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
-    _, first = np.unique(key, return_index=True)
+def _cell_candidates(p: np.ndarray, unc: np.ndarray, cell: float, lo: np.ndarray) -> np.ndarray:
+    """The first point of ``unc`` (listed in visiting order) in every grid cell.
+
+    Cells are hashed into a table of about 2 |unc| slots; cells sharing a slot
+    share its one candidate (they give fewer candidates, never a wrong one).
+    """
+    q = np.floor((p[unc] - lo) / cell).astype(np.int64)
+    h = (q[:, 0] * 73856093) ^ (q[:, 1] * 19349663) ^ (q[:, 2] * 83492791)
+    size = 2 * unc.size + 1
+    h %= size
+    slot = np.full(size, unc.size, dtype=np.int64)
+    np.minimum.at(slot, h, np.arange(unc.size))
+    first = slot[slot < unc.size]
     first.sort()  # keep the visiting order
     return unc[first]
 
 
-def _finish(
-    n: int,
-    p: np.ndarray,
-    seeds: np.ndarray,
-    radius: np.ndarray,
-    iters: np.ndarray,
-    indptr: np.ndarray,
-    members: np.ndarray,
-) -> Supervoxels:
-    m = seeds.size
-    owner = np.repeat(np.arange(m, dtype=np.int64), np.diff(indptr))
-    order = np.argsort(members, kind="stable")  # by point, then super-voxel id
-    pt_sv = owner[order]
-    pt_counts = np.bincount(members, minlength=n)
-    point_indptr = np.r_[0, np.cumsum(pt_counts)].astype(np.int64)
-    primary = np.full(n, -1, dtype=np.int64)
-    if members.size:
-        d2 = np.sum((p[members] - p[seeds[owner]]) ** 2, axis=1)
-        o2 = np.lexsort((owner, d2, members))
-        firsts = np.r_[True, members[o2][1:] != members[o2][:-1]]
-        primary[members[o2][firsts]] = owner[o2][firsts]
-    return Supervoxels(
-        seeds=seeds,
-        radius=radius,
-        iterations=iters,
-        indptr=indptr,
-        members=members,
-        point_indptr=point_indptr,
-        point_supervoxels=pt_sv,
-        primary=primary,
-    )
+class _Primary:
+    """Each point's covering super-voxel with the nearest seed, updated round by round.
+
+    Ties (equal distances) go to the lower super-voxel id, i.e. the one
+    accepted first.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.d2 = np.full(n, np.inf)
+        self.sv = np.full(n, -1, dtype=np.int64)
+
+    def update(
+        self, p: np.ndarray, seeds: np.ndarray, ids: np.ndarray, indptr: np.ndarray, mb: np.ndarray
+    ) -> None:
+        if mb.size == 0:
+            return
+        rep = np.repeat(np.arange(seeds.size), np.diff(indptr))
+        diff = p[mb] - p[seeds[rep]]
+        d2 = np.einsum("ij,ij->i", diff, diff)
+        sv = ids[rep]
+        before = self.d2[mb]
+        np.minimum.at(self.d2, mb, d2)
+        now = self.d2[mb]
+        self.sv[mb[now < before]] = np.iinfo(np.int64).max  # a nearer seed: forget the old one
+        tie = d2 == now
+        np.minimum.at(self.sv, mb[tie], sv[tie])
 
 
 def _concat_csr(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -502,15 +578,17 @@ def supervoxels(
     Supervoxels
         Every eligible point is in at least one super-voxel.
     """
-    prm = params or SupervoxelParams()
+    prm = _params(params)
     p, nrgb, el = _check_inputs(xyz, rgb, eligible)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     n = p.shape[0]
     if n == 0 or not el.any():
         z = np.zeros(0, dtype=np.int64)
-        return _finish(n, p, z, np.zeros(0), z, np.zeros(1, dtype=np.int64), z)
+        return Supervoxels(z, np.zeros(0), z, np.zeros(1, dtype=np.int64), z, np.full(n, -1))
     tree = cKDTree(p)
     cols = _columns(p, nrgb, prm)
+    primary = _Primary(n)
+    n_sv = 0
     covered = np.zeros(n, dtype=bool)
     seeds_l: list[np.ndarray] = []
     radius_l: list[np.ndarray] = []
@@ -523,6 +601,7 @@ def supervoxels(
         if kk >= 1:
             dd, _ = tree.query(p[smp], k=kk + 1)
             cell = _CELL_FACTOR * float(np.median(np.asarray(dd).reshape(smp.size, -1)[:, -1]))
+    lo = p.min(axis=0)
     visit = gen.permutation(np.flatnonzero(el))  # the random visiting order
     while True:
         unc = visit[~covered[visit]]  # uncovered eligible points, in visiting order
@@ -530,7 +609,7 @@ def supervoxels(
             break
         visit = unc
         if cell > 0 and np.isfinite(cell) and unc.size > 1:
-            cand = _cell_candidates(p, unc, cell)
+            cand = _cell_candidates(p, unc, cell, lo)
         else:  # all points at one spot, or a single point: one seed covers them
             cand = unc[:1]
         cpri = np.arange(cand.size)  # candidates are in visiting order
@@ -540,6 +619,8 @@ def supervoxels(
         ip, mb = _ball_members(tree, p, s, rr)
         covered[mb] = True
         covered[s] = True  # a seed is always in its own sphere
+        primary.update(p, s, np.arange(n_sv, n_sv + s.size), ip, mb)
+        n_sv += s.size
         seeds_l.append(s)
         radius_l.append(rr)
         iters_l.append(ii)
@@ -549,14 +630,13 @@ def supervoxels(
             if med > 0:
                 cell = _CELL_FACTOR * med
     indptr, members = _concat_csr(csr_l)
-    return _finish(
-        n,
-        p,
-        np.concatenate(seeds_l),
-        np.concatenate(radius_l),
-        np.concatenate(iters_l),
-        indptr,
-        members,
+    return Supervoxels(
+        seeds=np.concatenate(seeds_l),
+        radius=np.concatenate(radius_l),
+        iterations=np.concatenate(iters_l),
+        indptr=indptr,
+        members=members,
+        primary=primary.sv,
     )
 
 
@@ -573,12 +653,13 @@ def supervoxels_sequential(
     Same parameters and result as :func:`supervoxels`; the seed is a uniformly
     random uncovered eligible point each time.
     """
-    prm = params or SupervoxelParams()
+    prm = _params(params)
     p, nrgb, el = _check_inputs(xyz, rgb, eligible)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     n = p.shape[0]
     tree = cKDTree(p) if n else None
     cols = _columns(p, nrgb, prm)
+    primary = _Primary(n)
     covered = np.zeros(n, dtype=bool)
     seeds: list[int] = []
     radii: list[float] = []
@@ -594,17 +675,17 @@ def supervoxels_sequential(
         ip, mb = _ball_members(tree, p, s, r)
         covered[mb] = True
         covered[s] = True
+        primary.update(p, s, np.array([len(seeds)]), ip, mb)
         seeds.append(int(s[0]))
         radii.append(float(r[0]))
         iters.append(int(it[0]))
         csr.append((ip, mb))
     indptr, members = _concat_csr(csr)
-    return _finish(
-        n,
-        p,
-        np.asarray(seeds, dtype=np.int64),
-        np.asarray(radii, dtype=np.float64),
-        np.asarray(iters, dtype=np.int64),
-        indptr,
-        members,
+    return Supervoxels(
+        seeds=np.asarray(seeds, dtype=np.int64),
+        radius=np.asarray(radii, dtype=np.float64),
+        iterations=np.asarray(iters, dtype=np.int64),
+        indptr=indptr,
+        members=members,
+        primary=primary.sv,
     )
