@@ -172,6 +172,8 @@ def write_job_recording(
         )
         logged["grid_every"] = every
         reg = supervoxel_region(store, rc.supervoxel_region, rc.supervoxel_budget)
+        if reg is None and (store.path / "supervoxels").exists():
+            logged["supervoxels"] = 0  # none in the region (or a budget of 0)
         if reg is not None:
             logged["supervoxels"] = rec.log_spheres(
                 "world/supervoxels/spheres", reg["seed"], reg["radius"],
