@@ -384,26 +384,39 @@ def _refine(
     cols: np.ndarray,
     seeds: np.ndarray,
     prm: SupervoxelParams,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Final radius and iterations used of each seed (eqs 4-1 .. 4-4, batched).
+    *,
+    defer: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Final radius, iterations used and deferral of each seed (eqs 4-1 .. 4-4, batched).
 
     Each seed's neighbours are fetched once per level (2 k0, then x4, up to the
     k threshold) and turned into prefix sums, so an iteration at any k is a
     lookup; a seed whose k outgrows its level moves on to the next one with
     its state (k, iterations done).
+
+    With ``defer``, ``seeds`` are in priority order, and before each further
+    level a seed still growing that lies inside the current sphere of a
+    higher-priority seed (finished, or still growing) is deferred: it is
+    dropped from this round (it will most likely be covered) and stays
+    uncovered for the next, so no work is spent on its larger neighbourhoods.
+    Deferral only shrinks the round's candidate set, which keeps the
+    acceptance exact.
     """
     n = p.shape[0]
     m = seeds.shape[0]
     radius = np.zeros(m)
     iters = np.zeros(m, dtype=np.int64)
+    deferred = np.zeros(m, dtype=bool)
     if n < 2 or m == 0:
-        return radius, np.ones(m, dtype=np.int64)
+        return radius, np.ones(m, dtype=np.int64), deferred
     kcap = min(int(prm.k_threshold), n - 1)
     k = np.full(m, min(max(int(prm.k0), 2), n - 1), dtype=np.int64)
     colour = cols.shape[0] > 3
     ch = 16 if colour else 10
     pending = np.arange(m)
-    for kf in _levels(int(prm.k0), kcap):
+    for level, kf in enumerate(_levels(int(prm.k0), kcap)):
+        if defer and level and pending.size:
+            pending = _defer(p, seeds, radius, pending, deferred)
         if pending.size == 0:
             break
         moved: list[np.ndarray] = []
@@ -435,7 +448,24 @@ def _refine(
                 live[a[stop]] = False
                 # seeds that go on keep their new k (and may need the next level)
         pending = np.concatenate(moved) if moved else np.zeros(0, dtype=np.int64)
-    return radius, np.maximum(iters, 1)
+        pending.sort()
+    return radius, np.maximum(iters, 1), deferred
+
+
+def _defer(
+    p: np.ndarray, seeds: np.ndarray, radius: np.ndarray, pending: np.ndarray, deferred: np.ndarray
+) -> np.ndarray:
+    """Mark (in ``deferred``) the pending seeds inside a higher-priority seed's sphere."""
+    cov = np.flatnonzero(~deferred)
+    t = cKDTree(p[seeds[pending]])
+    lists = t.query_ball_point(p[seeds[cov]], radius[cov], return_sorted=False)
+    lens = np.fromiter(map(len, lists), dtype=np.int64, count=cov.size)
+    if lens.sum() == 0:
+        return pending
+    i = np.repeat(cov, lens)
+    j = pending[np.fromiter(chain.from_iterable(lists), dtype=np.int64, count=int(lens.sum()))]
+    deferred[j[i < j]] = True
+    return pending[~deferred[pending]]
 
 
 # ----------------------------------------------------------------- assembly
@@ -613,7 +643,9 @@ def supervoxels(
         else:  # all points at one spot, or a single point: one seed covers them
             cand = unc[:1]
         cpri = np.arange(cand.size)  # candidates are in visiting order
-        r, it = _refine(tree, p, cols, cand, prm)
+        r, it, later = _refine(tree, p, cols, cand, prm, defer=True)
+        keep = np.flatnonzero(~later)
+        cand, cpri, r, it = cand[keep], cpri[keep], r[keep], it[keep]
         acc = _accept(p, cand, cpri, r, covered)
         s, rr, ii = cand[acc], r[acc], it[acc]
         ip, mb = _ball_members(tree, p, s, rr)
@@ -671,7 +703,7 @@ def supervoxels_sequential(
             break
         s = np.array([unc[gen.integers(unc.size)]])
         assert tree is not None
-        r, it = _refine(tree, p, cols, s, prm)
+        r, it, _ = _refine(tree, p, cols, s, prm)
         ip, mb = _ball_members(tree, p, s, r)
         covered[mb] = True
         covered[s] = True
