@@ -42,7 +42,7 @@ class BlockResult:
     points: int
     halo_points: int
     stage_seconds: dict[str, float]
-    max_rss_kb: int
+    max_rss_kb: int  # the worker's peak RSS during this block (VmHWM reset at its start)
     start: float = 0.0
 
 
@@ -216,6 +216,33 @@ def read_block(
 
 
 # -------------------------------------------------------------------- task
+def _reset_peak_rss() -> bool:
+    """Reset this process's peak RSS (``VmHWM``) to its current RSS (Linux >= 4.0)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_kb(reset: bool) -> int:
+    """Peak RSS since the reset (``VmHWM``); without /proc, the lifetime ``ru_maxrss``.
+
+    ``ru_maxrss`` alone would not do: Linux carries it over from the parent across
+    fork + exec, and it never goes down in a long-lived worker.
+    """
+    if reset:
+        try:
+            with open("/proc/self/status") as f:
+                for line in f:
+                    if line.startswith("VmHWM:"):
+                        return int(line.split()[1])
+        except OSError:
+            pass
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+
+
 def run_block(
     block: int,
     store_path: str,
@@ -228,6 +255,7 @@ def run_block(
     """The Dask task: read a block with its halo, run the chain, write results."""
     t0 = time.perf_counter()
     start = time.time()
+    reset = _reset_peak_rss()
     fail = os.environ.get(FAIL_ENV, "")
     if fail and str(block) in fail.split(","):
         raise RuntimeError(f"injected failure in block {block} ({FAIL_ENV})")
@@ -256,7 +284,7 @@ def run_block(
         points=n_core,
         halo_points=int(data["xyz"].shape[0] - n_core),
         stage_seconds=stage_seconds,
-        max_rss_kb=int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss),
+        max_rss_kb=_peak_rss_kb(reset),
         start=start,
     )
     store.write_block(
@@ -350,6 +378,10 @@ def run_graph(
     if res.skipped_blocks:
         say(f"resume: {len(res.skipped_blocks)} blocks already done, {len(todo)} to run")
     names = tuple(s.name for s in stages)
+    # largest blocks first (longest-processing-time order): the workers finish together
+    off = store.offsets()
+    spans = {b: store.grid.block_divisions(b) for b in todo}
+    todo.sort(key=lambda b: (-int(off[spans[b][1]] - off[spans[b][0]]), b))
     progress = _Progress(len(todo), config.graph.progress)
     if todo:
         from distributed import as_completed

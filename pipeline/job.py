@@ -20,6 +20,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import dask
 import numpy as np
 
 from .config import JobConfig
@@ -55,6 +56,22 @@ def _versions() -> dict[str, str]:
     return out
 
 
+# glibc malloc settings of the worker processes. Dask's nanny default
+# (MALLOC_TRIM_THRESHOLD_=65536) hands every freed block back to the OS, so each
+# large numpy temporary of a block task page-faults afresh (about 1 GB/s on a VM):
+# 10-15 % of the super-voxel stage. Arrays below 256 MiB come from the heap and
+# stay mapped; a worker's resident memory then follows its largest block (it is
+# bounded by the block size, benchmarks/README.md).
+WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": 1 << 28, "MALLOC_TRIM_THRESHOLD_": 1 << 30}
+
+
+def worker_environ() -> dict[str, Any]:
+    """Dask config for the worker processes a job starts (their environment)."""
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+    env.update(WORKER_MALLOC)
+    return {"distributed.nanny.pre-spawn-environ": env}
+
+
 @contextmanager
 def dask_client(config: JobConfig, log: Callable[[str], None]) -> Iterator[Any]:
     """A distributed client: on ``[graph] scheduler`` or on a new LocalCluster."""
@@ -77,14 +94,15 @@ def dask_client(config: JobConfig, log: Callable[[str], None]) -> Iterator[Any]:
             client.close()
         return
     n_workers = g.workers or max(1, os.cpu_count() or 1)
-    cluster = LocalCluster(
-        n_workers=n_workers,
-        threads_per_worker=g.threads_per_worker,
-        processes=True,
-        memory_limit=g.memory_limit,
-        dashboard_address=":0",
-        silence_logs=logging.ERROR,
-    )
+    with dask.config.set(worker_environ()):
+        cluster = LocalCluster(
+            n_workers=n_workers,
+            threads_per_worker=g.threads_per_worker,
+            processes=True,
+            memory_limit=g.memory_limit,
+            dashboard_address=":0",
+            silence_logs=logging.ERROR,
+        )
     client = Client(cluster)
     log(f"cluster: local, {n_workers} worker process(es) x {g.threads_per_worker} thread(s)")
     try:

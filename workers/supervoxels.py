@@ -255,7 +255,7 @@ def _prefix_sums(
     cols: np.ndarray,
     seed_idx: np.ndarray,
     kf: int,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cumulative sums over each seed's ``kf`` nearest neighbours (the seed first).
 
     ``cols`` holds the point attributes channel-first: x, y, z and, with
@@ -263,7 +263,8 @@ def _prefix_sums(
     shape (ch, m, kf + 1)): the offset from the seed (3), its products xx, xy,
     xz, yy, yz, zz (6), the distance (1), and with colours R, G, B and their
     squares (6). Entry ``j`` of a seed sums its first ``j + 1`` points (the
-    seed and ``j`` neighbours), so any k <= kf costs one lookup.
+    seed and ``j`` neighbours), so any k <= kf costs one lookup. Also returns
+    the neighbours' distances and indices, (m, kf + 1) each.
     """
     dist, nbr = tree.query(p[seed_idx], k=kf + 1)
     m = seed_idx.size
@@ -286,7 +287,7 @@ def _prefix_sums(
             np.take(cols[3 + j], nbr, out=s[10 + j])
             np.multiply(s[10 + j], s[10 + j], out=s[13 + j])
     np.cumsum(s, axis=2, out=s)
-    return s, dist
+    return s, dist, nbr
 
 
 def _smallest_eigvec(c: tuple[np.ndarray, ...]) -> np.ndarray:
@@ -312,14 +313,16 @@ def _smallest_eigvec(c: tuple[np.ndarray, ...]) -> np.ndarray:
     rr = np.clip(det * inv * inv * inv / 2.0, -1.0, 1.0)
     phi = np.arccos(rr) / 3.0
     l3 = q + 2.0 * pp * np.cos(phi + 2.0 * np.pi / 3.0)  # the smallest
-    r0 = np.stack([xx - l3, xy, xz], axis=1)
-    r1 = np.stack([xy, yy - l3, yz], axis=1)
-    r2 = np.stack([xz, yz, zz - l3], axis=1)
-    c01, c02, c12 = np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)
+    # rows of A - l3 I: (a0, xy, xz), (xy, b1, yz), (xz, yz, c2)
+    a0, b1, c2 = xx - l3, yy - l3, zz - l3
+    c01 = np.stack([xy * yz - xz * b1, xz * xy - a0 * yz, a0 * b1 - xy * xy], axis=1)
+    c02 = np.stack([xy * c2 - xz * yz, xz * xz - a0 * c2, a0 * yz - xy * xz], axis=1)
+    c12 = np.stack([b1 * c2 - yz * yz, yz * xz - xy * c2, xy * yz - b1 * xz], axis=1)
     n01, n02, n12 = (np.einsum("ij,ij->i", v, v) for v in (c01, c02, c12))
-    best = np.where(n01 >= n02, np.where(n01 >= n12, 0, 2), np.where(n02 >= n12, 1, 2))
-    vec = np.where((best == 0)[:, None], c01, np.where((best == 1)[:, None], c02, c12))
-    nrm = np.sqrt(np.maximum(np.maximum(n01, n02), n12))
+    vec = np.where((n01 >= n02)[:, None], c01, c02)
+    nbest = np.maximum(n01, n02)
+    vec = np.where((n12 > nbest)[:, None], c12, vec)
+    nrm = np.sqrt(np.maximum(nbest, n12))
     scale = np.maximum(p2, 1e-300)  # |A - q I|^2: the cross products scale as its square
     bad = ~(nrm > 1e-10 * scale) | ~np.isfinite(nrm)
     out = np.empty((m, 3))
@@ -386,8 +389,8 @@ def _refine(
     prm: SupervoxelParams,
     *,
     defer: bool = False,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Final radius, iterations used and deferral of each seed (eqs 4-1 .. 4-4, batched).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, _Members]:
+    """Final radius, iterations, deferral and members of each seed (eqs 4-1 .. 4-4, batched).
 
     Each seed's neighbours are fetched once per level (2 k0, then x4, up to the
     k threshold) and turned into prefix sums, so an iteration at any k is a
@@ -401,14 +404,19 @@ def _refine(
     uncovered for the next, so no work is spent on its larger neighbourhoods.
     Deferral only shrinks the round's candidate set, which keeps the
     acceptance exact.
+
+    The members (the points within the final radius) come from the last
+    neighbourhood fetched when the radius is below its farthest distance, so
+    most spheres need no ball query (:class:`_Members`).
     """
     n = p.shape[0]
     m = seeds.shape[0]
     radius = np.zeros(m)
     iters = np.zeros(m, dtype=np.int64)
     deferred = np.zeros(m, dtype=bool)
+    members = _Members(m, n)
     if n < 2 or m == 0:
-        return radius, np.ones(m, dtype=np.int64), deferred
+        return radius, np.ones(m, dtype=np.int64), deferred, members
     kcap = min(int(prm.k_threshold), n - 1)
     k = np.full(m, min(max(int(prm.k0), 2), n - 1), dtype=np.int64)
     colour = cols.shape[0] > 3
@@ -423,7 +431,7 @@ def _refine(
         step = max(1, _QUERY_ENTRIES // ((kf + 1) * ch))
         for c0 in range(0, pending.size, step):
             chunk = pending[c0 : c0 + step]
-            s, dist = _prefix_sums(tree, p, cols, seeds[chunk], kf)
+            s, dist, nbr = _prefix_sums(tree, p, cols, seeds[chunk], kf)
             rows = np.arange(chunk.size)
             live = np.ones(chunk.size, dtype=bool)
             while live.any():
@@ -446,10 +454,61 @@ def _refine(
                 radius[g] = r_new
                 k[g] = knew
                 live[a[stop]] = False
+                if stop.any():
+                    members.add(g[stop], r_new[stop], dist[rows[a[stop]]], nbr[rows[a[stop]]])
                 # seeds that go on keep their new k (and may need the next level)
         pending = np.concatenate(moved) if moved else np.zeros(0, dtype=np.int64)
         pending.sort()
-    return radius, np.maximum(iters, 1), deferred
+    return radius, np.maximum(iters, 1), deferred, members
+
+
+class _Members:
+    """Members of spheres taken from their fetched neighbourhoods.
+
+    For a sphere of radius r whose fetched neighbourhood reaches farther than
+    r (or holds every point), the points within r are exactly the fetched ones
+    within r. Others are marked for a ball query.
+    """
+
+    def __init__(self, m: int, n: int) -> None:
+        self.n = n
+        self.count = np.zeros(m, dtype=np.int64)
+        self.known = np.zeros(m, dtype=bool)
+        self._ids: list[np.ndarray] = []
+        self._counts: list[np.ndarray] = []
+        self._flat: list[np.ndarray] = []
+
+    def add(self, ids: np.ndarray, r: np.ndarray, dist: np.ndarray, nbr: np.ndarray) -> None:
+        kf = dist.shape[1] - 1
+        ok = (r < dist[:, kf]) | (kf >= self.n - 1)
+        if not ok.any():
+            return
+        ids, r, dist, nbr = ids[ok], r[ok], dist[ok], nbr[ok]
+        inside = dist <= r[:, None]
+        cnt = inside.sum(axis=1)
+        srt = np.sort(np.where(inside, nbr, self.n), axis=1)
+        flat = srt[np.arange(kf + 1)[None, :] < cnt[:, None]]
+        self.known[ids] = True
+        self.count[ids] = cnt
+        self._ids.append(ids)
+        self._counts.append(cnt)
+        self._flat.append(flat)
+
+    def csr(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """CSR (indptr, members) of the spheres ``ids`` (all known), in that order."""
+        if not self._ids:
+            return np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        all_ids = np.concatenate(self._ids)
+        cnt = np.concatenate(self._counts)
+        flat = np.concatenate(self._flat)
+        start = np.r_[0, np.cumsum(cnt)[:-1]]
+        where = np.full(self.count.shape[0], -1, dtype=np.int64)
+        where[all_ids] = np.arange(all_ids.size)
+        seg = where[ids]
+        c = cnt[seg]
+        indptr = np.r_[0, np.cumsum(c)].astype(np.int64)
+        pos = np.repeat(start[seg] - indptr[:-1], c) + np.arange(int(indptr[-1]))
+        return indptr, flat[pos]
 
 
 def _defer(
@@ -479,6 +538,36 @@ def _ball_members(
     lens = np.fromiter(map(len, lists), dtype=np.int64, count=seeds.size)
     flat = np.fromiter(chain.from_iterable(lists), dtype=np.int64, count=int(lens.sum()))
     return np.r_[0, np.cumsum(lens)].astype(np.int64), flat
+
+
+def _round_members(
+    tree: cKDTree,
+    p: np.ndarray,
+    seeds: np.ndarray,
+    radius: np.ndarray,
+    which: np.ndarray,
+    mem: _Members,
+) -> tuple[np.ndarray, np.ndarray]:
+    """CSR members of a round's accepted spheres: fetched ones, else a ball query."""
+    known = mem.known[which]
+    if known.all():
+        return mem.csr(which)
+    if not known.any():
+        return _ball_members(tree, p, seeds, radius)
+    ip_k, mb_k = mem.csr(which[known])
+    ip_b, mb_b = _ball_members(tree, p, seeds[~known], radius[~known])
+    cnt = np.zeros(seeds.size, dtype=np.int64)
+    cnt[known] = np.diff(ip_k)
+    cnt[~known] = np.diff(ip_b)
+    indptr = np.r_[0, np.cumsum(cnt)].astype(np.int64)
+    out = np.empty(int(indptr[-1]), dtype=np.int64)
+    kpos = np.flatnonzero(known)
+    bpos = np.flatnonzero(~known)
+    dst_k = np.repeat(indptr[kpos] - ip_k[:-1], np.diff(ip_k)) + np.arange(mb_k.size)
+    dst_b = np.repeat(indptr[bpos] - ip_b[:-1], np.diff(ip_b)) + np.arange(mb_b.size)
+    out[dst_k] = mb_k
+    out[dst_b] = mb_b
+    return indptr, out
 
 
 def _accept(
@@ -643,12 +732,11 @@ def supervoxels(
         else:  # all points at one spot, or a single point: one seed covers them
             cand = unc[:1]
         cpri = np.arange(cand.size)  # candidates are in visiting order
-        r, it, later = _refine(tree, p, cols, cand, prm, defer=True)
+        r, it, later, mem = _refine(tree, p, cols, cand, prm, defer=True)
         keep = np.flatnonzero(~later)
-        cand, cpri, r, it = cand[keep], cpri[keep], r[keep], it[keep]
-        acc = _accept(p, cand, cpri, r, covered)
+        acc = keep[_accept(p, cand[keep], cpri[keep], r[keep], covered)]
         s, rr, ii = cand[acc], r[acc], it[acc]
-        ip, mb = _ball_members(tree, p, s, rr)
+        ip, mb = _round_members(tree, p, s, rr, acc, mem)
         covered[mb] = True
         covered[s] = True  # a seed is always in its own sphere
         primary.update(p, s, np.arange(n_sv, n_sv + s.size), ip, mb)
@@ -703,7 +791,7 @@ def supervoxels_sequential(
             break
         s = np.array([unc[gen.integers(unc.size)]])
         assert tree is not None
-        r, it, _ = _refine(tree, p, cols, s, prm)
+        r, it, _, _ = _refine(tree, p, cols, s, prm)
         ip, mb = _ball_members(tree, p, s, r)
         covered[mb] = True
         covered[s] = True
