@@ -57,6 +57,7 @@ __all__ = [
 ]
 
 _CELL_FACTOR = 4.0  # automatic cell side, in median radii
+_TAIL_POINTS = 64  # a round with at most this many uncovered points takes them all
 _QUERY_ENTRIES = 1 << 23  # prefix-sum values per batch of seeds (64 MB of float64)
 
 
@@ -722,14 +723,18 @@ def supervoxels(
             cell = _CELL_FACTOR * float(np.median(np.asarray(dd).reshape(smp.size, -1)[:, -1]))
     lo = p.min(axis=0)
     visit = gen.permutation(np.flatnonzero(el))  # the random visiting order
+    # the last few scattered gaps close in one round instead of several
+    tail = _TAIL_POINTS
     while True:
         unc = visit[~covered[visit]]  # uncovered eligible points, in visiting order
         if unc.size == 0:
             break
         visit = unc
-        if cell > 0 and np.isfinite(cell) and unc.size > 1:
+        if unc.size <= tail:  # the last gaps: every uncovered point is a candidate
+            cand = unc
+        elif cell > 0 and np.isfinite(cell):
             cand = _cell_candidates(p, unc, cell, lo)
-        else:  # all points at one spot, or a single point: one seed covers them
+        else:  # all points at one spot: one seed covers them
             cand = unc[:1]
         cpri = np.arange(cand.size)  # candidates are in visiting order
         r, it, later, mem = _refine(tree, p, cols, cand, prm, defer=True)
