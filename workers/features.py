@@ -37,6 +37,7 @@ __all__ = [
     "feature_matrix",
     "local_ground",
     "point_features",
+    "region_features",
 ]
 
 _PGEOF_EPS = 1e-3  # pgeof's stabiliser in linearity/scattering (include/pca.hpp)
@@ -334,3 +335,57 @@ def feature_matrix(
     mat = np.stack(cols, axis=1) if cols else np.zeros((n, 0))
     mat = np.where(np.isfinite(mat), mat, 0.0).astype(np.float32)
     return mat, names
+
+
+def region_features(
+    xyz: np.ndarray,
+    indptr: np.ndarray,
+    members: np.ndarray,
+    centres: np.ndarray,
+    radius: np.ndarray,
+    *,
+    ground_z: np.ndarray,
+    nrgb: np.ndarray | None = None,
+    intensity: np.ndarray | None = None,
+) -> tuple[np.ndarray, list[str]]:
+    """The classifier's feature matrix of support regions (super-voxels or k-NN regions).
+
+    Each region is the CSR list ``members[indptr[r]:indptr[r + 1]]`` of points
+    of ``xyz`` around ``centres[r]`` with size ``radius[r]``: its region
+    covariance (3.2) gives the normalised and plain saliency (eqs 3-1, 3-2)
+    and the TLS normal (eq 3-3, ``abs_nz``); ``height`` is the centre's height
+    above ``ground_z`` (m); with colours the members' mean normalised RGB
+    (eq 2-3), with intensity their mean; then ``log_radius`` and
+    ``log_count`` (the adaptive scale of ch. 4 is itself a feature).
+
+    Returns
+    -------
+    (matrix, names) as :func:`feature_matrix`: float32, finite everywhere.
+    """
+    from .covariance import region_covariance
+
+    c = np.asarray(centres, dtype=np.float64)
+    r = np.asarray(radius, dtype=np.float64)
+    ip = np.asarray(indptr, dtype=np.int64)
+    mb = np.asarray(members, dtype=np.int64)
+    nb = Neighbourhoods(ip, mb, r)
+    rc = region_covariance(xyz, neighbourhoods=nb, centres=c)
+    ef = EigenFeatures(rc.eigenvalues, rc.normals, r, normalised_saliency(rc.eigenvalues, r))
+    counts = np.diff(ip)
+    owner = np.repeat(np.arange(c.shape[0]), counts)
+    safe = np.maximum(counts, 1)[:, None]
+
+    def mean_of(v: np.ndarray) -> np.ndarray:
+        v2 = np.asarray(v, dtype=np.float64).reshape(v.shape[0], -1)
+        out = np.zeros((c.shape[0], v2.shape[1]))
+        np.add.at(out, owner, v2[mb])
+        return out / safe
+
+    mat, names = feature_matrix(
+        features=ef,
+        height=c[:, 2] - np.asarray(ground_z, dtype=np.float64),
+        nrgb=None if nrgb is None else mean_of(nrgb),
+        intensity=None if intensity is None else mean_of(intensity)[:, 0],
+    )
+    extra = np.c_[np.log(np.maximum(r, 1e-6)), np.log(np.maximum(counts, 1))].astype(np.float32)
+    return np.c_[mat, extra], [*names, "log_radius", "log_count"]

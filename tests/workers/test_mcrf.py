@@ -1,0 +1,165 @@
+"""Pairwise CRFs of the mCRF (thesis ch. 5, eqs 5-6 .. 5-12): BP, training, graphs."""
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import approx_fprime
+
+import workers.mcrf as M
+from workers.errors import ParameterError, ShapeError
+from workers.features import region_features
+from workers.neighbours import knn
+
+
+def _brute_marginals(phi, edges, th):
+    n, C = phi.shape
+    P = np.zeros([C] * n)
+    for lab in itertools.product(range(C), repeat=n):
+        s = sum(phi[i, lab[i]] for i in range(n))
+        s += sum(th[k, lab[a], lab[b]] for k, (a, b) in enumerate(edges))
+        P[lab] = np.exp(s)
+    P /= P.sum()
+    return np.array([P.sum(axis=tuple(j for j in range(n) if j != i)) for i in range(n)])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(2, 6), st.integers(2, 3), st.integers(0, 2**31))
+def test_bp_is_exact_on_trees(n, C, seed):
+    rng = np.random.default_rng(seed)
+    parent = [int(rng.integers(0, i)) for i in range(1, n)]
+    edges = np.array([[p, i] for i, p in zip(range(1, n), parent, strict=True)])
+    phi = rng.normal(size=(n, C))
+    th = rng.normal(size=(n - 1, C, C))
+    b, be, sweeps = M.loopy_bp(phi, edges, th, iterations=200, damping=0.0, tol=1e-13)
+    np.testing.assert_allclose(b, _brute_marginals(phi, edges, th), atol=1e-9)
+    np.testing.assert_allclose(be.sum(axis=(1, 2)), 1.0)
+    np.testing.assert_allclose(be.sum(axis=2), b[edges[:, 0]], atol=1e-9)  # consistent
+    assert sweeps < 200
+
+
+def test_bp_on_a_loop_is_close_and_damped_bp_converges():
+    rng = np.random.default_rng(1)
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 0]])
+    phi = rng.normal(size=(4, 2))
+    th = 0.3 * rng.normal(size=(4, 2, 2))
+    b, _, sweeps = M.loopy_bp(phi, edges, th, iterations=500, damping=0.5, tol=1e-12)
+    assert sweeps < 500
+    assert np.abs(b - _brute_marginals(phi, edges, th)).max() < 0.02  # weak coupling
+
+
+@pytest.mark.parametrize("training", ["pl", "bp"])
+def test_gradients_match_finite_differences(training):
+    rng = np.random.default_rng(0)
+    n, D, C = 25, 3, 3
+    X = rng.normal(size=(n, D))
+    y = rng.integers(0, C, n)
+    e = M.knn_edges(rng.normal(size=(n, 3)), 3)
+    F = M.edge_features(X, e)
+    prm = M.CRFParams(training=training, bp_iterations=300, bp_tol=1e-12, bp_damping=0.3)
+    theta = 0.3 * rng.normal(size=C * (D + 1) + C * C * F.shape[1])
+
+    def f(t):
+        return M._objective(t, X, y, e, F, C, prm, True)[0]
+
+    num = approx_fprime(theta, f, 1e-6)
+    ana = M._objective(theta, X, y, e, F, C, prm, True)[1]
+    assert np.abs(num - ana).max() / np.abs(num).max() < 1e-4
+
+
+def test_logistic_regression_separates_and_crf_smooths_labels():
+    rng = np.random.default_rng(3)
+    # a chain of 200 nodes in 2 runs of labels, the feature a noisy hint of the label
+    y = np.r_[np.zeros(100, int), np.ones(100, int)]
+    X = (y + rng.normal(0, 0.9, 200))[:, None]
+    e = np.c_[np.arange(199), np.arange(1, 200)]
+    F = M.edge_features(X, e)
+    w_lr, info = M.fit_crf(X, y, e[:0], F[:0], 2, with_edges=False)
+    assert info["success"] and w_lr.edge.shape == (2, 2, 0)
+    acc_lr = (M.crf_marginals(w_lr, X, e[:0], F[:0]).argmax(1) == y).mean()
+    w, _ = M.fit_crf(X, y, e, F, 2)
+    assert w.edge[0, 0, 0] > w.edge[0, 1, 0]  # neighbours agree
+    np.testing.assert_allclose(w.edge, w.edge.transpose(1, 0, 2))
+    acc_crf = (M.crf_marginals(w, X, e, F).argmax(1) == y).mean()
+    assert acc_lr > 0.65 and acc_crf > acc_lr + 0.1
+
+
+def test_bp_training_agrees_with_pseudo_likelihood_on_a_tree():
+    rng = np.random.default_rng(4)
+    y = np.r_[np.zeros(60, int), np.ones(60, int)]
+    X = (y + rng.normal(0, 1.0, 120))[:, None]
+    e = np.c_[np.arange(119), np.arange(1, 120)]
+    F = M.edge_features(X, e)
+    w_pl, _ = M.fit_crf(X, y, e, F, 2, params=M.CRFParams(training="pl"))
+    w_bp, _ = M.fit_crf(X, y, e, F, 2, params=M.CRFParams(training="bp", bp_iterations=200))
+    a_pl = (M.crf_marginals(w_pl, X, e, F).argmax(1) == y).mean()
+    a_bp = (M.crf_marginals(w_bp, X, e, F).argmax(1) == y).mean()
+    assert abs(a_pl - a_bp) < 0.1 and min(a_pl, a_bp) > 0.8
+
+
+def test_knn_edges_and_local_graph():
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=(50, 3))
+    e = M.knn_edges(c, 4)
+    assert (e[:, 0] < e[:, 1]).all() and np.unique(e, axis=0).shape == e.shape
+    deg = np.bincount(e.reshape(-1), minlength=50)
+    assert deg.min() >= 4
+    assert M.knn_edges(c[:1], 4).shape == (0, 2) and M.knn_edges(c, 0).shape == (0, 2)
+    with pytest.raises(ParameterError):
+        M.knn_edges(c, -1)
+    # super-voxels 0..2 with 6, 2 and 1 members; seeds are members
+    indptr = np.array([0, 6, 8, 9])
+    members = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8])
+    seeds = np.array([2, 7, 8])
+    g = M.local_graph(seeds, indptr, members, 4, np.random.default_rng(0))
+    np.testing.assert_array_equal(g.points[:3], seeds)
+    np.testing.assert_array_equal(g.mid, [0, 1, 2])
+    drawn = g.points[3:]
+    assert np.bincount(g.supervoxel[3:], minlength=3).tolist() == [4, 1, 0]
+    assert set(drawn[g.supervoxel[3:] == 0]) <= {0, 1, 3, 4, 5} and 6 in drawn
+    assert (g.edges[:, 0] == g.supervoxel[g.edges[:, 1]]).all()
+
+
+def test_point_labels_take_the_product_of_their_supervoxels():
+    P = np.array([[0.9, 0.1], [0.4, 0.6], [0.2, 0.8]])
+    indptr = np.array([0, 2, 4, 5])
+    members = np.array([0, 1, 1, 2, 3])
+    lab, conf = M.point_labels(P, indptr, members, 5)
+    # point 1 is in super-voxels 0 and 1: 0.9*0.4 = 0.36 > 0.1*0.6 = 0.06
+    assert lab.tolist() == [0, 0, 1, 1, -1]
+    assert conf[1] == pytest.approx(0.36 / 0.42) and conf[4] == 0.0
+
+
+def test_params_and_inputs_are_checked():
+    with pytest.raises(ParameterError, match="training"):
+        M.CRFParams(training="ml")
+    with pytest.raises(ParameterError, match="prior_sigma"):
+        M.CRFParams(prior_sigma=0)
+    with pytest.raises(ParameterError, match="model"):
+        M.MCRFParams(model="svm")
+    p = M.MCRFParams(model="local", neighbours=3, crf=M.CRFParams(training="bp"))
+    assert M.MCRFParams.from_dict(p.to_dict()) == p
+    X = np.zeros((3, 2))
+    e = np.array([[0, 5]])
+    with pytest.raises(ShapeError, match="outside"):
+        M.fit_crf(X, np.array([0, 1, 0]), e, M.edge_features(np.zeros((6, 2)), e), 2)
+    with pytest.raises(ShapeError, match="non-finite"):
+        M.fit_crf(np.full((3, 2), np.nan), np.array([0, 1, 0]), e[:0], np.zeros((0, 3)), 2)
+    with pytest.raises(ShapeError, match="labels must lie"):
+        M.fit_crf(X, np.array([0, 1, 2]), e[:0], np.zeros((0, 3)), 2)
+
+
+def test_region_features_are_finite_and_named():
+    rng = np.random.default_rng(0)
+    xyz = np.r_[np.c_[rng.uniform(0, 5, (300, 2)), np.zeros(300)], rng.normal(2, 1, (100, 3))]
+    nb = knn(xyz, k=10)
+    mat, names = region_features(
+        xyz, nb.indptr, nb.indices, xyz, nb.radius, ground_z=np.zeros(400),
+        nrgb=np.full((400, 3), 1 / 3),
+    )  # fmt: skip
+    assert mat.shape == (400, len(names)) and np.isfinite(mat).all()
+    assert names[-2:] == ["log_radius", "log_count"] and "abs_nz" in names and "nr" in names
+    nz = mat[:, names.index("abs_nz")]
+    assert np.median(nz[:300]) > 0.99  # the plane's normal is vertical

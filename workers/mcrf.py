@@ -1,0 +1,567 @@
+"""Pairwise CRFs of the multi-scale CRF (thesis ch. 5, eqs 5-6 .. 5-12).
+
+Each of the thesis's two models, the local one P_l (a super-voxel's mid-point
+and m points drawn inside it, joined by local edges) and the regional one P_r
+(super-voxels joined to their l nearest super-voxels), is a pairwise CRF
+
+    P(c | x) = 1/Z prod_i phi(c_i, x_i) prod_(i,j) psi(c_i, c_j, x_i, x_j)
+
+with node potentials phi = exp(w_c . [x_i, 1]), a multinomial logistic
+regression (eq 5-9), and edge potentials psi = exp(lambda_(c_i, c_j) . f_ij)
+(eqs 5-7, 5-8), one weight vector per label pair (symmetric), where
+f_ij = [1, |x_i - x_j|] is the edge's feature-difference vector. The combined
+model is P(c | x, s) = P_l(c | x) P_r(c | s) (eq 5-6); a point in several
+super-voxels takes argmax_c prod_v P_v(c) (eq 5-12, :func:`point_labels`).
+
+Training (eq 5-10) maximises the log-likelihood with a Gaussian prior on the
+weights, sum log P - ||w||^2 / (2 sigma^2), with L-BFGS (the thesis used
+scaled conjugate gradients). Two likelihoods are available:
+
+* ``"pl"`` (default): the pseudo-likelihood, sum_i log P(y_i | y_N(i), x), exact
+  and convex (Besag 1975);
+* ``"bp"``: the likelihood with log Z and its gradient from loopy belief
+  propagation (the Bethe approximation): the gradient is the data's feature
+  counts minus the BP marginals' expected counts.
+
+Inference (eq 5-11): loopy belief propagation in the log domain, vectorised
+over directed edges, with damping; marginals are the node beliefs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import ParameterError, ShapeError
+
+__all__ = [
+    "CRFParams",
+    "CRFWeights",
+    "crf_marginals",
+    "edge_features",
+    "fit_crf",
+    "knn_edges",
+    "loopy_bp",
+    "point_labels",
+]
+
+
+@dataclass(frozen=True)
+class CRFParams:
+    """Training and inference settings of a pairwise CRF.
+
+    prior_sigma : float, > 0, default 1.0
+        Standard deviation of the Gaussian prior on every weight (eq 5-10).
+    training : {"pl", "bp"}, default "pl"
+        Pseudo-likelihood or the BP (Bethe) likelihood (module notes).
+    max_iter : int, 1..10000, default 300
+        L-BFGS iterations.
+    bp_iterations : int, 1..1000, default 30
+        Loopy BP sweeps (all messages at once).
+    bp_damping : float, [0, 1), default 0.5
+        Share of the old message kept at each sweep (log domain).
+    bp_tol : float, > 0, default 1e-4
+        BP stops when no message changes by more than this (log units).
+    """
+
+    prior_sigma: float = 1.0
+    training: str = "pl"
+    max_iter: int = 300
+    bp_iterations: int = 30
+    bp_damping: float = 0.5
+    bp_tol: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.prior_sigma) and self.prior_sigma > 0):
+            raise ParameterError(f"prior_sigma={self.prior_sigma!r} must be > 0")
+        if self.training not in ("pl", "bp"):
+            raise ParameterError(f"training={self.training!r}; valid: 'pl' or 'bp'")
+        for name, lo, hi in (("max_iter", 1, 10000), ("bp_iterations", 1, 1000)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or not lo <= v <= hi:
+                raise ParameterError(f"{name}={v!r} must be an integer in {lo}..{hi}")
+        if not (0 <= self.bp_damping < 1):
+            raise ParameterError(f"bp_damping={self.bp_damping!r} must be in [0, 1)")
+        if not (np.isfinite(self.bp_tol) and self.bp_tol > 0):
+            raise ParameterError(f"bp_tol={self.bp_tol!r} must be > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CRFParams:
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ParameterError(f"unknown CRFParams keys {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class CRFWeights:
+    """Weights of a pairwise CRF.
+
+    Attributes
+    ----------
+    node : (C, D + 1) float64
+        Logistic-regression weights and bias (last column) of each class.
+    edge : (C, C, F) float64 or (C, C, 0)
+        Symmetric edge weights (``edge[a, b] == edge[b, a]``); F = D + 1 edge
+        features, or 0 for a model without edges (logistic regression).
+    """
+
+    node: np.ndarray
+    edge: np.ndarray
+
+    @property
+    def n_classes(self) -> int:
+        return int(self.node.shape[0])
+
+    def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
+        return {f"{prefix}node": self.node, f"{prefix}edge": self.edge}
+
+    @classmethod
+    def from_arrays(cls, arrays: Any, prefix: str) -> CRFWeights:
+        return cls(
+            np.asarray(arrays[f"{prefix}node"], dtype=np.float64),
+            np.asarray(arrays[f"{prefix}edge"], dtype=np.float64),
+        )
+
+
+# ------------------------------------------------------------------ graph
+def knn_edges(centres: np.ndarray, k: int) -> np.ndarray:
+    """Undirected edges (E, 2), i < j, from each node to its ``k`` nearest nodes."""
+    c = np.asarray(centres, dtype=np.float64)
+    if c.ndim != 2 or c.shape[1] != 3:
+        raise ShapeError(f"centres must have shape (n, 3), got {c.shape}")
+    n = c.shape[0]
+    if int(k) != k or k < 0:
+        raise ParameterError(f"k={k!r} must be an integer >= 0")
+    if n < 2 or k == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    k = min(int(k), n - 1)
+    _, nb = cKDTree(c).query(c, k=k + 1)
+    nb = np.asarray(nb).reshape(n, k + 1)[:, 1:]
+    i = np.repeat(np.arange(n), k)
+    j = nb.reshape(-1)
+    e = np.sort(np.c_[i, j], axis=1)
+    e = e[e[:, 0] != e[:, 1]]  # duplicates of a point can be their own neighbours
+    return np.unique(e, axis=0).astype(np.int64)
+
+
+def edge_features(x: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """f_ij = [1, |x_i - x_j|] (eqs 5-7, 5-8): (E, D + 1) float64."""
+    X = np.asarray(x, dtype=np.float64)
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    return np.c_[np.ones(e.shape[0]), np.abs(X[e[:, 0]] - X[e[:, 1]])]
+
+
+def _check(x: np.ndarray, edges: np.ndarray, fe: np.ndarray) -> tuple[np.ndarray, ...]:
+    X = np.asarray(x, dtype=np.float64)
+    if X.ndim != 2:
+        raise ShapeError(f"features must be 2-D (n, D), got {X.shape}")
+    if not np.isfinite(X).all():
+        raise ShapeError("features hold non-finite values")
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    F = np.asarray(fe, dtype=np.float64)
+    F = F.reshape(e.shape[0], F.shape[-1] if F.ndim == 2 else X.shape[1] + 1)
+    if e.size and (e.min() < 0 or e.max() >= X.shape[0]):
+        raise ShapeError(f"edges index nodes outside 0..{X.shape[0] - 1}")
+    return X, e, F
+
+
+def _lse(a: np.ndarray, axis: int) -> np.ndarray:
+    m = a.max(axis=axis, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    return np.squeeze(m, axis=axis) + np.log(np.exp(a - m).sum(axis=axis))
+
+
+def _scores(w: CRFWeights, X: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    node = X @ w.node[:, :-1].T + w.node[:, -1]
+    if w.edge.shape[2] == 0 or F.shape[0] == 0:
+        return node, np.zeros((F.shape[0], w.n_classes, w.n_classes))
+    return node, np.einsum("ef,abf->eab", F, w.edge)
+
+
+# --------------------------------------------------------------------- BP
+def loopy_bp(
+    node_log: np.ndarray,
+    edges: np.ndarray,
+    edge_log: np.ndarray,
+    *,
+    iterations: int = 30,
+    damping: float = 0.5,
+    tol: float = 1e-4,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Sum-product loopy belief propagation in the log domain (eq 5-11).
+
+    Parameters
+    ----------
+    node_log : (n, C) float array
+        Log node potentials.
+    edges : (E, 2) int array
+    edge_log : (E, C, C) float array
+        Log edge potentials, ``edge_log[e, a, b]`` for labels a at edges[e, 0]
+        and b at edges[e, 1].
+    iterations, damping, tol
+        See :class:`CRFParams`.
+
+    Returns
+    -------
+    beliefs : (n, C) float64
+        Node marginals (rows sum to 1).
+    edge_beliefs : (E, C, C) float64
+        Pairwise marginals.
+    sweeps : int
+        Sweeps run (``iterations`` when it did not converge).
+    """
+    phi = np.asarray(node_log, dtype=np.float64)
+    n, C = phi.shape
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    th = np.asarray(edge_log, dtype=np.float64).reshape(e.shape[0], C, C)
+    E = e.shape[0]
+    src = np.r_[e[:, 0], e[:, 1]]  # directed edges: 0..E-1 are i->j, E..2E-1 are j->i
+    dst = np.r_[e[:, 1], e[:, 0]]
+    th_d = np.concatenate([th, th.transpose(0, 2, 1)])  # [d, label at src, label at dst]
+    rev = np.r_[np.arange(E, 2 * E), np.arange(E)]
+    msg = np.zeros((2 * E, C))
+    sweeps = 0
+    for sweeps in range(1, iterations + 1):  # noqa: B007 (the count is returned)
+        inc = np.zeros((n, C))
+        np.add.at(inc, dst, msg)
+        cav = (phi + inc)[src] - msg[rev]  # belief at src without dst's message
+        new = _lse(cav[:, :, None] + th_d, axis=1)
+        new -= _lse(new, axis=1)[:, None]
+        new = damping * msg + (1.0 - damping) * new
+        delta = float(np.abs(new - msg).max()) if new.size else 0.0
+        msg = new
+        if delta < tol:
+            break
+    inc = np.zeros((n, C))
+    np.add.at(inc, dst, msg)
+    lb = phi + inc
+    lb -= _lse(lb, axis=1)[:, None]
+    b = np.exp(lb)
+    if E:
+        ci = (phi + inc)[e[:, 0]] - msg[E:]  # i without j's message (j->i is E + e)
+        cj = (phi + inc)[e[:, 1]] - msg[:E]
+        le = th + ci[:, :, None] + cj[:, None, :]
+        le -= _lse(le.reshape(E, -1), axis=1)[:, None, None]
+        be = np.exp(le)
+    else:
+        be = np.zeros((0, C, C))
+    return b, be, sweeps
+
+
+def crf_marginals(
+    w: CRFWeights,
+    x: np.ndarray,
+    edges: np.ndarray,
+    fe: np.ndarray,
+    params: CRFParams | None = None,
+) -> np.ndarray:
+    """Node marginals (n, C) of the CRF by loopy BP (softmax when there are no edges)."""
+    prm = params or CRFParams()
+    X, e, F = _check(x, edges, fe)
+    node, th = _scores(w, X, F)
+    if e.shape[0] == 0 or w.edge.shape[2] == 0:
+        return np.exp(node - _lse(node, axis=1)[:, None])
+    b, _, _ = loopy_bp(
+        node, e, th, iterations=prm.bp_iterations, damping=prm.bp_damping, tol=prm.bp_tol
+    )
+    return b
+
+
+# --------------------------------------------------------------- training
+def _unpack(theta: np.ndarray, C: int, D1: int, F: int) -> CRFWeights:
+    node = theta[: C * D1].reshape(C, D1)
+    lam = theta[C * D1 :].reshape(C, C, F)
+    return CRFWeights(node, 0.5 * (lam + lam.transpose(1, 0, 2)))
+
+
+def _objective(
+    theta: np.ndarray,
+    X: np.ndarray,
+    y: np.ndarray,
+    e: np.ndarray,
+    F: np.ndarray,
+    C: int,
+    prm: CRFParams,
+    with_edges: bool,
+) -> tuple[float, np.ndarray]:
+    n, D = X.shape
+    D1 = D + 1
+    Fd = F.shape[1] if with_edges else 0
+    w = _unpack(theta, C, D1, Fd)
+    X1 = np.c_[X, np.ones(n)]
+    node, th = _scores(w, X, F if with_edges else F[:, :0])
+    Y = np.eye(C)[y]
+    g_node = np.zeros((C, D1))
+    g_edge = np.zeros((C, C, Fd))
+    if not with_edges or e.shape[0] == 0 or prm.training == "pl":
+        s = node.copy()
+        if with_edges and e.shape[0]:
+            # P(y_i | y_j for j in N(i)): add theta_e(c, y_j) over the node's edges
+            np.add.at(s, e[:, 0], th[np.arange(e.shape[0]), :, y[e[:, 1]]])
+            np.add.at(s, e[:, 1], th[np.arange(e.shape[0]), y[e[:, 0]], :])
+        lz = _lse(s, axis=1)
+        ll = float(np.sum(s[np.arange(n), y] - lz))
+        r = Y - np.exp(s - lz[:, None])  # d ll / d s
+        g_node = r.T @ X1
+        if with_edges and e.shape[0]:
+            # d ll / d edge[a, b, f] = sum over directed (i, j): r_i[a] 1[y_j = b] F_e[f]
+            ii = np.r_[e[:, 0], e[:, 1]]
+            jj = np.r_[e[:, 1], e[:, 0]]
+            Fe2 = np.r_[F, F]
+            for lab in range(C):
+                sel = y[jj] == lab
+                if sel.any():
+                    g_edge[:, lab, :] = r[ii[sel]].T @ Fe2[sel]
+    else:  # Bethe likelihood: log Z from the BP beliefs at their fixed point
+        b, be, _ = loopy_bp(
+            node, e, th, iterations=prm.bp_iterations, damping=prm.bp_damping, tol=prm.bp_tol
+        )
+        E = e.shape[0]
+        deg = np.bincount(e.reshape(-1), minlength=n)
+        tiny = 1e-300
+        u = -np.sum(be * th) - np.sum(b * node)
+        h = -np.sum(be * np.log(be + tiny)) + np.sum((deg - 1)[:, None] * b * np.log(b + tiny))
+        logz = -(u - h)
+        data = float(
+            np.sum(node[np.arange(n), y]) + np.sum(th[np.arange(E), y[e[:, 0]], y[e[:, 1]]])
+        )
+        ll = data - logz
+        g_node = (Y - b).T @ X1
+        emp = np.zeros((E, C, C))
+        emp[np.arange(E), y[e[:, 0]], y[e[:, 1]]] = 1.0
+        g_edge = np.einsum("eab,ef->abf", emp - be, F)
+    g_edge = 0.5 * (g_edge + g_edge.transpose(1, 0, 2))  # the symmetric tie
+    var = prm.prior_sigma**2
+    loss = -ll + 0.5 * float(theta @ theta) / var
+    grad = -np.r_[g_node.reshape(-1), g_edge.reshape(-1)] + theta / var
+    return loss / max(n, 1), grad / max(n, 1)
+
+
+def fit_crf(
+    x: np.ndarray,
+    y: np.ndarray,
+    edges: np.ndarray,
+    fe: np.ndarray,
+    n_classes: int,
+    *,
+    params: CRFParams | None = None,
+    with_edges: bool = True,
+) -> tuple[CRFWeights, dict[str, Any]]:
+    """Fit a pairwise CRF (or, ``with_edges=False``, a logistic regression) by eq 5-10.
+
+    Parameters
+    ----------
+    x : (n, D) float array
+        Node features (standardise them first: the prior is isotropic).
+    y : (n,) int array in 0..n_classes-1
+        Training labels (no unlabelled nodes: drop them and their edges).
+    edges : (E, 2) int array
+    fe : (E, F) float array
+        Edge features (:func:`edge_features`).
+    n_classes : int, >= 2
+    params : CRFParams, optional
+    with_edges : bool, default True
+
+    Returns
+    -------
+    (CRFWeights, info) with ``info`` = L-BFGS iterations, final loss, success flag.
+    """
+    from scipy.optimize import minimize
+
+    prm = params or CRFParams()
+    X, e, F = _check(x, edges, fe)
+    yy = np.asarray(y)
+    C = int(n_classes)
+    if C < 2:
+        raise ParameterError(f"n_classes={n_classes!r} must be >= 2")
+    if yy.shape != (X.shape[0],) or yy.dtype.kind not in "iu":
+        raise ShapeError(f"y must be a ({X.shape[0]},) integer array, got {yy.shape} {yy.dtype}")
+    if yy.size and (yy.min() < 0 or yy.max() >= C):
+        raise ShapeError(f"labels must lie in 0..{C - 1}, got {yy.min()}..{yy.max()}")
+    if X.shape[0] == 0:
+        raise ShapeError("fit_crf needs at least one labelled node")
+    yy = yy.astype(np.int64)
+    D1 = X.shape[1] + 1
+    Fd = F.shape[1] if with_edges else 0
+    theta0 = np.zeros(C * D1 + C * C * Fd)
+    res = minimize(
+        _objective,
+        theta0,
+        args=(X, yy, e, F, C, prm, with_edges),
+        jac=True,
+        method="L-BFGS-B",
+        options={"maxiter": prm.max_iter},
+    )
+    w = _unpack(res.x, C, D1, Fd)
+    return w, {"iterations": int(res.nit), "loss": float(res.fun), "success": bool(res.success)}
+
+
+# ----------------------------------------------------------------- points
+def point_labels(
+    marginals: np.ndarray, indptr: np.ndarray, members: np.ndarray, n_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq 5-12: each point's argmax_c prod_v P_v(c) over the super-voxels v holding it.
+
+    Parameters
+    ----------
+    marginals : (m, C) float array
+        Class marginals of the m super-voxels.
+    indptr, members : CSR membership (super-voxel s holds members[indptr[s]:indptr[s+1]])
+    n_points : int
+
+    Returns
+    -------
+    label : (n_points,) int64
+        Class index; -1 for points in no super-voxel.
+    confidence : (n_points,) float32
+        The normalised product at the chosen class (0 for points in none).
+    """
+    P = np.asarray(marginals, dtype=np.float64)
+    m, C = P.shape
+    owner = np.repeat(np.arange(m), np.diff(indptr))
+    logp = np.log(np.clip(P, 1e-300, None))
+    acc = np.zeros((n_points, C))
+    np.add.at(acc, np.asarray(members, dtype=np.int64), logp[owner])
+    has = np.bincount(np.asarray(members, dtype=np.int64), minlength=n_points) > 0
+    acc -= acc.max(axis=1, keepdims=True)
+    prob = np.exp(acc)
+    prob /= prob.sum(axis=1, keepdims=True)
+    label = np.where(has, prob.argmax(axis=1), -1).astype(np.int64)
+    conf = np.where(has, prob.max(axis=1), 0.0).astype(np.float32)
+    return label, conf
+
+
+# ------------------------------------------------------------- multi-scale
+MODELS = ("mcrf", "local", "regional", "lr")
+
+
+@dataclass(frozen=True)
+class MCRFParams:
+    """The multi-scale CRF (eq 5-6) and its baselines.
+
+    model : {"mcrf", "local", "regional", "lr"}, default "mcrf"
+        ``mcrf`` = P_l x P_r; ``local`` = the local CRF alone (no regional
+        edges); ``regional`` = the regional CRF alone; ``lr`` = logistic
+        regression on the super-voxel features (node potentials only).
+    neighbours : int, 0..32, default 4
+        Regional edges: each super-voxel to its l nearest super-voxels (the
+        thesis's l = 4).
+    m : int, 0..64, default 4
+        Local edges: the mid-point (seed) to m points drawn at random inside the
+        super-voxel (thesis: 4).
+    crf : CRFParams
+    """
+
+    model: str = "mcrf"
+    neighbours: int = 4
+    m: int = 4
+    crf: CRFParams = CRFParams()
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ParameterError(f"model={self.model!r}; valid: {list(MODELS)}")
+        for name, hi in (("neighbours", 32), ("m", 64)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or not 0 <= v <= hi:
+                raise ParameterError(f"{name}={v!r} must be an integer in 0..{hi}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["crf"] = self.crf.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> MCRFParams:
+        d = dict(d)
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ParameterError(f"unknown MCRFParams keys {sorted(unknown)}")
+        if "crf" in d and not isinstance(d["crf"], CRFParams):
+            d["crf"] = CRFParams.from_dict(dict(d["crf"]))
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class LocalGraph:
+    """The local model's graph (thesis 5.3): per super-voxel its mid-point and m points.
+
+    Attributes
+    ----------
+    points : (q,) int64
+        The point behind each local node.
+    supervoxel : (q,) int64
+        The super-voxel of each node.
+    mid : (m_sv,) int64
+        The node of each super-voxel's mid-point (its seed).
+    edges : (E, 2) int64
+        Mid-point node to each drawn node of the same super-voxel.
+    """
+
+    points: np.ndarray
+    supervoxel: np.ndarray
+    mid: np.ndarray
+    edges: np.ndarray
+
+
+def local_graph(
+    seeds: np.ndarray,
+    indptr: np.ndarray,
+    members: np.ndarray,
+    m: int,
+    rng: np.random.Generator,
+) -> LocalGraph:
+    """Draw m members (not the seed, without replacement) of every super-voxel."""
+    seeds = np.asarray(seeds, dtype=np.int64)
+    ip = np.asarray(indptr, dtype=np.int64)
+    mb = np.asarray(members, dtype=np.int64)
+    n_sv = seeds.size
+    counts = np.diff(ip)
+    owner = np.repeat(np.arange(n_sv), counts)
+    others = mb != seeds[owner]
+    key = rng.random(mb.size)
+    key[~others] = 2.0  # the seed never drawn
+    order = np.lexsort((key, owner))
+    rank = np.empty(mb.size, dtype=np.int64)
+    rank[order] = np.arange(mb.size) - np.repeat(ip[:-1], counts)[order]
+    take = others & (rank < m)
+    d_sv, d_pt = owner[take], mb[take]
+    o = np.argsort(d_sv, kind="stable")
+    d_sv, d_pt = d_sv[o], d_pt[o]
+    points = np.r_[seeds, d_pt]
+    sv_of = np.r_[np.arange(n_sv), d_sv]
+    mid = np.arange(n_sv, dtype=np.int64)
+    edges = np.c_[d_sv, n_sv + np.arange(d_pt.size)].astype(np.int64)
+    return LocalGraph(points.astype(np.int64), sv_of.astype(np.int64), mid, edges)
+
+
+def standardise(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """(x - mean) / std, finite (features the training never saw vary become 0)."""
+    z = (np.asarray(x, dtype=np.float64) - mean) / std
+    return np.where(np.isfinite(z), z, 0.0)
+
+
+def fit_standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    X = np.asarray(x, dtype=np.float64)
+    mean = X.mean(axis=0) if X.shape[0] else np.zeros(X.shape[1])
+    std = X.std(axis=0) if X.shape[0] else np.ones(X.shape[1])
+    return mean, np.where(std > 1e-12, std, 1.0)
+
+
+def combine(p_local: np.ndarray | None, p_regional: np.ndarray | None) -> np.ndarray:
+    """Eq 5-6: P(c | x, s) proportional to P_l(c | x) P_r(c | s), per super-voxel."""
+    if p_local is None and p_regional is None:
+        raise ParameterError("combine needs at least one of the two models")
+    if p_local is None:
+        assert p_regional is not None
+        return p_regional
+    if p_regional is None:
+        return p_local
+    p = np.clip(p_local, 1e-300, None) * np.clip(p_regional, 1e-300, None)
+    return p / p.sum(axis=1, keepdims=True)
