@@ -314,7 +314,7 @@ def _probe_child(store_path: str, block: int, cfg_json: str) -> dict[str, Any]:
     base = _hwm_reset()
     r = run_block(
         block, store_path, tuple(s.name for s in stages), cfg.grid.halo, cfg.seed, chain,
-        stage_params(cfg),
+        stage_params(cfg, store.fields),
     )  # fmt: skip
     peak = _hwm()
     return {

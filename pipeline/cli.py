@@ -5,6 +5,7 @@
     urbanmodel demo --out DIR [--points N] [...the run options]
     urbanmodel info INPUT...
     urbanmodel calibrate LABELLED... --out CONFIG [--config FILE] [--plane-dim NAME]
+    urbanmodel train LABELLED... --out MODEL [--class-map NAME|FILE] [--config FILE]
 
 Configuration precedence: defaults < TOML file (``--config``) < flags.
 """
@@ -43,6 +44,10 @@ def _add_job_options(p: argparse.ArgumentParser) -> None:
         "--workers", type=int, metavar="K", help="local worker processes (0 = one per core)"
     )
     p.add_argument("--seed", type=int, help="job seed")
+    p.add_argument("--model", type=Path, help="classifier model (default: the packaged one)")
+    p.add_argument(
+        "--class-map", metavar="NAME|FILE", help="class map: thesis, oakland5 or a TOML file"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
 
@@ -81,6 +86,23 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--min-points", type=int, default=200, help="smallest plane used (points)")
     cal.add_argument("--sigma", type=float, help="known noise constant (metres) to keep")
     cal.add_argument("--seed", type=int, help="seed of the sample")
+    tr = sub.add_parser(
+        "train", help="train the classifier (mCRF, ch. 5) on labelled scans and write a model"
+    )
+    tr.add_argument(
+        "inputs", nargs="+", type=Path, help="labelled LAS/LAZ, ASCII or Oakland files"
+    )
+    tr.add_argument("--out", required=True, type=Path, help="model file to write (.npz)")
+    tr.add_argument("--config", type=Path, help="TOML config file")
+    tr.add_argument(
+        "--class-map", metavar="NAME|FILE", help="class map: thesis (default), oakland5 or TOML"
+    )
+    tr.add_argument("--work", type=Path, help="work folder for the store (default: OUT.work)")
+    tr.add_argument("--grid", type=int, metavar="N", help="N x N divisions")
+    tr.add_argument("--workers", type=int, metavar="K", help="local worker processes")
+    tr.add_argument("--scheduler", metavar="ADDR", help="existing Dask scheduler")
+    tr.add_argument("--seed", type=int, help="job seed")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     info = sub.add_parser("info", help="points, bounds, fields and CRS of inputs")
     info.add_argument("inputs", nargs="+", type=Path)
     info.add_argument("--json", action="store_true", help="print JSON")
@@ -96,6 +118,8 @@ def _config(args: argparse.Namespace) -> JobConfig:
         "graph.scheduler": args.scheduler,
         "graph.workers": args.workers,
         "seed": args.seed,
+        "mcrf.model_file": str(args.model) if getattr(args, "model", None) else None,
+        "mcrf.class_map": getattr(args, "class_map", None),
     }
     if args.no_progress:
         over["graph.progress"] = False
@@ -136,6 +160,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
     inputs = write_scans_las(scan, Path(args.out) / "input")
     report = run_job(inputs, args.out, cfg, log=_say)
     _summary(report, args.out)
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .train import train
+
+    over: dict[str, Any] = {
+        "grid.divisions": args.grid,
+        "graph.workers": args.workers,
+        "graph.scheduler": args.scheduler,
+        "seed": args.seed,
+        "mcrf.class_map": args.class_map,
+    }
+    if args.no_progress:
+        over["graph.progress"] = False
+    cfg = load_config(args.config, over)
+    model = train(args.inputs, args.out, cfg, work_dir=args.work, log=_say)
+    print(json.dumps(model.info, indent=2))
     return 0
 
 
@@ -210,7 +252,13 @@ def cmd_info(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        cmds = {"run": cmd_run, "demo": cmd_demo, "info": cmd_info, "calibrate": cmd_calibrate}
+        cmds = {
+            "run": cmd_run,
+            "demo": cmd_demo,
+            "info": cmd_info,
+            "calibrate": cmd_calibrate,
+            "train": cmd_train,
+        }
         return cmds[args.command](args)
     except ConfigError as exc:
         print(f"urbanmodel: config error: {exc}", file=sys.stderr)

@@ -191,7 +191,13 @@ class GraphConfig(_Section):
     threads_per_worker: int = 1
     memory_limit: str = "auto"
     retries: int = 1
-    stages: tuple[str, ...] = ("division_stats", "normalised_rgb", "supervoxels", "features")
+    stages: tuple[str, ...] = (
+        "division_stats",
+        "normalised_rgb",
+        "supervoxels",
+        "features",
+        "mcrf",
+    )
     progress: bool = True
     connect_timeout: float = 20.0
 
@@ -317,6 +323,79 @@ class SupervoxelsConfig(_Section):
 
 
 @dataclass(frozen=True)
+class MCRFConfig(_Section):
+    """The classifier (thesis ch. 5): the multi-scale CRF over super-voxels.
+
+    model_file : str, default "" (the packaged model)
+        A model written by ``urbanmodel train`` (``.npz``).
+    model : str, "" or one of mcrf, local, regional, lr, default ""
+        Inference model: "" = the file's own; ``local`` = the CRF without regional
+        edges, ``regional`` = without local edges, ``lr`` = logistic regression
+        (node potentials only).
+    class_map : str, default "" (thesis)
+        Training: the class map (a built-in name: thesis, oakland5; or a TOML file).
+    colour : bool, default False
+        Training: add the mean normalised RGB to the features (needs RGB inputs).
+    neighbours : int, 0..32, default 4
+        Regional edges per super-voxel (the thesis's l = 4).
+    m : int, 0..64, default 4
+        Local edges per super-voxel (the thesis's m = 4).
+    prior_sigma : float, > 0, default 1.0
+        Gaussian prior of the weights (eq 5-10).
+    training : str, "pl" or "bp", default "pl"
+        Pseudo-likelihood or BP (Bethe) likelihood.
+    max_iter : int, 1..10000, default 300
+        L-BFGS iterations.
+    bp_iterations : int, 1..1000, default 30
+    bp_damping : float, [0, 1), default 0.5
+    """
+
+    SECTION = "mcrf"
+    model_file: str = ""
+    model: str = ""
+    class_map: str = ""
+    colour: bool = False
+    neighbours: int = 4
+    m: int = 4
+    prior_sigma: float = 1.0
+    training: str = "pl"
+    max_iter: int = 300
+    bp_iterations: int = 30
+    bp_damping: float = 0.5
+
+    def __post_init__(self) -> None:
+        from workers.errors import ParameterError
+        from workers.mcrf import MODELS
+
+        if not isinstance(self.model_file, str):
+            raise ConfigError(f"[mcrf] model_file = {self.model_file!r} must be a path string")
+        if self.model not in ("", *MODELS):
+            raise ConfigError(f'[mcrf] model = {self.model!r}; valid: "" or one of {list(MODELS)}')
+        if not isinstance(self.colour, bool):
+            raise ConfigError(f"[mcrf] colour = {self.colour!r} must be true or false")
+        try:
+            self.mcrf_params()
+        except (ParameterError, TypeError) as exc:
+            raise ConfigError(f"[mcrf] {exc}") from exc
+
+    def mcrf_params(self) -> Any:
+        from workers.mcrf import CRFParams, MCRFParams
+
+        return MCRFParams(
+            model=self.model or "mcrf",
+            neighbours=self.neighbours,
+            m=self.m,
+            crf=CRFParams(
+                prior_sigma=self.prior_sigma,
+                training=self.training,
+                max_iter=self.max_iter,
+                bp_iterations=self.bp_iterations,
+                bp_damping=self.bp_damping,
+            ),
+        )
+
+
+@dataclass(frozen=True)
 class OutputConfig(_Section):
     """Output files.
 
@@ -392,6 +471,7 @@ _SECTIONS: dict[str, type[_Section]] = {
     "graph": GraphConfig,
     "supervoxels": SupervoxelsConfig,
     "features": FeaturesConfig,
+    "mcrf": MCRFConfig,
     "output": OutputConfig,
     "recording": RecordingConfig,
 }
@@ -411,6 +491,7 @@ class JobConfig:
     graph: GraphConfig = field(default_factory=GraphConfig)
     supervoxels: SupervoxelsConfig = field(default_factory=SupervoxelsConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    mcrf: MCRFConfig = field(default_factory=MCRFConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
 

@@ -20,6 +20,7 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -63,9 +64,46 @@ def task_key(store: TileStore, chain: str, block: int) -> str:
     return f"block-{token}-{block}"
 
 
-def stage_params(config: JobConfig) -> dict[str, Any]:
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+# the packaged models (thesis classes, trained on the synthetic city block): with colour
+# features for inputs with RGB, on geometry alone for inputs without (Oakland, ...)
+PACKAGED_MODEL = MODELS_DIR / "default.npz"
+PACKAGED_MODEL_GEOMETRY = MODELS_DIR / "default_geometry.npz"
+
+
+def model_path(config: JobConfig, store_fields: Sequence[str] | None = None) -> Path:
+    """The classifier's model file: ``[mcrf] model_file``, else the packaged one.
+
+    Without a model file the packaged model that fits the inputs is used: the
+    colour one when they have RGB, the geometry-only one when they do not.
+    """
+    if config.mcrf.model_file:
+        return Path(config.mcrf.model_file).resolve()
+    if store_fields is not None and "rgb" not in store_fields:
+        return PACKAGED_MODEL_GEOMETRY
+    return PACKAGED_MODEL
+
+
+def stage_params(config: JobConfig, store_fields: Sequence[str] | None = None) -> dict[str, Any]:
     """The config sections the stages read (they travel with every task)."""
-    return {"features": config.features.to_dict(), "supervoxels": config.supervoxels.to_dict()}
+    from .classmaps import load_class_map
+
+    m = config.mcrf
+    mp = model_path(config, store_fields)
+    mcrf = {
+        "model_path": str(mp),
+        # a retrained model at the same path makes the blocks run again
+        "model_sha": hashlib.sha256(mp.read_bytes()).hexdigest()[:16] if mp.is_file() else None,
+        "model": m.model,
+        "colour": m.colour,
+        "params": m.mcrf_params().to_dict(),
+        "class_map_dict": load_class_map(m.class_map or None).to_dict(),
+    }
+    return {
+        "features": config.features.to_dict(),
+        "supervoxels": config.supervoxels.to_dict(),
+        "mcrf": mcrf,
+    }
 
 
 def chain_fingerprint(store: TileStore, config: JobConfig, stages: Sequence[Stage]) -> str:
@@ -74,7 +112,7 @@ def chain_fingerprint(store: TileStore, config: JobConfig, stages: Sequence[Stag
         "stages": [s.name for s in stages],
         "halo": config.grid.halo,
         "seed": config.seed,
-        "params": stage_params(config),
+        "params": stage_params(config, store.fields),
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -360,7 +398,9 @@ def run_graph(
         say(f"stage {name}: skipped ({why})")
     # the dry run: a chain that fails on an empty block is a bug, fail before submitting
     try:
-        run_chain(stages, empty_context(store.grid, store.fields))
+        dry = empty_context(store.grid, store.fields)
+        dry.params = stage_params(config, store.fields)
+        run_chain(stages, dry)
     except Exception as exc:
         raise StageError(
             f"stage chain {[s.name for s in stages]} fails on an empty block: {exc}"
@@ -391,7 +431,7 @@ def run_graph(
             todo,
             store_path=str(store.path),
             stage_names=names,
-            params=stage_params(config),
+            params=stage_params(config, store.fields),
             halo=config.grid.halo,
             seed=config.seed,
             chain=chain,

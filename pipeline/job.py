@@ -144,7 +144,7 @@ def run_job(
     out = Path(out_dir)
     sources = open_sources(inputs, config)  # every input checked before any work
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("points.laz", "points.las", "report.json", "recording.rrd"):
+    for stale in ("points.laz", "points.las", "report.json", "recording.rrd", "confusion.png"):
         (out / stale).unlink(missing_ok=True)
     timings: dict[str, float] = {}
 
@@ -216,6 +216,11 @@ def run_job(
     report["recording"] = report_rec
     if tables.get("supervoxels") is not None:
         report["supervoxels"] = supervoxel_summary(store, blocks)
+    if "mcrf" in gres.stages and "label" in store.fields:
+        t = time.perf_counter()
+        report["metrics"] = evaluate_job(store, config, blocks, out)
+        report["outputs"]["confusion"] = "confusion.png"
+        timings["evaluate"] = time.perf_counter() - t
     report["timings"] = {k: round(v, 4) for k, v in timings.items()}
     report["throughput_points_per_s"] = round(points_in / max(timings["total"], 1e-9), 1)
     worker_rss = max((r.max_rss_kb for r in gres.done), default=0)
@@ -225,6 +230,43 @@ def run_job(
     }
     _write_json(out / "report.json", report)
     return report
+
+
+def predicted_and_truth(store: TileStore, blocks: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The classifier's class index and the input label of every point, in store order."""
+    grid = store.grid
+    off = store.offsets()
+    pred, truth = [], []
+    for b in blocks:
+        f, last = grid.block_divisions(b)
+        pred.append(store.read_block(b, "label"))
+        truth.append(store.read_range("label", int(off[f]), int(off[last])))
+    if not pred:
+        return np.zeros(0, np.int16), np.zeros(0, np.int32)
+    return np.concatenate(pred), np.concatenate(truth)
+
+
+def evaluate_job(
+    store: TileStore, config: JobConfig, blocks: Sequence[int], out: Path
+) -> dict[str, Any]:
+    """Scores against the inputs' labels (the model's class map) and ``confusion.png``."""
+    from .classifier import load_model
+    from .evaluate import evaluation, write_confusion_png
+    from .graph import model_path
+
+    model = load_model(model_path(config, store.fields))
+    pred, truth = predicted_and_truth(store, blocks)
+    ev = evaluation(truth, pred, model.class_map)
+    ev["model"] = config.mcrf.model or model.params.model
+    write_confusion_png(
+        out / "confusion.png",
+        np.asarray(ev["confusion"]),
+        list(ev["classes"]),
+        title=f"urbanmodel {ev['model']} ({model.class_map.name})",
+        overall_accuracy=ev["overall_accuracy"],
+        miou=ev["miou"],
+    )
+    return ev
 
 
 def _report_base(

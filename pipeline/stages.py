@@ -37,6 +37,7 @@ from workers.normals import orient_mst, orient_up
 from workers.saliency import normalised_saliency
 from workers.supervoxels import SupervoxelParams, Supervoxels, supervoxels
 
+from .classes import UNCLASSIFIED
 from .errors import StageError
 from .tiling import Grid
 
@@ -219,6 +220,63 @@ def _features(ctx: BlockContext) -> dict[str, np.ndarray]:
     return out
 
 
+MCRF_DIMS = (("label", "int16"), ("confidence", "float32"), ("classification", "uint8"))
+CRF_TABLES = (
+    "crf_region_x",
+    "crf_region_y",
+    "crf_region_edges",
+    "crf_point_x",
+    "crf_point_y",
+    "crf_point_edges",
+)
+
+
+def _nrgb(ctx: BlockContext) -> np.ndarray | None:
+    f = ctx.fields
+    if "nrgb" in f:
+        return f["nrgb"]
+    return normalised_rgb(f["rgb"]) if "rgb" in f else None
+
+
+def _mcrf(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """The mCRF (ch. 5): class index, confidence and LAS code of every point."""
+    from .classifier import classify_block, load_model
+
+    prm = ctx.params["mcrf"]
+    model = load_model(prm["model_path"])
+    if prm.get("model"):
+        model = model.with_model(prm["model"])
+    sv: Supervoxels = ctx.extras["supervoxels"]
+    lab, conf, P = classify_block(
+        model, ctx.fields["xyz"], sv, nrgb=_nrgb(ctx), rng=ctx.rng, where=f"block {ctx.block}"
+    )
+    codes = np.asarray(model.class_map.codes, dtype=np.uint8)
+    cls = np.where(lab >= 0, codes[np.maximum(lab, 0)], UNCLASSIFIED).astype(np.uint8)
+    return {
+        "label": lab.astype(np.int16),  # stored as the laz dim; not a context field
+        "mcrf_label": lab.astype(np.int16),  # (the context's "label" is the ground truth)
+        "confidence": conf,
+        "classification": cls,
+        "sv_probability": P.astype(np.float32),
+    }
+
+
+def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """The classifier's training data of a block (super-voxel and local graphs)."""
+    from workers.mcrf import MCRFParams
+
+    from .classifier import block_inputs, training_arrays
+    from .classmaps import ClassMap
+
+    prm = ctx.params["mcrf"]
+    cmap = ClassMap.from_dict(prm["class_map_dict"])
+    params = MCRFParams.from_dict(prm["params"])
+    sv: Supervoxels = ctx.extras["supervoxels"]
+    nrgb = _nrgb(ctx) if prm["colour"] else None
+    bi = block_inputs(ctx.fields["xyz"], sv, nrgb=nrgb, params=params, rng=ctx.rng)
+    return training_arrays(bi, sv, cmap.index_of(ctx.fields["label"]), cmap.n_classes)
+
+
 STAGES: dict[str, Stage] = {
     "division_stats": Stage(
         name="division_stats",
@@ -251,6 +309,22 @@ STAGES: dict[str, Stage] = {
         point_outputs=FEATURE_DIMS,
         laz_dims=tuple((d, "float32") for d in FEATURE_DIMS),
         table_outputs=SV_FEATURE_TABLE,
+    ),
+    "mcrf": Stage(
+        name="mcrf",
+        needs=("xyz", "supervoxel"),
+        provides=("mcrf_label", "confidence", "classification"),
+        run=_mcrf,
+        point_outputs=("label", "confidence", "classification"),
+        laz_dims=MCRF_DIMS,
+        table_outputs=("sv_probability",),
+    ),
+    "mcrf_train": Stage(
+        name="mcrf_train",
+        needs=("xyz", "supervoxel", "label"),
+        provides=(),
+        run=_mcrf_train,
+        table_outputs=CRF_TABLES,
     ),
 }
 

@@ -376,7 +376,8 @@ def region_features(
     safe = np.maximum(counts, 1)[:, None]
 
     def mean_of(v: np.ndarray) -> np.ndarray:
-        v2 = np.asarray(v, dtype=np.float64).reshape(v.shape[0], -1)
+        v2 = np.asarray(v, dtype=np.float64)
+        v2 = v2 if v2.ndim == 2 else v2.reshape(-1, 1)
         out = np.zeros((c.shape[0], v2.shape[1]))
         np.add.at(out, owner, v2[mb])
         return out / safe

@@ -60,9 +60,13 @@ def test_las_laz_round_trip_real_files(tmp_path, dask_client, name):
         assert [v[:2] for v in got].count(("LASF_Projection", 2112)) == 1
     if ("LASF_Projection", 2112) in [v[:2] for v in keep]:
         assert got == keep  # every other VLR, and the input WKT, verbatim
-    # ground truth kept, no classifier yet: ASPRS 1
+    # ground truth kept; the classification is the packaged model's (thesis codes)
     np.testing.assert_array_equal(np.asarray(out["truth"]), np.asarray(inp.classification))
-    assert np.all(np.asarray(out.classification) == 1)
+    assert set(np.unique(out.classification)) <= {1, 2, 5, 6, 11, 64}
+    lab = np.asarray(out["label"])
+    assert lab.min() >= -1 and lab.max() <= 4
+    conf = np.asarray(out["confidence"])
+    assert (conf >= 0).all() and (conf <= 1 + 1e-6).all()
     assert out.header.version.minor == 4 and out.header.point_format.id in (6, 7)
     rep = json.loads((tmp_path / "report.json").read_text())
     assert rep["state"] == "done" and rep["stages"]["ingest"]["points_out"] == len(inp.points)

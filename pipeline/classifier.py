@@ -1,0 +1,406 @@
+"""The classifier of the pipeline: the mCRF (thesis ch. 5) over each block's super-voxels.
+
+Per block (core + halo):
+
+1. **Features** of every super-voxel (``workers.features.region_features`` over
+   its members: normalised and plain saliency, |n_z|, height above the local
+   ground, mean normalised RGB when the model uses colour, log radius, log
+   member count), and of the local nodes: each super-voxel's mid-point (its
+   seed) and ``m`` members drawn at random (thesis 5.3, m = 4), whose features
+   come from their own 10-NN regions.
+2. **Graphs**: regional edges from each super-voxel to its ``l`` nearest
+   super-voxels (l = 4), local edges from each mid-point to its drawn points.
+3. **Marginals** by loopy BP (eq 5-11) in each model, combined per
+   super-voxel as P_l x P_r (eq 5-6), and per point the argmax of the product
+   over the super-voxels holding it (eq 5-12).
+
+The local ground is the 2 % height quantile of the block's points in 5 m x 5 m
+cells (``GROUND_CELL``).
+
+Models are files (``.npz``, no pickle) holding the weights of all sub-models
+(regional CRF, its logistic regression without edges, local CRF), their
+feature standardisation, and a JSON document: version, class map, feature
+names, the parameters and the config sections that produced the features, and
+what it was trained on. ``[mcrf] model`` picks the sub-models used at inference,
+so the baselines need no other training.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from workers.features import local_ground, region_features
+from workers.mcrf import (
+    CRFParams,
+    CRFWeights,
+    MCRFParams,
+    combine,
+    crf_marginals,
+    edge_features,
+    fit_crf,
+    fit_standardiser,
+    knn_edges,
+    local_graph,
+    point_labels,
+    standardise,
+)
+from workers.neighbours import knn
+from workers.supervoxels import Supervoxels
+
+from .classmaps import ClassMap
+from .errors import InputError
+
+__all__ = [
+    "MODEL_VERSION",
+    "BlockInputs",
+    "ClassifierModel",
+    "block_inputs",
+    "classify_block",
+    "fit_model",
+    "load_model",
+    "save_model",
+]
+
+MODEL_VERSION = 1
+GROUND_CELL = 5.0  # metres: the local-ground cells (height feature)
+POINT_K = 10  # neighbours of a local node's own region
+
+
+@dataclass(frozen=True)
+class SubModel:
+    """One CRF (or logistic regression) with its feature standardisation."""
+
+    weights: CRFWeights
+    mean: np.ndarray
+    std: np.ndarray
+
+
+@dataclass(frozen=True)
+class ClassifierModel:
+    """A trained classifier (see the module notes)."""
+
+    class_map: ClassMap
+    params: MCRFParams
+    colour: bool
+    region_names: tuple[str, ...]
+    point_names: tuple[str, ...]
+    regional: SubModel
+    regional_lr: SubModel
+    local: SubModel
+    config: dict[str, Any] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def with_model(self, name: str) -> ClassifierModel:
+        """The same weights with another inference model (mcrf, local, regional, lr)."""
+        d = self.params.to_dict()
+        d["model"] = name
+        return ClassifierModel(
+            self.class_map, MCRFParams.from_dict(d), self.colour, self.region_names,
+            self.point_names, self.regional, self.regional_lr, self.local, self.config,
+            self.info,
+        )  # fmt: skip
+
+
+# ------------------------------------------------------------------ files
+def save_model(path: str | os.PathLike[str], model: ClassifierModel) -> Path:
+    """Write ``model`` as one ``.npz`` (arrays + a JSON document, no pickle)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "format": "urbanmodel-classifier",
+        "version": MODEL_VERSION,
+        "class_map": model.class_map.to_dict(),
+        "params": model.params.to_dict(),
+        "colour": model.colour,
+        "region_names": list(model.region_names),
+        "point_names": list(model.point_names),
+        "config": model.config,
+        "info": model.info,
+    }
+    arrays: dict[str, np.ndarray] = {"meta": np.array(json.dumps(meta, sort_keys=True))}
+    for name in ("regional", "regional_lr", "local"):
+        sm: SubModel = getattr(model, name)
+        arrays.update(sm.weights.to_arrays(f"{name}_"))
+        arrays[f"{name}_mean"] = sm.mean
+        arrays[f"{name}_std"] = sm.std
+    tmp = p.with_name(p.name + ".part.npz")
+    np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
+    os.replace(tmp, p)
+    return p
+
+
+def load_model(path: str | os.PathLike[str]) -> ClassifierModel:
+    """Read a model file written by :func:`save_model` (checked, no pickle)."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such model file (train one with `urbanmodel train`)")
+    return _load_cached(str(p.resolve()), p.stat().st_mtime_ns)
+
+
+@lru_cache(maxsize=4)
+def _load_cached(path: str, _mtime: int) -> ClassifierModel:
+    from .classmaps import ClassMap
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays["meta"]))
+    except Exception as exc:  # a corrupt or foreign file
+        raise InputError(f"{path}: not a urbanmodel model file ({exc})") from exc
+    if meta.get("format") != "urbanmodel-classifier":
+        raise InputError(f"{path}: not a urbanmodel model file (format {meta.get('format')!r})")
+    if meta.get("version") != MODEL_VERSION:
+        raise InputError(
+            f"{path}: model version {meta.get('version')!r}; this urbanmodel reads version "
+            f"{MODEL_VERSION} (retrain it with `urbanmodel train`)"
+        )
+
+    def sub(name: str) -> SubModel:
+        return SubModel(
+            CRFWeights.from_arrays(arrays, f"{name}_"),
+            np.asarray(arrays[f"{name}_mean"], dtype=np.float64),
+            np.asarray(arrays[f"{name}_std"], dtype=np.float64),
+        )
+
+    return ClassifierModel(
+        class_map=ClassMap.from_dict(meta["class_map"]),
+        params=MCRFParams.from_dict(meta["params"]),
+        colour=bool(meta["colour"]),
+        region_names=tuple(meta["region_names"]),
+        point_names=tuple(meta["point_names"]),
+        regional=sub("regional"),
+        regional_lr=sub("regional_lr"),
+        local=sub("local"),
+        config=dict(meta.get("config", {})),
+        info=dict(meta.get("info", {})),
+    )
+
+
+# ----------------------------------------------------------------- blocks
+@dataclass(frozen=True)
+class BlockInputs:
+    """A block's classifier inputs (the super-voxel and local graphs with features)."""
+
+    region_x: np.ndarray
+    region_names: list[str]
+    regional_edges: np.ndarray
+    local_points: np.ndarray
+    local_sv: np.ndarray
+    local_mid: np.ndarray
+    local_edges: np.ndarray
+    point_x: np.ndarray
+    point_names: list[str]
+
+
+def _ground(xyz: np.ndarray) -> np.ndarray:
+    cell = np.floor(xyz[:, :2] / GROUND_CELL).astype(np.int64)
+    key = (cell[:, 0] - cell[:, 0].min()) * (int(np.ptp(cell[:, 1])) + 1) + (
+        cell[:, 1] - cell[:, 1].min()
+    )
+    return local_ground(xyz[:, 2], key)
+
+
+def block_inputs(
+    xyz: np.ndarray,
+    sv: Supervoxels,
+    *,
+    nrgb: np.ndarray | None,
+    params: MCRFParams,
+    rng: np.random.Generator,
+) -> BlockInputs:
+    """Features and graphs of a block's super-voxels (module notes, steps 1-2)."""
+    p = np.asarray(xyz, dtype=np.float64)
+    ground = _ground(p) if p.shape[0] else np.zeros(0)
+    seeds = sv.seeds
+    rx, rnames = region_features(
+        p, sv.indptr, sv.members, p[seeds], sv.radius, ground_z=ground[seeds], nrgb=nrgb
+    )
+    redges = knn_edges(p[seeds], params.neighbours) if seeds.size > 1 else np.zeros((0, 2), int)
+    g = local_graph(seeds, sv.indptr, sv.members, params.m, rng)
+    if g.points.size:
+        nb = knn(p, k=min(POINT_K, p.shape[0]), query=p[g.points])
+        px, pnames = region_features(
+            p, nb.indptr, nb.indices, p[g.points], nb.radius, ground_z=ground[g.points],
+            nrgb=nrgb,
+        )  # fmt: skip
+    else:
+        px, pnames = np.zeros((0, len(rnames)), np.float32), list(rnames)
+    return BlockInputs(rx, rnames, redges, g.points, g.supervoxel, g.mid, g.edges, px, pnames)
+
+
+def feature_names(colour: bool) -> tuple[list[str], list[str]]:
+    """The region and point feature names :func:`block_inputs` gives (with or without colour)."""
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(12, 3))
+    nrgb = np.full((12, 3), 1 / 3) if colour else None
+    ip = np.array([0, 12])
+    _, names = region_features(
+        p, ip, np.arange(12), p[:1], np.ones(1), ground_z=np.zeros(1), nrgb=nrgb
+    )
+    return names, list(names)
+
+
+def _marginals(sm: SubModel, x: np.ndarray, edges: np.ndarray, crf: CRFParams) -> np.ndarray:
+    z = standardise(x, sm.mean, sm.std)
+    if sm.weights.edge.shape[2] == 0:
+        edges = edges[:0]
+    return crf_marginals(sm.weights, z, edges, edge_features(z, edges), crf)
+
+
+def supervoxel_marginals(model: ClassifierModel, bi: BlockInputs) -> np.ndarray:
+    """Class marginals of each super-voxel under ``model.params.model`` (eqs 5-6, 5-11)."""
+    kind = model.params.model
+    crf = model.params.crf
+    pr = pl = None
+    if kind in ("mcrf", "regional"):
+        pr = _marginals(model.regional, bi.region_x, bi.regional_edges, crf)
+    if kind == "lr":
+        pr = _marginals(model.regional_lr, bi.region_x, bi.regional_edges[:0], crf)
+    if kind in ("mcrf", "local"):
+        full = _marginals(model.local, bi.point_x, bi.local_edges, crf)
+        pl = full[bi.local_mid]
+    return combine(pl, pr)
+
+
+def check_features(model: ClassifierModel, bi: BlockInputs, where: str) -> None:
+    if tuple(bi.region_names) != model.region_names:
+        missing = sorted(set(model.region_names) - set(bi.region_names))
+        extra = sorted(set(bi.region_names) - set(model.region_names))
+        raise InputError(
+            f"{where}: the model was trained on features {list(model.region_names)}; this "
+            f"block has {list(bi.region_names)} (missing {missing}, extra {extra}). "
+            + (
+                "The inputs have no RGB: use a model trained without colour "
+                "([mcrf] colour = false)."
+                if "nr" in missing
+                else "Use a model trained with the same [mcrf] colour setting."
+            )
+        )
+
+
+def classify_block(
+    model: ClassifierModel,
+    xyz: np.ndarray,
+    sv: Supervoxels,
+    *,
+    nrgb: np.ndarray | None,
+    rng: np.random.Generator,
+    where: str = "block",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point: model class index (-1 none), confidence, and per super-voxel marginals."""
+    bi = block_inputs(xyz, sv, nrgb=nrgb if model.colour else None, params=model.params, rng=rng)
+    check_features(model, bi, where)
+    if sv.n_supervoxels == 0:
+        n = xyz.shape[0]
+        return (
+            np.full(n, -1, np.int64),
+            np.zeros(n, np.float32),
+            np.zeros((0, model.class_map.n_classes)),
+        )
+    P = supervoxel_marginals(model, bi)
+    lab, conf = point_labels(P, sv.indptr, sv.members, xyz.shape[0])
+    return lab, conf, P
+
+
+# --------------------------------------------------------------- training
+def training_arrays(
+    bi: BlockInputs, sv: Supervoxels, point_class: np.ndarray, n_classes: int
+) -> dict[str, np.ndarray]:
+    """A block's training data: super-voxel labels by majority of members, local node labels."""
+    owner = np.repeat(np.arange(sv.n_supervoxels), sv.counts)
+    lab = point_class[sv.members]
+    ok = lab >= 0
+    votes = np.zeros((sv.n_supervoxels, n_classes), dtype=np.int64)
+    np.add.at(votes, (owner[ok], lab[ok]), 1)
+    ys = np.where(votes.sum(axis=1) > 0, votes.argmax(axis=1), -1)
+    return {
+        "crf_region_x": bi.region_x.astype(np.float32),
+        "crf_region_y": ys.astype(np.int16),
+        "crf_region_edges": bi.regional_edges.astype(np.int64),
+        "crf_point_x": bi.point_x.astype(np.float32),
+        "crf_point_y": point_class[bi.local_points].astype(np.int16),
+        "crf_point_edges": bi.local_edges.astype(np.int64),
+    }
+
+
+def _stack(
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Concatenate (x, y, edges) of blocks, keep labelled nodes and the edges between them."""
+    xs, ys, es = [], [], []
+    off = 0
+    for x, y, e in parts:
+        xs.append(x)
+        ys.append(y)
+        es.append(e + off)
+        off += x.shape[0]
+    x = np.concatenate(xs) if xs else np.zeros((0, 0), np.float32)
+    y = np.concatenate(ys).astype(np.int64) if ys else np.zeros(0, np.int64)
+    e = np.concatenate(es) if es else np.zeros((0, 2), np.int64)
+    keep = y >= 0
+    new = np.cumsum(keep) - 1
+    e = e[keep[e[:, 0]] & keep[e[:, 1]]] if e.size else e.reshape(0, 2)
+    return x[keep].astype(np.float64), y[keep], new[e]
+
+
+def fit_model(
+    region: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    points: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    *,
+    class_map: ClassMap,
+    params: MCRFParams,
+    colour: bool,
+    region_names: list[str],
+    point_names: list[str],
+    config: dict[str, Any],
+    info: dict[str, Any],
+) -> ClassifierModel:
+    """Fit the regional CRF, its logistic regression and the local CRF (eq 5-10)."""
+    C = class_map.n_classes
+    t0 = time.perf_counter()
+    xr, yr, er = _stack(region)
+    xp, yp, ep = _stack(points)
+    if xr.shape[0] == 0:
+        raise InputError(
+            "no labelled super-voxel to train on: the inputs' labels do not match the class "
+            f"map {class_map.name!r} (its input codes: {sorted(class_map.mapping)[:20]})"
+        )
+    present = np.bincount(yr, minlength=C)
+
+    def one(x: np.ndarray, y: np.ndarray, e: np.ndarray, edges: bool) -> SubModel:
+        mean, std = fit_standardiser(x)
+        z = standardise(x, mean, std)
+        w, _ = fit_crf(z, y, e, edge_features(z, e), C, params=params.crf, with_edges=edges)
+        return SubModel(w, mean, std)
+
+    regional = one(xr, yr, er, True)
+    regional_lr = one(xr, yr, er, False)
+    local = one(xp, yp, ep, True) if xp.shape[0] else regional
+    info = {
+        **info,
+        "supervoxels": int(xr.shape[0]),
+        "local_nodes": int(xp.shape[0]),
+        "regional_edges": int(er.shape[0]),
+        "class_counts": {class_map.classes[i]: int(present[i]) for i in range(C)},
+        "fit_seconds": round(time.perf_counter() - t0, 3),
+    }
+    return ClassifierModel(
+        class_map=class_map,
+        params=params,
+        colour=colour,
+        region_names=tuple(region_names),
+        point_names=tuple(point_names),
+        regional=regional,
+        regional_lr=regional_lr,
+        local=local,
+        config=config,
+        info=info,
+    )
