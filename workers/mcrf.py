@@ -224,23 +224,33 @@ def loopy_bp(
     E = e.shape[0]
     src = np.r_[e[:, 0], e[:, 1]]  # directed edges: 0..E-1 are i->j, E..2E-1 are j->i
     dst = np.r_[e[:, 1], e[:, 0]]
-    th_d = np.concatenate([th, th.transpose(0, 2, 1)])  # [d, label at src, label at dst]
+    # the messages are computed in the probability domain: exp(theta - its max per
+    # edge) once, then per sweep one exp, one batched matrix product and one log
+    th_max = th.reshape(E, -1).max(axis=1) if E else np.zeros(0)
+    psi = np.exp(th - th_max[:, None, None])
+    psi_d = np.concatenate([psi, psi.transpose(0, 2, 1)])  # [d, label at src, label at dst]
     rev = np.r_[np.arange(E, 2 * E), np.arange(E)]
     msg = np.zeros((2 * E, C))
+
+    def incoming(m: np.ndarray) -> np.ndarray:
+        out = np.empty((n, C))
+        for c in range(C):
+            out[:, c] = np.bincount(dst, weights=m[:, c], minlength=n)
+        return out
+
     sweeps = 0
     for sweeps in range(1, iterations + 1):  # noqa: B007 (the count is returned)
-        inc = np.zeros((n, C))
-        np.add.at(inc, dst, msg)
-        cav = (phi + inc)[src] - msg[rev]  # belief at src without dst's message
-        new = _lse(cav[:, :, None] + th_d, axis=1)
-        new -= _lse(new, axis=1)[:, None]
+        cav = (phi + incoming(msg))[src] - msg[rev]  # belief at src without dst's message
+        cav -= cav.max(axis=1, keepdims=True)
+        new = np.einsum("da,dab->db", np.exp(cav), psi_d)
+        new /= new.sum(axis=1, keepdims=True)
+        new = np.log(np.maximum(new, 1e-300))
         new = damping * msg + (1.0 - damping) * new
         delta = float(np.abs(new - msg).max()) if new.size else 0.0
         msg = new
         if delta < tol:
             break
-    inc = np.zeros((n, C))
-    np.add.at(inc, dst, msg)
+    inc = incoming(msg)
     lb = phi + inc
     lb -= _lse(lb, axis=1)[:, None]
     b = np.exp(lb)
