@@ -150,7 +150,7 @@ def _load_cached(path: str, _mtime: int) -> ClassifierModel:
     from .classmaps import ClassMap
 
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
         meta = json.loads(str(arrays["meta"]))
     except Exception as exc:  # a corrupt or foreign file

@@ -342,11 +342,13 @@ class MCRFConfig(_Section):
         Local edges per super-voxel (the thesis's m = 4).
     prior_sigma : float, > 0, default 1.0
         Gaussian prior of the weights (eq 5-10).
-    training : str, "pl" or "bp", default "pl"
-        Pseudo-likelihood or BP (Bethe) likelihood.
-    max_iter : int, 1..10000, default 300
+    training : str, "bp" or "pl", default "bp"
+        BP (Bethe) likelihood or pseudo-likelihood (faster; it over-smooths at
+        inference: 0.964 against 0.998 super-voxel accuracy on the synthetic block).
+    max_iter : int, 1..10000, default 60
         L-BFGS iterations.
-    bp_iterations : int, 1..1000, default 30
+    bp_iterations : int, 1..1000, default 15
+        Loopy BP sweeps, in training and inference.
     bp_damping : float, [0, 1), default 0.5
     """
 
@@ -358,9 +360,9 @@ class MCRFConfig(_Section):
     neighbours: int = 4
     m: int = 4
     prior_sigma: float = 1.0
-    training: str = "pl"
-    max_iter: int = 300
-    bp_iterations: int = 30
+    training: str = "bp"
+    max_iter: int = 60
+    bp_iterations: int = 15
     bp_damping: float = 0.5
 
     def __post_init__(self) -> None:

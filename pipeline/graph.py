@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from .config import JobConfig
-from .errors import BlockFailedError, JobError, StageError
+from .errors import BlockFailedError, ConfigError, InputError, JobError, StageError
 from .stages import BlockContext, Stage, check_chain, empty_context, run_chain
 from .store import TileStore
 from .tiling import Grid
@@ -396,11 +396,15 @@ def run_graph(
     stages, skipped = check_chain(config.graph.stages, store.fields)
     for name, why in skipped.items():
         say(f"stage {name}: skipped ({why})")
-    # the dry run: a chain that fails on an empty block is a bug, fail before submitting
+    # the dry run: a chain that fails on an empty block is a bug, fail before submitting;
+    # bad inputs or config values (a model that needs RGB, an unknown class map) are
+    # the user's errors and keep their own type and message
     try:
         dry = empty_context(store.grid, store.fields)
         dry.params = stage_params(config, store.fields)
         run_chain(stages, dry)
+    except (InputError, ConfigError):
+        raise
     except Exception as exc:
         raise StageError(
             f"stage chain {[s.name for s in stages]} fails on an empty block: {exc}"

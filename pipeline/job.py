@@ -251,12 +251,22 @@ def evaluate_job(
 ) -> dict[str, Any]:
     """Scores against the inputs' labels (the model's class map) and ``confusion.png``."""
     from .classifier import load_model
+    from .classmaps import load_class_map
+    from .errors import ConfigError
     from .evaluate import evaluation, write_confusion_png
     from .graph import model_path
 
     model = load_model(model_path(config, store.fields))
+    cmap = model.class_map
+    if config.mcrf.class_map:  # the inputs' labels in another coding of the same classes
+        cmap = load_class_map(config.mcrf.class_map)
+        if cmap.classes != model.class_map.classes:
+            raise ConfigError(
+                f"[mcrf] class_map {config.mcrf.class_map!r} has classes {list(cmap.classes)}; "
+                f"the model's are {list(model.class_map.classes)} (they must be the same, in order)"
+            )
     pred, truth = predicted_and_truth(store, blocks)
-    ev = evaluation(truth, pred, model.class_map)
+    ev = evaluation(truth, pred, cmap)
     ev["model"] = config.mcrf.model or model.params.model
     write_confusion_png(
         out / "confusion.png",
