@@ -7,6 +7,10 @@ What a job recording holds (entity paths):
                         (RGB) or, without RGB, by height
 ``world/truth``         the same points coloured by their ground-truth class, when
                         the inputs carry thesis class codes
+``world/predicted``     the same points coloured by the classifier's class (mcrf)
+``world/errors``        the same points, green where the class is the ground truth's
+                        (through the model's class map), red where it is not, grey
+                        where the truth has no class (with labels)
 ``world/grid``          the division grid at the scan's lowest z; ``world/grid/blocks``
                         the block borders
 ``world/supervoxels``   the super-voxels of a region (``[recording] supervoxel_region``,
@@ -42,6 +46,7 @@ def sample_store(
     n = store.n_points
     k = min(budget, n)
     pos = np.sort(rng.choice(n, size=k, replace=False)) if k < n else np.arange(n)
+    out_pos = pos
     shard = int(store.attrs["shard_points"])
     out: dict[str, list[np.ndarray]] = {f: [] for f in fields}
     for lo in range(0, n, shard):
@@ -52,9 +57,26 @@ def sample_store(
         sel = pos[a:b] - lo
         for f in fields:
             out[f].append(store.read_range(f, lo, hi)[sel])
-    return {
+    res = {
         f: (np.concatenate(v) if v else np.zeros((0,), dtype=np.float64)) for f, v in out.items()
     }
+    res["_pos"] = out_pos  # the store indices of the sample
+    return res
+
+
+def block_point_output(store: TileStore, name: str) -> np.ndarray | None:
+    """A per-point block output of every point, in store order (None if a block lacks it)."""
+    grid = store.grid
+    off = store.offsets()
+    parts = []
+    for b in range(grid.n_blocks):
+        f, last = grid.block_divisions(b)
+        if off[last] == off[f]:
+            continue
+        if name not in store.block_arrays(b):
+            return None
+        parts.append(store.read_block(b, name))
+    return np.concatenate(parts) if parts else None
 
 
 def _height_colours(z: np.ndarray) -> np.ndarray:
@@ -157,6 +179,29 @@ def write_job_recording(
             idx[(sample["label"] < 0) | (sample["label"] > 255)] = -1
             if np.any(idx >= 0):
                 logged["truth"] = rec.log_points("world/truth", xyz, class_ids=idx)
+        if "mcrf" in gres.stages:
+            cls = block_point_output(store, "classification")
+            if cls is not None and len(cls) == store.n_points:
+                pc = cls[sample["_pos"]]
+                pidx = code_to_index(pc).astype(np.int64)
+                logged["predicted"] = rec.log_points("world/predicted", xyz, class_ids=pidx)
+                lab = block_point_output(store, "label")
+                if "label" in sample and lab is not None:
+                    from .classifier import load_model
+                    from .graph import model_path
+
+                    cmap = load_model(model_path(config, store.fields)).class_map
+                    truth = cmap.index_of(sample["label"]).astype(np.int64)
+                    pred = lab[sample["_pos"]].astype(np.int64)
+                    known = truth >= 0
+                    right = known & (truth == pred)
+                    col = np.full((len(xyz), 3), 150, dtype=np.uint8)  # grey: no truth class
+                    col[known & right] = (60, 170, 60)
+                    col[known & ~right] = (230, 40, 40)
+                    logged["errors"] = rec.log_points("world/errors", xyz, rgb=col)
+                    logged["error_rate"] = (
+                        float(1.0 - right[known].mean()) if known.any() else None
+                    )
         every = rc.grid_every or max(1, int(np.ceil(max(grid.nx, grid.ny) / 100)))
         rec.log_grid(
             "world/grid",

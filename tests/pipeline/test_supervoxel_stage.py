@@ -144,6 +144,11 @@ def test_recording_shows_supervoxels_of_a_region(city_run, tmp_path, city, dask_
     assert 0 < n <= 3000
     assert ents["world/supervoxels/spheres"]["Ellipsoids3D:centers"] == n
     assert ents["world/supervoxels/members"]["Points3D:positions"] > n
+    # the classifier's classes and errors on the same sample as world/points
+    npts = ents["world/points"]["Points3D:positions"]
+    assert ents["world/predicted"]["Points3D:class_ids"] == npts
+    assert ents["world/errors"]["Points3D:colors"] == npts
+    assert 0.0 <= rep["recording"]["error_rate"] < 0.5
     # a chosen region: only super-voxels whose seeds lie in it
     _, inputs = city
     t = _table(out)
