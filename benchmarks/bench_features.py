@@ -69,6 +69,8 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+from _common import git  # noqa: E402 (benchmarks/ is the script's folder)
+
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
@@ -371,10 +373,6 @@ def _versions() -> dict[str, Any]:
             return metadata.version(d)
         except metadata.PackageNotFoundError:
             return None
-
-    def git(*a: str) -> str:
-        r = subprocess.run(["git", "-C", str(ROOT), *a], capture_output=True, text=True)
-        return r.stdout.strip()
 
     return {
         "commit": git("log", "-1", "--format=%h"),

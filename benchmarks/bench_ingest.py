@@ -33,7 +33,6 @@ one file, so the simulator's memory stays that of one 5 M point block.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import os
@@ -48,6 +47,8 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+from _common import code_version  # noqa: E402 (benchmarks/ is the script's folder)
+
 GOAL_LAS_MPTS = 2.0  # M points/s
 GOAL_LAZ_RATIO = 2.0  # ingest time / laspy read time
 GOAL_RSS_MB = 1500.0  # 1.5 GB, decimal megabytes
@@ -273,20 +274,7 @@ def run_demo(workdir: Path) -> dict[str, Any]:
 
 # ------------------------------------------------------------------- report
 def _code_version() -> dict[str, Any]:
-    def git(*a: str) -> str:
-        r = subprocess.run(["git", "-C", str(ROOT), *a], capture_output=True, text=True)
-        return r.stdout.strip()
-
-    files = ["pipeline/ingest.py", "pipeline/store.py", "pipeline/io/readers.py"]
-    return {
-        "commit": git("log", "-1", "--format=%h"),
-        "dirty_files": [ln[3:] for ln in git("status", "--porcelain").splitlines()],
-        "sha256_12": {
-            f: hashlib.sha256((ROOT / f).read_bytes()).hexdigest()[:12]
-            for f in files
-            if (ROOT / f).is_file()
-        },
-    }
+    return code_version(["pipeline/ingest.py", "pipeline/store.py", "pipeline/io/readers.py"])
 
 
 def _row(kind: str, meta: dict[str, Any], floors: list[dict], ings: list[dict]) -> dict[str, Any]:

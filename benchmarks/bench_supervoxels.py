@@ -53,7 +53,6 @@ runs; the verdicts are on the PASS/FAIL lines.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import os
@@ -68,6 +67,8 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+from _common import code_version  # noqa: E402 (benchmarks/ is the script's folder)
+
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
@@ -370,7 +371,7 @@ def _summary(store: Any) -> dict[str, Any]:
     blocks = plan_blocks(store)
     t0 = time.perf_counter()
     rows = merge_tables(store, stages, blocks)
-    out = supervoxel_summary(store, blocks)
+    out = supervoxel_summary(store)
     out["merge_rows"] = rows
     out["merge_s"] = time.perf_counter() - t0
     return out
@@ -476,25 +477,9 @@ def bench_size(
 
 # ------------------------------------------------------------------- report
 def _code_version() -> dict[str, Any]:
-    def git(*a: str) -> str:
-        r = subprocess.run(["git", "-C", str(ROOT), *a], capture_output=True, text=True)
-        return r.stdout.strip()
-
-    files = [
-        "workers/supervoxels.py",
-        "workers/scale.py",
-        "pipeline/stages.py",
-        "pipeline/graph.py",
-    ]
-    return {
-        "commit": git("log", "-1", "--format=%h"),
-        "dirty_files": [ln[3:] for ln in git("status", "--porcelain").splitlines()],
-        "sha256_12": {
-            f: hashlib.sha256((ROOT / f).read_bytes()).hexdigest()[:12]
-            for f in files
-            if (ROOT / f).is_file()
-        },
-    }
+    return code_version(
+        ["workers/supervoxels.py", "workers/scale.py", "pipeline/stages.py", "pipeline/graph.py"]
+    )
 
 
 def _table(rows: list[dict[str, Any]], workers: int) -> str:

@@ -57,6 +57,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from pipeline.classmaps import OAKLAND5  # noqa: E402
 from pipeline.io.readers import open_source  # noqa: E402
 from pipeline.simulate import SceneConfig, simulate_city_block  # noqa: E402
 from pipeline.tiling import make_grid  # noqa: E402
@@ -81,13 +82,9 @@ QUANTILES = (0.1, 0.5, 0.9)
 KEY = ("facade", "ground", "vegetation")
 KEY_PAIRS = (("facade", "ground"), ("facade", "vegetation"), ("ground", "vegetation"))
 
-# Oakland fine codes -> CVPR 2009 benchmark classes (SOURCE.md, verified there)
+# Oakland fine codes -> CVPR 2009 benchmark classes (SOURCE.md): pipeline.classmaps.OAKLAND5
 OAKLAND_CLASSES: dict[str, tuple[int, ...]] = {
-    "vegetation": (1300, 1306),
-    "wire": (1101, 1102),
-    "pole/trunk": (1103, 1110, 1302, 1303),
-    "ground": (1200, 1202, 1203, 1206, 1301),
-    "facade": (1400, 1401, 1412),
+    c: OAKLAND5.inputs_of(i) for i, c in enumerate(OAKLAND5.classes)
 }
 # synthetic block: LAS codes of the thesis classes (pipeline.classes)
 SYNTH_CLASSES: dict[str, tuple[int, ...]] = {

@@ -43,7 +43,6 @@ import itertools
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -53,9 +52,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 ROOT = Path(__file__).resolve().parent.parent
+from _common import git  # noqa: E402 (benchmarks/ is the script's folder)
+
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from pipeline.classmaps import OAKLAND5  # noqa: E402
 from pipeline.io.readers import open_source  # noqa: E402
 from pipeline.simulate import SceneConfig, simulate_city_block  # noqa: E402
 from workers.scale import calibrate, noise_sigma  # noqa: E402
@@ -71,23 +73,15 @@ GOAL_RADIUS_RATIO = 2.0  # mean radius of plane seeds / vegetation seeds
 THESIS_SET_I = SupervoxelParams(sigma=0.05, d1=4.0, d2=1.0)
 THESIS_FIGURES = {"total": 129, "plane": 19, "clutter": 92, "r_plane": 5.32, "r_clutter": 2.45}
 SYNTH_CLASSES = {5: "vegetation", 6: "man-made", 11: "pathway", 2: "terrain", 64: "trunk"}
-OAKLAND_CLASSES: dict[str, tuple[int, ...]] = {  # SOURCE.md, CVPR 2009 benchmark classes
-    "vegetation": (1300, 1306),
-    "wire": (1101, 1102),
-    "pole/trunk": (1103, 1110, 1302, 1303),
-    "ground": (1200, 1202, 1203, 1206, 1301),
-    "facade": (1400, 1401, 1412),
+# the CVPR 2009 benchmark classes from the fine codes (SOURCE.md): pipeline.classmaps.OAKLAND5
+OAKLAND_CLASSES: dict[str, tuple[int, ...]] = {
+    c: OAKLAND5.inputs_of(i) for i, c in enumerate(OAKLAND5.classes)
 }
 OAKLAND_GROUND = OAKLAND_CLASSES["ground"]
 OAKLAND_TIMINGS = 3  # calls per parameter row (0.1 M points: a first call is noisy)
 
 
 # ------------------------------------------------------------------ helpers
-def _git(*a: str) -> str:
-    r = subprocess.run(["git", "-C", str(ROOT), *a], capture_output=True, text=True)
-    return r.stdout.strip()
-
-
 def _versions() -> dict[str, str]:
     import scipy
 
@@ -261,10 +255,7 @@ def synthetic_set_i(seeds: int) -> dict[str, Any]:
 
 # ------------------------------------------------------------------ Oakland
 def _labels(codes: np.ndarray) -> np.ndarray:
-    out = np.full(codes.shape, -1, dtype=np.int64)
-    for i, fine in enumerate(OAKLAND_CLASSES.values()):
-        out[np.isin(codes, fine)] = i
-    return out
+    return OAKLAND5.index_of(codes).astype(np.int64)
 
 
 def _cells(xy: np.ndarray, size: float) -> np.ndarray:
@@ -525,8 +516,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     res: dict[str, Any] = {
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "commit": _git("log", "-1", "--format=%h"),
-        "dirty": [ln[3:] for ln in _git("status", "--porcelain").splitlines()],
+        "commit": git("log", "-1", "--format=%h"),
+        "dirty": [ln[3:] for ln in git("status", "--porcelain").splitlines()],
         "versions": _versions(),
     }
     print(f"supervoxel_report: commit {res['commit']}, {os.cpu_count()} cpus", flush=True)

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from workers.features import local_ground, region_features
+from workers.features import EigenFeatures, local_ground, region_features
 from workers.mcrf import (
     CRFParams,
     CRFWeights,
@@ -215,14 +215,19 @@ def block_inputs(
     nrgb: np.ndarray | None,
     params: MCRFParams,
     rng: np.random.Generator,
+    eigen: EigenFeatures | None = None,
 ) -> BlockInputs:
-    """Features and graphs of a block's super-voxels (module notes, steps 1-2)."""
+    """Features and graphs of a block's super-voxels (module notes, steps 1-2).
+
+    ``eigen``: the super-voxels' eigen-features from the ``features`` stage, if any.
+    """
     p = np.asarray(xyz, dtype=np.float64)
     ground = _ground(p) if p.shape[0] else np.zeros(0)
     seeds = sv.seeds
     rx, rnames = region_features(
-        p, sv.indptr, sv.members, p[seeds], sv.radius, ground_z=ground[seeds], nrgb=nrgb
-    )
+        p, sv.indptr, sv.members, p[seeds], sv.radius, ground_z=ground[seeds], nrgb=nrgb,
+        eigen=eigen,
+    )  # fmt: skip
     redges = knn_edges(p[seeds], params.neighbours) if seeds.size > 1 else np.zeros((0, 2), int)
     g = local_graph(seeds, sv.indptr, sv.members, params.m, rng)
     if g.points.size:
@@ -294,9 +299,12 @@ def classify_block(
     nrgb: np.ndarray | None,
     rng: np.random.Generator,
     where: str = "block",
+    eigen: EigenFeatures | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per point: model class index (-1 none), confidence, and per super-voxel marginals."""
-    bi = block_inputs(xyz, sv, nrgb=nrgb if model.colour else None, params=model.params, rng=rng)
+    bi = block_inputs(
+        xyz, sv, nrgb=nrgb if model.colour else None, params=model.params, rng=rng, eigen=eigen
+    )
     check_features(model, bi, where)
     if sv.n_supervoxels == 0:
         n = xyz.shape[0]

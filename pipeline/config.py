@@ -16,7 +16,11 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Self
 
+from workers.supervoxels import SupervoxelParams
+
 from .errors import ConfigError
+
+_SV = SupervoxelParams()  # the super-voxel defaults, defined once
 
 __all__ = [
     "FeaturesConfig",
@@ -299,22 +303,22 @@ class SupervoxelsConfig(_Section):
         Grid cell of the batched seed rounds (0 = automatic); seed order only.
     """
 
+    # the defaults are the algorithm's own (workers.supervoxels.SupervoxelParams)
     SECTION = "supervoxels"
-    k0: int = 15
-    max_iterations: int = 10
-    k_threshold: int = 300
-    sigma: float = 0.0063
-    d1: float = 1.63
-    d2: float = 41.1
-    eps: float = 0.1
-    damp: float = 0.2
-    colour: bool = True
-    r_max: float = 0.0
-    cell: float = 0.0
+    k0: int = _SV.k0
+    max_iterations: int = _SV.max_iterations
+    k_threshold: int = _SV.k_threshold
+    sigma: float = _SV.sigma
+    d1: float = _SV.d1
+    d2: float = _SV.d2
+    eps: float = _SV.eps
+    damp: float = _SV.damp
+    colour: bool = _SV.colour
+    r_max: float = _SV.r_max
+    cell: float = _SV.cell
 
     def __post_init__(self) -> None:
         from workers.errors import ParameterError
-        from workers.supervoxels import SupervoxelParams
 
         try:
             SupervoxelParams.from_dict(self.to_dict())

@@ -106,13 +106,21 @@ def stage_params(config: JobConfig, store_fields: Sequence[str] | None = None) -
     }
 
 
-def chain_fingerprint(store: TileStore, config: JobConfig, stages: Sequence[Stage]) -> str:
+def chain_fingerprint(
+    store: TileStore,
+    config: JobConfig,
+    stages: Sequence[Stage],
+    params: dict[str, Any] | None = None,
+) -> str:
+    """What a block's results depend on; ``params`` = ``stage_params`` when already made."""
+    if params is None:
+        params = stage_params(config, store.fields)
     key = {
         "store": store.attrs.get("fingerprint"),
         "stages": [s.name for s in stages],
         "halo": config.grid.halo,
         "seed": config.seed,
-        "params": stage_params(config, store.fields),
+        "params": params,
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -396,20 +404,19 @@ def run_graph(
     stages, skipped = check_chain(config.graph.stages, store.fields)
     for name, why in skipped.items():
         say(f"stage {name}: skipped ({why})")
+    params = stage_params(config, store.fields)  # once: it reads the model file
     # the dry run: a chain that fails on an empty block is a bug, fail before submitting;
     # bad inputs or config values (a model that needs RGB, an unknown class map) are
     # the user's errors and keep their own type and message
     try:
-        dry = empty_context(store.grid, store.fields)
-        dry.params = stage_params(config, store.fields)
-        run_chain(stages, dry)
+        run_chain(stages, empty_context(store.grid, store.fields, params=params))
     except (InputError, ConfigError):
         raise
     except Exception as exc:
         raise StageError(
             f"stage chain {[s.name for s in stages]} fails on an empty block: {exc}"
         ) from exc
-    chain = chain_fingerprint(store, config, stages)
+    chain = chain_fingerprint(store, config, stages, params)
     res = GraphResult(skipped_stages=skipped, stages=[s.name for s in stages], chain=chain)
     states = store.block_states()
     todo = []
@@ -435,7 +442,7 @@ def run_graph(
             todo,
             store_path=str(store.path),
             stage_names=names,
-            params=stage_params(config, store.fields),
+            params=params,
             halo=config.grid.halo,
             seed=config.seed,
             chain=chain,

@@ -215,10 +215,10 @@ def run_job(
     }
     report["recording"] = report_rec
     if tables.get("supervoxels") is not None:
-        report["supervoxels"] = supervoxel_summary(store, blocks)
+        report["supervoxels"] = supervoxel_summary(store)
     if "mcrf" in gres.stages and "label" in store.fields:
         t = time.perf_counter()
-        report["metrics"] = evaluate_job(store, config, blocks, out)
+        report["metrics"] = evaluate_job(store, config, out)
         report["outputs"]["confusion"] = "confusion.png"
         timings["evaluate"] = time.perf_counter() - t
     report["timings"] = {k: round(v, 4) for k, v in timings.items()}
@@ -232,23 +232,7 @@ def run_job(
     return report
 
 
-def predicted_and_truth(store: TileStore, blocks: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-    """The classifier's class index and the input label of every point, in store order."""
-    grid = store.grid
-    off = store.offsets()
-    pred, truth = [], []
-    for b in blocks:
-        f, last = grid.block_divisions(b)
-        pred.append(store.read_block(b, "label"))
-        truth.append(store.read_range("label", int(off[f]), int(off[last])))
-    if not pred:
-        return np.zeros(0, np.int16), np.zeros(0, np.int32)
-    return np.concatenate(pred), np.concatenate(truth)
-
-
-def evaluate_job(
-    store: TileStore, config: JobConfig, blocks: Sequence[int], out: Path
-) -> dict[str, Any]:
+def evaluate_job(store: TileStore, config: JobConfig, out: Path) -> dict[str, Any]:
     """Scores against the inputs' labels (the model's class map) and ``confusion.png``."""
     from .classifier import load_model
     from .classmaps import load_class_map
@@ -265,8 +249,10 @@ def evaluate_job(
                 f"[mcrf] class_map {config.mcrf.class_map!r} has classes {list(cmap.classes)}; "
                 f"the model's are {list(model.class_map.classes)} (they must be the same, in order)"
             )
-    pred, truth = predicted_and_truth(store, blocks)
-    ev = evaluation(truth, pred, cmap)
+    pred = store.point_results("label")
+    if pred is None:
+        raise JobError(f"{store.path}: a block has no classifier output; re-run the job")
+    ev = evaluation(store.read_range("label", 0, store.n_points), pred, cmap)
     ev["model"] = config.mcrf.model or model.params.model
     write_confusion_png(
         out / "confusion.png",

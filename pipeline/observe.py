@@ -64,21 +64,6 @@ def sample_store(
     return res
 
 
-def block_point_output(store: TileStore, name: str) -> np.ndarray | None:
-    """A per-point block output of every point, in store order (None if a block lacks it)."""
-    grid = store.grid
-    off = store.offsets()
-    parts = []
-    for b in range(grid.n_blocks):
-        f, last = grid.block_divisions(b)
-        if off[last] == off[f]:
-            continue
-        if name not in store.block_arrays(b):
-            return None
-        parts.append(store.read_block(b, name))
-    return np.concatenate(parts) if parts else None
-
-
 def _height_colours(z: np.ndarray) -> np.ndarray:
     if z.size == 0:
         return np.zeros((0, 3), dtype=np.uint8)
@@ -180,12 +165,12 @@ def write_job_recording(
             if np.any(idx >= 0):
                 logged["truth"] = rec.log_points("world/truth", xyz, class_ids=idx)
         if "mcrf" in gres.stages:
-            cls = block_point_output(store, "classification")
+            cls = store.point_results("classification")
             if cls is not None and len(cls) == store.n_points:
                 pc = cls[sample["_pos"]]
                 pidx = code_to_index(pc).astype(np.int64)
                 logged["predicted"] = rec.log_points("world/predicted", xyz, class_ids=pidx)
-                lab = block_point_output(store, "label")
+                lab = store.point_results("label")
                 if "label" in sample and lab is not None:
                     from .classifier import load_model
                     from .graph import model_path

@@ -143,7 +143,7 @@ def merge_tables(
     return rows
 
 
-def supervoxel_summary(store: TileStore, blocks: Sequence[int]) -> dict[str, Any]:
+def supervoxel_summary(store: TileStore) -> dict[str, Any]:
     """Counts, sizes and (with ground-truth labels) class purity of the super-voxels.
 
     Purity is over the points' primary super-voxels: the share of points whose
@@ -169,15 +169,10 @@ def supervoxel_summary(store: TileStore, blocks: Sequence[int]) -> dict[str, Any
     }
     if "label" not in store.fields:
         return out
-    grid = store.grid
-    off = store.offsets()
-    sv_parts, lab_parts = [], []
-    for b in blocks:
-        f, last = grid.block_divisions(b)
-        sv_parts.append(store.read_block(b, "supervoxel"))
-        lab_parts.append(store.read_range("label", int(off[f]), int(off[last])))
-    sv = np.concatenate(sv_parts) if sv_parts else np.zeros(0, np.int64)
-    lab = np.concatenate(lab_parts).astype(np.int64) if lab_parts else np.zeros(0, np.int64)
+    sv = store.point_results("supervoxel")
+    if sv is None:
+        return out
+    lab = store.read_range("label", 0, n_points).astype(np.int64)
     covered = sv >= 0
     out["uncovered_points"] = int((~covered).sum())
     if covered.any():

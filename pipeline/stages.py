@@ -31,7 +31,7 @@ import numpy as np
 from workers.colour import normalised_rgb
 from workers.covariance import region_covariance
 from workers.divisions import division_statistics
-from workers.features import PointFeatureParams, point_features
+from workers.features import EigenFeatures, PointFeatureParams, point_features
 from workers.neighbours import Neighbourhoods, knn
 from workers.normals import orient_mst, orient_up
 from workers.saliency import normalised_saliency
@@ -199,6 +199,7 @@ def _features(ctx: BlockContext) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     if sv is not None:
         w, nrm_sv, sal_sv = supervoxel_features(ctx.fields["xyz"], sv, params)
+        ctx.extras["supervoxel_eigen"] = EigenFeatures(w, nrm_sv, sv.radius, sal_sv)
         out["sv_normal"] = nrm_sv.astype(np.float32)
         out["sv_saliency"] = sal_sv.astype(np.float32)
         out["sv_eigenvalues"] = w
@@ -248,8 +249,9 @@ def _mcrf(ctx: BlockContext) -> dict[str, np.ndarray]:
         model = model.with_model(prm["model"])
     sv: Supervoxels = ctx.extras["supervoxels"]
     lab, conf, P = classify_block(
-        model, ctx.fields["xyz"], sv, nrgb=_nrgb(ctx), rng=ctx.rng, where=f"block {ctx.block}"
-    )
+        model, ctx.fields["xyz"], sv, nrgb=_nrgb(ctx), rng=ctx.rng, where=f"block {ctx.block}",
+        eigen=ctx.extras.get("supervoxel_eigen"),
+    )  # fmt: skip
     codes = np.asarray(model.class_map.codes, dtype=np.uint8)
     cls = np.where(lab >= 0, codes[np.maximum(lab, 0)], UNCLASSIFIED).astype(np.uint8)
     return {
@@ -273,7 +275,10 @@ def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
     params = MCRFParams.from_dict(prm["params"])
     sv: Supervoxels = ctx.extras["supervoxels"]
     nrgb = _nrgb(ctx) if prm["colour"] else None
-    bi = block_inputs(ctx.fields["xyz"], sv, nrgb=nrgb, params=params, rng=ctx.rng)
+    bi = block_inputs(
+        ctx.fields["xyz"], sv, nrgb=nrgb, params=params, rng=ctx.rng,
+        eigen=ctx.extras.get("supervoxel_eigen"),
+    )  # fmt: skip
     return training_arrays(bi, sv, cmap.index_of(ctx.fields["label"]), cmap.n_classes)
 
 
@@ -387,8 +392,13 @@ def run_chain(stages: Sequence[Stage], ctx: BlockContext) -> dict[str, np.ndarra
     return out
 
 
-def empty_context(grid: Grid, store_fields: Sequence[str], block: int = 0) -> BlockContext:
-    """A context with zero points, for the dry run of a chain."""
+def empty_context(
+    grid: Grid,
+    store_fields: Sequence[str],
+    block: int = 0,
+    params: dict[str, Any] | None = None,
+) -> BlockContext:
+    """A context with zero points (and a job's stage parameters), for the dry run of a chain."""
     f: dict[str, np.ndarray] = {
         "xyz": np.zeros((0, 3)),
         "core": np.zeros(0, dtype=bool),
@@ -401,4 +411,4 @@ def empty_context(grid: Grid, store_fields: Sequence[str], block: int = 0) -> Bl
         f["intensity"] = np.zeros(0, dtype=np.uint16)
     if "label" in store_fields:
         f["label"] = np.zeros(0, dtype=np.int32)
-    return BlockContext(block, grid, 0, f, np.random.default_rng(0))
+    return BlockContext(block, grid, 0, f, np.random.default_rng(0), dict(params or {}))

@@ -288,6 +288,26 @@ class TileStore:
     def read_block(self, block: int, name: str) -> np.ndarray:
         return np.asarray(self._arr(f"{block_key(block)}/{name}")[...])
 
+    def point_results(self, name: str) -> np.ndarray | None:
+        """A per-point block output of every point, in store order.
+
+        Blocks hold contiguous ranges of the store's point order (block-major
+        divisions), so their core outputs, concatenated in block order over the
+        non-empty blocks, line up with the point arrays. None when a non-empty
+        block lacks ``name`` (the stage did not run, or the block is not done).
+        """
+        off = self.offsets()
+        grid = self.grid
+        parts = []
+        for b in range(grid.n_blocks):
+            f, last = grid.block_divisions(b)
+            if off[last] == off[f]:
+                continue
+            if block_key(b) not in self.group or name not in self.block_arrays(b):
+                return None
+            parts.append(self.read_block(b, name))
+        return np.concatenate(parts) if parts else None
+
     def block_arrays(self, block: int) -> list[str]:
         g = self.group[block_key(block)]
         return sorted(g.array_keys())  # type: ignore[union-attr]

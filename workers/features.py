@@ -347,6 +347,7 @@ def region_features(
     ground_z: np.ndarray,
     nrgb: np.ndarray | None = None,
     intensity: np.ndarray | None = None,
+    eigen: EigenFeatures | None = None,
 ) -> tuple[np.ndarray, list[str]]:
     """The classifier's feature matrix of support regions (super-voxels or k-NN regions).
 
@@ -357,6 +358,9 @@ def region_features(
     above ``ground_z`` (m); with colours the members' mean normalised RGB
     (eq 2-3), with intensity their mean; then ``log_radius`` and
     ``log_count`` (the adaptive scale of ch. 4 is itself a feature).
+
+    ``eigen``, the regions' :class:`EigenFeatures` when already computed (the
+    ``features`` stage has them for the super-voxels), saves the covariances.
 
     Returns
     -------
@@ -369,8 +373,11 @@ def region_features(
     ip = np.asarray(indptr, dtype=np.int64)
     mb = np.asarray(members, dtype=np.int64)
     nb = Neighbourhoods(ip, mb, r)
-    rc = region_covariance(xyz, neighbourhoods=nb, centres=c)
-    ef = EigenFeatures(rc.eigenvalues, rc.normals, r, normalised_saliency(rc.eigenvalues, r))
+    if eigen is not None and eigen.eigenvalues.shape[0] == c.shape[0]:
+        ef = eigen
+    else:
+        rc = region_covariance(xyz, neighbourhoods=nb, centres=c)
+        ef = EigenFeatures(rc.eigenvalues, rc.normals, r, normalised_saliency(rc.eigenvalues, r))
     counts = np.diff(ip)
     owner = np.repeat(np.arange(c.shape[0]), counts)
     safe = np.maximum(counts, 1)[:, None]

@@ -70,3 +70,15 @@ def test_bad_values_name_key_value_and_range(tmp_path, text, match):
 def test_missing_config_file(tmp_path):
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_supervoxels_section_mirrors_the_algorithm_parameters():
+    from dataclasses import fields
+
+    from pipeline.config import SupervoxelsConfig
+    from workers.supervoxels import SupervoxelParams
+
+    assert [f.name for f in fields(SupervoxelsConfig)] == [
+        f.name for f in fields(SupervoxelParams)
+    ]
+    assert SupervoxelsConfig().to_dict() == SupervoxelParams().to_dict()
