@@ -18,8 +18,9 @@ array (spatial order changes these timings 2-5x):
 Methods, each one call from float64 (n, 3) coordinates:
 
 * ``ours-pgeof``: ``workers.features.point_features(xyz, params=PointFeatureParams(
-  k=16, backend="pgeof"))``: k-NN, eigenvalues, normals oriented n_z >= 0, region
-  size and normalised saliency (eq 3-2);
+  k=16, backend="pgeof"))``: pgeof's k-NN, then our compiled float64 kernel
+  (``workers.covariance.csr_eigen``) for eigenvalues and normals, normals
+  oriented n_z >= 0, region size and normalised saliency (eq 3-2);
 * ``ours-numpy``: the same with ``backend="numpy"`` (scipy k-NN, float64 PCA);
 * ``pgeof-raw``: centring to float32, ``pgeof.knn_search`` and
   ``pgeof.compute_features`` on its CSR, nothing else;
@@ -314,9 +315,11 @@ def sanity(pts: np.ndarray, names: list[str]) -> dict[str, Any]:
 def profile_ours(pts: np.ndarray, top: int = 25, repeat: int = 3) -> dict[str, Any]:
     """Split one ``ours-pgeof`` call into its stages, next to pgeof's own two calls.
 
-    Medians of ``repeat`` interleaved runs of each stage, then a cProfile of one
-    whole call (pgeof's nanobind functions do not show in cProfile: their time is
-    in the caller's own time, ``knn`` and ``_pgeof_eigen``).
+        Medians of ``repeat`` interleaved runs of each stage, then a cProfile of one
+        whole call (pgeof's nanobind functions do not show in cProfile: their time is
+        in the caller's own time). ``ours: csr_eigen (numba, float64)`` against ``raw:
+    pgeof.compute_features`` is the gain of the compiled kernel that replaced
+    pgeof's float32 PCA (the only numba code of this step).
     """
     import cProfile
     import io
@@ -324,6 +327,7 @@ def profile_ours(pts: np.ndarray, top: int = 25, repeat: int = 3) -> dict[str, A
 
     import pgeof
 
+    from workers.covariance import csr_eigen
     from workers.features import PointFeatureParams, eigen_features, point_features
     from workers.neighbours import knn
     from workers.normals import orient_up
@@ -342,8 +346,12 @@ def profile_ours(pts: np.ndarray, top: int = 25, repeat: int = 3) -> dict[str, A
     for _ in range(repeat):
         nb = clock("ours: workers.neighbours.knn", lambda: knn(pts, k=K, backend="pgeof"))
         ef = clock(
-            "ours: eigen_features (pgeof)",
+            "ours: eigen_features (csr_eigen + saliency)",
             lambda nb=nb: eigen_features(pts, neighbourhoods=nb, backend="pgeof"),
+        )
+        clock(
+            "ours: csr_eigen (numba, float64)",
+            lambda nb=nb: csr_eigen(pts, neighbourhoods=nb, orient_up=True, saliency_floor=1e-12),
         )
         clock("ours: orient_up", lambda ef=ef: orient_up(ef.normals))
         del nb, ef

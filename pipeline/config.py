@@ -252,8 +252,8 @@ class FeaturesConfig(_Section):
     orientation : str, "up" or "mst", default "up"
         Normal orientation (thesis 3.3): n_z >= 0, or Hoppe's MST propagation.
     backend : str, "pgeof" or "numpy", default "pgeof"
-        pgeof's C++ k-NN + PCA (fast, float32 on centred coordinates) or the
-        float64 numpy reference; ``robust_iterations > 0`` needs "numpy".
+        pgeof's C++ k-NN then the compiled float64 eigen kernel (fast) or the
+        LAPACK numpy reference; ``robust_iterations > 0`` needs "numpy".
     k_max : int, 0 or k+1..256, default 40
         Adaptive regions: per point the k in k..k_max (step ``k_step``) of least
         eigen-entropy (pgeof backend); 0 = fixed k.

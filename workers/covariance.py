@@ -7,18 +7,28 @@ its eigenvalues l1 >= l2 >= l3 and eigenvectors feed the saliency features
 batched over all points: sums over CSR neighbourhoods with ``np.add.reduceat``
 (a dense einsum for fixed k) and batched LAPACK eigen-decompositions, in
 float64 with each region centred on its point.
+
+:func:`csr_eigen` is the fast path of the per-point features: one fused,
+parallel numba kernel per region (centred sums, closed-form eigenvalues by the
+trigonometric method, the normal as the largest cross product of two rows of
+A - l3 I, LAPACK only where that is ill-conditioned), in float64. It replaced
+pgeof's float32 PCA (``benchmarks/bench_features.py`` times both: about 0.1 s
+against 0.3 s for 1 M regions of 16 points on 2 cores, with eigenvalues good to
+1e-13 of l1 instead of 1e-7).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from .errors import ShapeError
 from .neighbours import Neighbourhoods
 
-__all__ = ["RegionCovariance", "eigh3", "region_covariance"]
+__all__ = ["RegionCovariance", "csr_eigen", "eigh3", "region_covariance"]
 
 
 @dataclass(frozen=True)
@@ -190,3 +200,215 @@ def region_covariance(
         w[lo:hi], v[lo:hi], cen[lo:hi], cnt[lo:hi] = wi, vi, mean, counts
     np.clip(w, 0.0, None, out=w)
     return RegionCovariance(w, v, cen, cnt, np.asarray(nb.radius, dtype=np.float64))
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _csr_eigen_kernel(
+    xyz: np.ndarray,
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    w_out: np.ndarray,
+    n_out: np.ndarray,
+    radius: np.ndarray,
+    floor: float,
+    sal_out: np.ndarray,
+    orient: bool,
+) -> None:  # pragma: no cover - compiled; tested through csr_eigen
+    """Eigenvalues and normals per region; with ``sal_out`` of n rows also the
+    normalised saliency (eq 3-2, the guards of workers.saliency), and with
+    ``orient`` the normals flipped to n_z >= 0 (the ties of orient_up)."""
+    n = indptr.shape[0] - 1
+    for i in numba.prange(n):
+        a = indptr[i]
+        b = indptr[i + 1]
+        cnt = b - a
+        if cnt < 2:
+            w_out[i, 0] = 0.0
+            w_out[i, 1] = 0.0
+            w_out[i, 2] = 0.0
+            n_out[i, 0] = 0.0
+            n_out[i, 1] = 0.0
+            n_out[i, 2] = 1.0
+            continue
+        px, py, pz = xyz[i, 0], xyz[i, 1], xyz[i, 2]
+        sx = sy = sz = 0.0
+        sxx = sxy = sxz = syy = syz = szz = 0.0
+        for e in range(a, b):
+            j = indices[e]
+            dx = xyz[j, 0] - px
+            dy = xyz[j, 1] - py
+            dz = xyz[j, 2] - pz
+            sx += dx
+            sy += dy
+            sz += dz
+            sxx += dx * dx
+            sxy += dx * dy
+            sxz += dx * dz
+            syy += dy * dy
+            syz += dy * dz
+            szz += dz * dz
+        inv = 1.0 / cnt
+        mx, my, mz = sx * inv, sy * inv, sz * inv
+        xx = sxx * inv - mx * mx
+        xy = sxy * inv - mx * my
+        xz = sxz * inv - mx * mz
+        yy = syy * inv - my * my
+        yz = syz * inv - my * mz
+        zz = szz * inv - mz * mz
+        q = (xx + yy + zz) / 3.0
+        aa, bb, ff = xx - q, yy - q, zz - q
+        p2 = aa * aa + bb * bb + ff * ff + 2.0 * (xy * xy + xz * xz + yz * yz)
+        pp = math.sqrt(p2 / 6.0)
+        if not pp > 1e-150:  # isotropic (or all identical): any direction; take +z
+            ql = max(q, 0.0)
+            w_out[i, 0] = ql
+            w_out[i, 1] = ql
+            w_out[i, 2] = ql
+            n_out[i, 0] = 0.0
+            n_out[i, 1] = 0.0
+            n_out[i, 2] = 1.0
+            continue
+        ip = 1.0 / pp
+        det = aa * (bb * ff - yz * yz) - xy * (xy * ff - yz * xz) + xz * (xy * yz - bb * xz)
+        rr = min(1.0, max(-1.0, det * ip * ip * ip / 2.0))
+        phi = math.acos(rr) / 3.0
+        l3 = q + 2.0 * pp * math.cos(phi + 2.0 * math.pi / 3.0)
+        a0, b1, c2 = xx - l3, yy - l3, zz - l3
+        u0, u1, u2 = xy * yz - xz * b1, xz * xy - a0 * yz, a0 * b1 - xy * xy
+        v0, v1, v2 = xy * c2 - xz * yz, xz * xz - a0 * c2, a0 * yz - xy * xz
+        t0, t1, t2 = b1 * c2 - yz * yz, yz * xz - xy * c2, xy * yz - b1 * xz
+        nu = u0 * u0 + u1 * u1 + u2 * u2
+        nv = v0 * v0 + v1 * v1 + v2 * v2
+        nt = t0 * t0 + t1 * t1 + t2 * t2
+        if nu >= nv and nu >= nt:
+            c0, c1, cc, nb = u0, u1, u2, nu
+        elif nv >= nt:
+            c0, c1, cc, nb = v0, v1, v2, nv
+        else:
+            c0, c1, cc, nb = t0, t1, t2, nt
+        if nb > 1e-20 * p2 * p2:
+            s = 1.0 / math.sqrt(nb)
+            n_out[i, 0] = c0 * s
+            n_out[i, 1] = c1 * s
+            n_out[i, 2] = cc * s
+        else:  # a repeated smallest eigenvalue (e.g. collinear points): LAPACK
+            m = np.empty((3, 3))
+            m[0, 0], m[0, 1], m[0, 2] = xx, xy, xz
+            m[1, 0], m[1, 1], m[1, 2] = xy, yy, yz
+            m[2, 0], m[2, 1], m[2, 2] = xz, yz, zz
+            _, vv = np.linalg.eigh(m)
+            n_out[i, 0] = vv[0, 0]
+            n_out[i, 1] = vv[1, 0]
+            n_out[i, 2] = vv[2, 0]
+        # eigenvalues from the normal, stable where two of them coincide (where
+        # the trigonometric formula loses half the digits): l3 as the Rayleigh
+        # quotient, l1 and l2 as the roots of t^2 - S t + P, the small one as P / l1
+        e0, e1, e2 = n_out[i, 0], n_out[i, 1], n_out[i, 2]
+        l3 = (
+            xx * e0 * e0 + yy * e1 * e1 + zz * e2 * e2
+            + 2.0 * (xy * e0 * e1 + xz * e0 * e2 + yz * e1 * e2)
+        )  # fmt: skip
+        ssum = xx + yy + zz - l3
+        minors = xx * yy - xy * xy + xx * zz - xz * xz + yy * zz - yz * yz
+        prod = minors - l3 * ssum
+        l1 = 0.5 * (ssum + math.sqrt(max(ssum * ssum - 4.0 * prod, 0.0)))
+        l2 = prod / l1 if l1 > 0.0 else 0.0
+        l2 = min(l2, l1)
+        l3 = min(l3, l2)
+        w_out[i, 0] = max(l1, 0.0)
+        w_out[i, 1] = max(l2, 0.0)
+        w_out[i, 2] = max(l3, 0.0)
+    if sal_out.shape[0] == n or orient:
+        for i in numba.prange(n):
+            if orient:
+                nz = n_out[i, 2]
+                key = nz
+                if nz == 0.0:
+                    key = n_out[i, 1] if n_out[i, 1] != 0.0 else n_out[i, 0]
+                if key < 0.0:
+                    n_out[i, 0] = -n_out[i, 0]
+                    n_out[i, 1] = -n_out[i, 1]
+                    n_out[i, 2] = -nz
+            if sal_out.shape[0] == n:
+                r = max(radius[i], floor)
+                e1, e2, e3 = w_out[i, 0], w_out[i, 1], w_out[i, 2]
+                sal_out[i, 0] = math.log(max(e3, floor))
+                sal_out[i, 1] = math.log(max(e2 / r - e3, floor))
+                sal_out[i, 2] = math.log(max((e1 - e2) / r, floor))
+
+
+def csr_eigen(
+    xyz: np.ndarray,
+    *,
+    neighbourhoods: Neighbourhoods,
+    orient_up: bool = False,
+    saliency_floor: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Eigenvalues and TLS normals of each point's support region (fast path).
+
+    The same result as :func:`region_covariance` (eigenvalues to about 1e-13
+    of l1, normals to 1e-15 in ``|dot|``) from one compiled, parallel pass;
+    no eigenvectors other than the normal. Optionally, in the same pass, the
+    normals oriented as :func:`workers.normals.orient_up` does and the
+    normalised saliency of :func:`workers.saliency.normalised_saliency` (its
+    guards, at ``saliency_floor``, over the neighbourhoods' radius): fewer
+    passes over memory than calling them after.
+
+    Parameters
+    ----------
+    xyz : (n, 3) float array
+        The points; region ``i`` is centred on ``xyz[i]``.
+    neighbourhoods : Neighbourhoods
+        One region per point of ``xyz``.
+    orient_up : bool, default False
+        Flip the normals to n_z >= 0.
+    saliency_floor : float > 0, optional
+        Also return the normalised saliency (eq 3-2) with this floor.
+
+    Returns
+    -------
+    w : (n, 3) float64
+        l1 >= l2 >= l3 >= 0 (m^2); zeros for regions of fewer than 2 points,
+        three equal values for isotropic regions.
+    normals : (n, 3) float64
+        Unit (eq 3-3), unoriented unless ``orient_up``; (0, 0, 1) where
+        undefined (fewer than 2 points, isotropic or identical points).
+    saliency : (n, 3) float64 or None
+        Normalised saliency when ``saliency_floor`` is given.
+    """
+    pts = np.ascontiguousarray(xyz, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ShapeError(f"xyz must have shape (n, 3), got {pts.shape}")
+    nb = neighbourhoods
+    if nb.n != pts.shape[0]:
+        raise ShapeError(f"{nb.n} neighbourhoods for {pts.shape[0]} points")
+    n = pts.shape[0]
+    w = np.empty((n, 3))
+    nrm = np.empty((n, 3))
+    want_sal = saliency_floor is not None
+    floor = float(saliency_floor) if saliency_floor is not None else 1.0
+    if not (np.isfinite(floor) and floor > 0):
+        raise ShapeError(f"saliency_floor={saliency_floor!r} must be a finite number > 0")
+    sal = np.empty((n if want_sal else 0, 3))
+    rad = np.asarray(nb.radius, dtype=np.float64)
+    if want_sal:
+        if rad.shape != (n,):
+            raise ShapeError(f"radius must have shape ({n},), got {rad.shape}")
+        if n and (not np.isfinite(rad).all() or rad.min() < 0):
+            raise ShapeError("radius must be finite and >= 0")
+    if n:
+        ind = nb.indices
+        if ind.dtype not in (np.int32, np.int64, np.uint32):
+            ind = ind.astype(np.int64)
+        _csr_eigen_kernel(
+            pts,
+            np.ascontiguousarray(nb.indptr, dtype=np.int64),
+            np.ascontiguousarray(ind),
+            w,
+            nrm,
+            np.ascontiguousarray(rad) if want_sal else np.zeros(0),
+            floor,
+            sal,
+            bool(orient_up),
+        )
+    return w, nrm, (sal if want_sal else None)

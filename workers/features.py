@@ -3,11 +3,10 @@
 * eigen-features of support regions: eigenvalues l1 >= l2 >= l3, region size r
   and the TLS normal (eq 3-3), by one of two backends:
 
-  - ``"pgeof"`` (default): pgeof's C++ k-NN and PCA, in float32 on coordinates
-    centred on the block; its outputs (sqrt-eigenvalue ratios with a 1e-3
-    stabiliser) are inverted back to the eigenvalues; float32 PCA leaves
-    errors of about 1e-7 of l1 (so a tiny l3 is good to a few 1e-3 relative,
-    tested against the float64 path);
+  - ``"pgeof"`` (default): pgeof's C++ k-NN (float32, on coordinates centred
+    on the block), then :func:`workers.covariance.csr_eigen`, a compiled
+    float64 kernel (eigenvalues to about 1e-13 of l1; it replaced pgeof's
+    float32 PCA, 3x slower and good to only 1e-7 of l1);
   - ``"numpy"``: :func:`workers.covariance.region_covariance` in float64, the
     reference, and the only one that supports reweighted (robust) normals;
 
@@ -25,10 +24,11 @@ from typing import Any
 
 import numpy as np
 
+from .covariance import csr_eigen
 from .errors import ParameterError, ShapeError
 from .neighbours import Neighbourhoods, knn
 from .normals import orient_mst, orient_up, robust_tls_normals
-from .saliency import SALIENCY_NAMES, normalised_saliency, saliency
+from .saliency import SALIENCY_FLOOR, SALIENCY_NAMES, normalised_saliency, saliency
 
 __all__ = [
     "EigenFeatures",
@@ -38,9 +38,8 @@ __all__ = [
     "local_ground",
     "point_features",
     "region_features",
+    "spatial_order",
 ]
-
-_PGEOF_EPS = 1e-3  # pgeof's stabiliser in linearity/scattering (include/pca.hpp)
 
 
 @dataclass(frozen=True)
@@ -117,51 +116,6 @@ class PointFeatureParams:
         return cls(**d)
 
 
-def _pgeof_eigen(
-    xyz: np.ndarray,
-    nb: Neighbourhoods,
-    f: np.ndarray | None = None,
-    centred32: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Eigenvalues and normals from pgeof's features (computed here unless given)."""
-    import pgeof
-
-    if f is None:
-        c = centred32 if centred32 is not None else (xyz - xyz.mean(axis=0)).astype(np.float32)
-        if nb.indices.size >= 2**32:
-            raise ShapeError(
-                f"{nb.indices.size} neighbourhood entries exceed pgeof's uint32 index"
-            )
-        f = pgeof.compute_features(
-            c, nb.indices.astype(np.uint32, copy=False), nb.indptr.astype(np.uint32), k_min=1
-        )
-    n = f.shape[0]
-    # only the 4 columns used, converted once; then in-place arithmetic (fresh
-    # temporaries cost more than the arithmetic on this kind of machine)
-    w = np.empty((n, 3))
-    s1 = w[:, 0]
-    s1[:] = f[:, 7]  # length = sqrt(l1)
-    tmp = s1 + _PGEOF_EPS
-    s2 = w[:, 1]
-    np.multiply(f[:, 0], tmp, out=s2)  # linearity (s1 - s2)/(s1 + eps)
-    np.subtract(s1, s2, out=s2)
-    s3 = w[:, 2]
-    np.multiply(f[:, 2], tmp, out=s3)  # scattering s3/(s1 + eps)
-    np.maximum(w, 0.0, out=w)
-    np.square(w, out=w)
-    # float32 round-off can swap nearly equal l2, l3 (l2 <= l1 holds by construction)
-    hi = np.maximum(w[:, 1], w[:, 2])
-    np.minimum(w[:, 1], w[:, 2], out=w[:, 2])
-    w[:, 1] = hi
-    nrm = np.asarray(f[:, 4:7], dtype=np.float64)  # unit to ~5e-7, n_z >= 0 (pgeof)
-    counts = nb.counts
-    small = counts < 2  # pgeof gives zeros for these; keep them defined
-    if counts.size and (counts.min() < 2):
-        w[small] = 0.0
-        nrm[small] = (0.0, 0.0, 1.0)
-    return w, nrm
-
-
 def eigen_features(
     xyz: np.ndarray, *, neighbourhoods: Neighbourhoods, backend: str = "pgeof"
 ) -> EigenFeatures:
@@ -183,7 +137,7 @@ def eigen_features(
         z = np.zeros((0, 3))
         return EigenFeatures(z, z, np.zeros(0), z)
     if backend == "pgeof":
-        w, nrm = _pgeof_eigen(pts, neighbourhoods)
+        w, nrm, _ = csr_eigen(pts, neighbourhoods=neighbourhoods)
     elif backend == "numpy":
         from .covariance import region_covariance
 
@@ -215,20 +169,75 @@ def _adaptive(pts: np.ndarray, p: PointFeatureParams) -> tuple[EigenFeatures, Ne
     # the regions actually used: the first k_opt neighbours of each point
     keep = np.arange(kk)[None, :] < k_opt[:, None]
     nb_opt = Neighbourhoods(nb_opt.indptr, np.asarray(idx)[keep].astype(np.int64), radius)
-    w, nrm = _pgeof_eigen(pts, nb_opt, f=np.asarray(f)[:, :11])
+    w, nrm, _ = csr_eigen(pts, neighbourhoods=nb_opt)
     return EigenFeatures(w, nrm, radius, normalised_saliency(w, radius)), nb_opt
 
 
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """Spread the low 21 bits of ``v`` to every third bit (for a 63-bit Morton code)."""
+    v = v & 0x1FFFFF
+    v = (v | (v << 32)) & 0x1F00000000FFFF
+    v = (v | (v << 16)) & 0x1F0000FF0000FF
+    v = (v | (v << 8)) & 0x100F00F00F00F00F
+    v = (v | (v << 4)) & 0x10C30C30C30C30C3
+    return (v | (v << 2)) & 0x1249249249249249
+
+
+def spatial_order(xyz: np.ndarray, *, per_cell: int = 32) -> np.ndarray | None:
+    """A Morton order of ``xyz`` if its own order is not spatially coherent, else None.
+
+    k-NN and the gathers of the eigen kernel are 2-3x slower on points in a
+    random order (cache misses) than on points stored as the divisions keep
+    them. The test is cheap: the median distance between consecutive points of
+    a sample against the median distance between random pairs of it (ratio
+    up to 0.25 = coherent: about 1e-3 for a division-ordered block, 1 shuffled).
+    Cells hold about ``per_cell`` points of a surface-like scan.
+    """
+    n = xyz.shape[0]
+    if n < 4096:
+        return None
+    i = np.linspace(0, n - 2, 4096).astype(np.int64)
+    step = np.median(np.linalg.norm(xyz[i + 1] - xyz[i], axis=1))
+    spread = np.median(np.linalg.norm(xyz[i] - xyz[i[::-1]], axis=1))
+    if not step > 0.25 * spread:
+        return None
+    lo = xyz.min(axis=0)
+    hi = xyz.max(axis=0)
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        return None  # non-finite coordinates: left to the callers' checks
+    ext = np.maximum(hi - lo, 1e-9)
+    side = max(float(np.sqrt(np.prod(np.sort(ext)[1:]) * per_cell / n)), float(ext.max()) / 2**21)
+    c = np.floor((xyz - lo) / side).astype(np.int64)
+    key = _spread_bits(c[:, 0]) | (_spread_bits(c[:, 1]) << 1) | (_spread_bits(c[:, 2]) << 2)
+    return np.argsort(key, kind="stable")
+
+
 def point_features(xyz: np.ndarray, *, params: PointFeatureParams | None = None) -> EigenFeatures:
-    """Support regions (fixed or adaptive k-NN), eigen-features and oriented normals."""
+    """Support regions (fixed or adaptive k-NN), eigen-features and oriented normals.
+
+    Points in a spatially incoherent order are processed in a Morton order and
+    the results put back in the input order (:func:`spatial_order`); the
+    results do not depend on the input order (up to ties between equidistant
+    neighbours).
+    """
     p = params or PointFeatureParams()
     pts = np.asarray(xyz, dtype=np.float64)
+    order = spatial_order(pts) if pts.ndim == 2 and pts.shape[1] == 3 else None
+    if order is None:
+        return _point_features(pts, p)
+    ef = _point_features(pts[order], p)
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    return EigenFeatures(ef.eigenvalues[inv], ef.normals[inv], ef.radius[inv], ef.saliency[inv])
+
+
+def _point_features(pts: np.ndarray, p: PointFeatureParams) -> EigenFeatures:
     if p.robust_iterations and p.backend != "numpy":
         raise ParameterError("robust_iterations > 0 needs backend='numpy'")
     if p.k_max and pts.shape[0] > 1:
         ef, nb = _adaptive(pts, p)
     elif p.backend == "pgeof" and pts.shape[0]:
-        # one float32 centring shared by pgeof's k-NN and PCA
+        # pgeof's k-NN on float32 centred coordinates, then the float64 kernel
         import pgeof
 
         n = pts.shape[0]
@@ -239,8 +248,14 @@ def point_features(xyz: np.ndarray, *, params: PointFeatureParams | None = None)
         nb = Neighbourhoods(
             np.arange(0, (n + 1) * kk, kk, dtype=np.int64), np.asarray(idx).reshape(-1), radius
         )
-        w, nrm0 = _pgeof_eigen(pts, nb, centred32=c32)
-        ef = EigenFeatures(w, nrm0, radius, normalised_saliency(w, radius))
+        fused = p.orientation == "up" and not p.robust_iterations
+        w, nrm0, sal = csr_eigen(
+            pts, neighbourhoods=nb, orient_up=fused, saliency_floor=SALIENCY_FLOOR
+        )
+        assert sal is not None
+        if fused:  # orientation and saliency done in the kernel's pass
+            return EigenFeatures(w, nrm0, radius, sal)
+        ef = EigenFeatures(w, nrm0, radius, sal)
     else:
         nb = knn(pts, k=p.k, backend="pgeof" if p.backend == "pgeof" else "scipy")
         ef = eigen_features(pts, neighbourhoods=nb, backend=p.backend)

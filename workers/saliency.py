@@ -29,6 +29,7 @@ from .errors import ParameterError, ShapeError
 __all__ = ["SALIENCY_NAMES", "normalised_saliency", "saliency"]
 
 SALIENCY_NAMES = ("clutterness", "surfaceness", "curveness")
+SALIENCY_FLOOR = 1e-12  # default lower clamp of the log arguments of eq 3-2 (and of r)
 
 
 def _check(eigenvalues: np.ndarray) -> np.ndarray:
@@ -62,7 +63,7 @@ class _Floor:
 
 
 def normalised_saliency(
-    eigenvalues: np.ndarray, radius: np.ndarray, *, floor: float = 1e-12
+    eigenvalues: np.ndarray, radius: np.ndarray, *, floor: float = SALIENCY_FLOOR
 ) -> np.ndarray:
     """Normalised saliency (eq 3-2), shape (n, 3), always finite.
 

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from workers.covariance import eigh3, region_covariance
+from workers.covariance import csr_eigen, eigh3, region_covariance
 from workers.errors import ShapeError
 from workers.neighbours import Neighbourhoods, knn, radius_neighbourhoods
 
@@ -69,3 +69,75 @@ def test_eigh3_and_shape_errors():
         eigh3(np.zeros((2, 3)))
     with pytest.raises(ShapeError):
         region_covariance(np.zeros((3, 2)), neighbourhoods=knn(np.zeros((3, 3)), k=2))
+
+
+def _unit_dot(a, b):
+    return np.abs(np.einsum("ij,ij->i", a, b))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(3, 300), st.integers(2, 24), st.integers(0, 2**31 - 1), st.booleans())
+def test_csr_eigen_matches_the_lapack_reference(n, k, seed, ragged):
+    rng = np.random.default_rng(seed)
+    # a noisy plane and a blob at UTM-like offsets: l3 << l1 for many regions
+    xyz = rng.normal(0, 1, (n, 3)) * [5.0, 3.0, rng.choice([1e-3, 0.05, 1.0])]
+    xyz += [500_000.0, 4_000_000.0, 50.0]
+    if ragged:
+        nb = radius_neighbourhoods(xyz, radius=float(rng.uniform(0.5, 4.0)))
+    else:
+        nb = knn(xyz, k=min(k, n))
+    w, nrm, _ = csr_eigen(xyz, neighbourhoods=nb)
+    ref = region_covariance(xyz, neighbourhoods=nb)
+    scale = np.maximum(ref.eigenvalues[:, :1], 1e-300)
+    assert np.all(np.abs(w - ref.eigenvalues) <= 1e-9 * scale + 1e-300)
+    assert np.all(w[:, 0] >= w[:, 1]) and np.all(w[:, 1] >= w[:, 2]) and np.all(w >= 0)
+    np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-12)
+    # where l3 is well separated from l2 the normal is unique
+    sep = ref.eigenvalues[:, 1] - ref.eigenvalues[:, 2] > 1e-6 * scale[:, 0]
+    assert np.all(_unit_dot(nrm[sep], ref.normals[sep]) > 1 - 1e-9)
+
+
+def test_csr_eigen_degenerate_regions():
+    line = np.c_[np.arange(6.0), np.zeros(6), np.zeros(6)]
+    same = np.full((4, 3), 7.0)
+    lone = np.array([[100.0, 100.0, 100.0]])
+    xyz = np.r_[line, same, lone]
+    ptr = np.array([0, 6, 10, 11])
+    regions = Neighbourhoods(ptr, np.r_[np.arange(6), np.arange(6, 10), [10]], np.zeros(3))
+    # region per point: pad with empty regions so there is one per point
+    indptr = np.r_[ptr, np.full(xyz.shape[0] - 3, 11)]
+    nb = Neighbourhoods(indptr, regions.indices, np.zeros(xyz.shape[0]))
+    w, nrm, _ = csr_eigen(xyz, neighbourhoods=nb)
+    assert np.isfinite(w).all() and np.isfinite(nrm).all()
+    np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0)
+    # the line: l1 = var(0..5), l2 = l3 = 0, the normal orthogonal to the line
+    np.testing.assert_allclose(w[0], [np.var(np.arange(6.0)), 0, 0], atol=1e-12)
+    assert abs(nrm[0, 0]) < 1e-9
+    # identical points and empty regions: zero eigenvalues, +z
+    np.testing.assert_allclose(w[1:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(nrm[1:], np.tile([0.0, 0.0, 1.0], (xyz.shape[0] - 1, 1)))
+    with pytest.raises(ShapeError):
+        csr_eigen(xyz[:, :2], neighbourhoods=nb)
+    with pytest.raises(ShapeError):
+        csr_eigen(xyz[:5], neighbourhoods=nb)
+
+
+def test_csr_eigen_fused_orientation_and_saliency_match_the_separate_functions():
+    from workers.normals import orient_up
+    from workers.saliency import normalised_saliency
+
+    rng = np.random.default_rng(3)
+    xyz = np.r_[
+        np.c_[rng.uniform(0, 5, (400, 2)), rng.normal(0, 0.01, 400)],  # n_z ~ +-1
+        np.c_[rng.uniform(0, 5, 300), np.zeros(300), rng.uniform(0, 5, 300)],  # n_z = 0 exactly
+        rng.normal(0, 1, (300, 3)),
+    ]
+    nb = knn(xyz, k=10)
+    w, nrm, sal = csr_eigen(xyz, neighbourhoods=nb)
+    assert sal is None
+    w2, nrm2, sal2 = csr_eigen(xyz, neighbourhoods=nb, orient_up=True, saliency_floor=1e-12)
+    np.testing.assert_array_equal(w2, w)
+    np.testing.assert_array_equal(nrm2, orient_up(nrm))
+    np.testing.assert_allclose(sal2, normalised_saliency(w, nb.radius), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ShapeError, match="saliency_floor"):
+        csr_eigen(xyz, neighbourhoods=nb, saliency_floor=0.0)

@@ -10,6 +10,7 @@ from workers.features import (
     feature_matrix,
     local_ground,
     point_features,
+    spatial_order,
 )
 from workers.neighbours import knn
 from workers.spin_images import SpinImageParams, spin_image_names, spin_images
@@ -27,10 +28,10 @@ def test_pgeof_backend_matches_the_float64_reference():
     nb = knn(xyz, k=16)
     a = eigen_features(xyz, neighbourhoods=nb, backend="pgeof")
     b = eigen_features(xyz, neighbourhoods=nb, backend="numpy")
-    # float32 PCA: errors of about 1e-7 of l1, so small l3 are good to a few 1e-3 relative
-    np.testing.assert_allclose(a.eigenvalues, b.eigenvalues, rtol=5e-3, atol=1e-7)
-    assert np.median(np.abs(np.einsum("ij,ij->i", a.normals, b.normals))) > 0.99999
-    np.testing.assert_allclose(a.saliency, b.saliency, atol=2e-3)
+    # the compiled float64 kernel: eigenvalues to about 1e-13 of l1
+    np.testing.assert_allclose(a.eigenvalues, b.eigenvalues, rtol=1e-8, atol=1e-12)
+    assert np.min(np.abs(np.einsum("ij,ij->i", a.normals, b.normals))) > 1 - 1e-9
+    np.testing.assert_allclose(a.saliency, b.saliency, atol=1e-6)
 
 
 def test_pgeof_knn_matches_scipy():
@@ -125,3 +126,26 @@ def test_adaptive_regions_grow_on_planes_and_shrink_in_clutter():
         PointFeatureParams(k=10, k_max=5)
     with pytest.raises(ParameterError, match="need backend='pgeof'"):
         PointFeatureParams(k=10, k_max=20, backend="numpy")
+
+
+def test_shuffled_input_gives_the_same_features_in_input_order():
+    rng = np.random.default_rng(5)
+    xyz = _scene(rng, n=9000)
+    order = spatial_order(xyz)  # the scene is a plane then a blob: not coherent
+    assert order is not None
+    coherent = xyz[order]
+    assert spatial_order(coherent) is None
+    perm = rng.permutation(xyz.shape[0])
+    shuffled = coherent[perm]
+    assert spatial_order(shuffled) is not None
+    p = PointFeatureParams(k=12)
+    a = point_features(coherent, params=p)
+    b = point_features(shuffled, params=p)
+    np.testing.assert_allclose(b.eigenvalues, a.eigenvalues[perm], rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(b.radius, a.radius[perm], rtol=1e-6)
+    np.testing.assert_allclose(np.abs(b.normals[:, 2]), np.abs(a.normals[perm, 2]), atol=1e-9)
+    # too small, or not finite: left in place
+    assert spatial_order(shuffled[:100]) is None
+    bad = shuffled.copy()
+    bad[17, 0] = np.nan
+    assert spatial_order(bad) is None
