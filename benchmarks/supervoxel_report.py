@@ -211,6 +211,46 @@ def synthetic_block(n_points: int, seed: int) -> dict[str, Any]:
     }
 
 
+TRADEOFF = (
+    ("default", {}),
+    ("no colour term", {"colour": False}),
+    ("d2 150", {"d2": 150.0}),
+    ("d2 400, k_threshold 1000", {"d2": 400.0, "k_threshold": 1000}),
+    ("d2 1000, k_threshold 2000", {"d2": 1000.0, "k_threshold": 2000}),
+    ("d2 3000, k_threshold 4000", {"d2": 3000.0, "k_threshold": 4000}),
+    ("set I constants (sigma 0.05, d1 4, d2 1), k_threshold 2000",
+     {"sigma": 0.05, "d1": 4.0, "d2": 1.0, "k_threshold": 2000}),
+)  # fmt: skip
+
+
+def tradeoff(n_points: int, seed: int) -> list[dict[str, Any]]:
+    """Radius ratio planes / vegetation against purity and reduction over eq 4-3's constants.
+
+    Larger d2 (the density-free term of eq 4-3) and k thresholds grow the plane
+    super-voxels more than the vegetation ones, but they then straddle classes.
+    """
+    scan = simulate_city_block(SceneConfig(n_points=n_points, seed=seed))
+    cls = np.asarray(scan.classification, dtype=np.int64)
+    pid = np.asarray(scan.plane_id, dtype=np.int64)
+    rows = []
+    for name, kw in TRADEOFF:
+        prm = SupervoxelParams(**kw)
+        t = time.perf_counter()
+        sv = supervoxels(scan.xyz, scan.rgb, params=prm, rng=0)
+        dt = time.perf_counter() - t
+        seed_cls = cls[sv.seeds]
+        gr = _growth(scan.xyz, sv, prm.k0)
+        planes = _group_stats(sv, pid[sv.seeds] >= 0, gr)
+        veg = _group_stats(sv, seed_cls == 5, gr)
+        rows.append({
+            "name": name, "params": kw, "supervoxels": sv.n_supervoxels,
+            "reduction": sv.n_supervoxels / len(scan.xyz), "purity": purity(sv, cls),
+            "r_planes": planes["r_mean"], "r_veg": veg["r_mean"],
+            "ratio": planes["r_mean"] / veg["r_mean"], "seconds": dt,
+        })  # fmt: skip
+    return rows
+
+
 # -------------------------------------------------------------------- set I
 def set_i(seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
@@ -420,6 +460,40 @@ def render(res: dict[str, Any], cmd: str) -> str:
             "scanner)",
             "",
         ]
+    to = res.get("tradeoff")
+    if to:
+        L += [
+            "### 1b. Radius ratio against purity (eq 4-3's constants)",
+            "",
+            "The same block and seed; one `supervoxels` call per row with the changed "
+            "parameters (the rest default). The goal is both columns in bold at once: radius "
+            f"ratio >= {GOAL_RADIUS_RATIO:g} and purity >= 0.95.",
+            "",
+            "| parameters | super-voxels | reduction | purity member | purity primary "
+            "| mean r planes (m) | mean r vegetation (m) | planes / vegetation | s |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in to:
+            pm, pp = r["purity"]["member"], r["purity"]["primary"]
+
+            def b(v: float, ok: bool, f: str = ".4f") -> str:
+                return f"**{v:{f}}**" if ok else f"{v:{f}}"
+
+            L.append(
+                f"| {r['name']} | {r['supervoxels']:,} | {r['reduction']:.4f} | "
+                f"{b(pm, pm >= 0.95)} | {b(pp, pp >= 0.95)} | {r['r_planes']:.3f} | "
+                f"{r['r_veg']:.3f} | {b(r['ratio'], r['ratio'] >= GOAL_RADIUS_RATIO, '.2f')} | "
+                f"{r['seconds']:.1f} |"
+            )
+        L += [
+            "",
+            "Growing the plane super-voxels (larger d2, the density-free term of eq 4-3, "
+            "and a larger k threshold) raises the ratio only with super-voxels that cross "
+            "class borders (facade edges, window recesses, the ground under trees): the "
+            "vegetation ones stay at their point spacing (few members, r set by the sparse "
+            "crowns), so the ratio climbs slowly while purity falls.",
+            "",
+        ]
     si = res.get("set_i")
     if si:
         b, q, th = si["batched"]["mean"], si["sequential"]["mean"], THESIS_FIGURES
@@ -511,6 +585,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--oakland", type=Path, default=OAKLAND, help="Oakland part3_am file")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "supervoxel_report.md")
     ap.add_argument("--json", type=Path, help="also write the figures as JSON")
+    ap.add_argument(
+        "--no-tradeoff", dest="tradeoff", action="store_false",
+        help="skip the sweep of eq 4-3's constants (radius ratio against purity)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
 
     t0 = time.perf_counter()
@@ -523,6 +601,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"supervoxel_report: commit {res['commit']}, {os.cpu_count()} cpus", flush=True)
     res["synthetic"] = synthetic_block(int(args.points), args.seed)
     print(f"  synthetic block: {res['synthetic']['seconds']:.1f} s", flush=True)
+    if args.tradeoff:
+        res["tradeoff"] = tradeoff(int(args.points), args.seed)
+        print("  trade-off done", flush=True)
     res["set_i"] = synthetic_set_i(args.set_i_seeds)
     print("  set I done", flush=True)
     if args.oakland.is_file():
