@@ -23,6 +23,14 @@ feature standardisation, and a JSON document: version, class map, feature
 names, the parameters and the config sections that produced the features, and
 what it was trained on. ``[mcrf] model`` picks the sub-models used at inference,
 so the baselines need no other training.
+
+The point-level CRF baseline (``model = "point"``, thesis 5.5) has no
+super-voxels: every point is a node with the features of its own 10-NN region
+(the local nodes' features), joined to its ``neighbours`` nearest points; it
+is trained on star graphs around the super-voxel seeds (each seed, a random
+point, and its ``neighbours`` nearest points), so its training set has the
+size of the super-voxel one. Models without it (written before it existed)
+still load; asking them for ``point`` is an error that says to retrain.
 """
 
 from __future__ import annotations
@@ -66,6 +74,7 @@ __all__ = [
     "classify_block",
     "fit_model",
     "load_model",
+    "point_graph_inputs",
     "save_model",
 ]
 
@@ -97,15 +106,16 @@ class ClassifierModel:
     local: SubModel
     config: dict[str, Any] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+    point: SubModel | None = None
 
     def with_model(self, name: str) -> ClassifierModel:
-        """The same weights with another inference model (mcrf, local, regional, lr)."""
+        """The same weights with another inference model (mcrf, local, regional, lr, point)."""
         d = self.params.to_dict()
         d["model"] = name
         return ClassifierModel(
             self.class_map, MCRFParams.from_dict(d), self.colour, self.region_names,
             self.point_names, self.regional, self.regional_lr, self.local, self.config,
-            self.info,
+            self.info, self.point,
         )  # fmt: skip
 
 
@@ -126,8 +136,10 @@ def save_model(path: str | os.PathLike[str], model: ClassifierModel) -> Path:
         "info": model.info,
     }
     arrays: dict[str, np.ndarray] = {"meta": np.array(json.dumps(meta, sort_keys=True))}
-    for name in ("regional", "regional_lr", "local"):
-        sm: SubModel = getattr(model, name)
+    for name in ("regional", "regional_lr", "local", "point"):
+        sm: SubModel | None = getattr(model, name)
+        if sm is None:
+            continue
         arrays.update(sm.weights.to_arrays(f"{name}_"))
         arrays[f"{name}_mean"] = sm.mean
         arrays[f"{name}_std"] = sm.std
@@ -181,6 +193,7 @@ def _load_cached(path: str, _mtime: int) -> ClassifierModel:
         local=sub("local"),
         config=dict(meta.get("config", {})),
         info=dict(meta.get("info", {})),
+        point=sub("point") if "point_mean" in arrays else None,
     )
 
 
@@ -239,6 +252,65 @@ def block_inputs(
     else:
         px, pnames = np.zeros((0, len(rnames)), np.float32), list(rnames)
     return BlockInputs(rx, rnames, redges, g.points, g.supervoxel, g.mid, g.edges, px, pnames)
+
+
+def point_graph_inputs(
+    xyz: np.ndarray,
+    nodes: np.ndarray | None,
+    *,
+    nrgb: np.ndarray | None,
+    neighbours: int,
+    ground: np.ndarray | None = None,
+) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
+    """Nodes, features and edges of the point-level CRF (module notes).
+
+    ``nodes=None``: every point is a node, joined to its ``neighbours`` nearest
+    points (inference). Otherwise ``nodes`` are anchors (the seeds): the graph's
+    nodes are the anchors and their ``neighbours`` nearest points, with an edge
+    from each anchor to each of them (training).
+
+    Returns
+    -------
+    x : (q, F) float32, the nodes' 10-NN region features
+    names : list of str
+    node_points : (q,) int64, the point of each node
+    edges : (e, 2) int64, into the nodes
+    """
+    p = np.asarray(xyz, dtype=np.float64)
+    n = p.shape[0]
+    if ground is not None:
+        g = ground
+    else:
+        g = _ground(p) if n else np.zeros(0)
+    kk = min(neighbours + 1, n)
+    if nodes is None:
+        node_points = np.arange(n, dtype=np.int64)
+        edges = knn_edges(p, neighbours) if n > 1 and neighbours else np.zeros((0, 2), np.int64)
+    else:
+        anchors = np.asarray(nodes, dtype=np.int64)
+        if kk < 2 or anchors.size == 0:
+            node_points, edges = anchors, np.zeros((0, 2), np.int64)
+        else:
+            nb = knn(p, k=kk, query=p[anchors])
+            near = nb.indices.reshape(anchors.size, kk)
+            node_points, inv = np.unique(near.reshape(-1), return_inverse=True)
+            inv = inv.reshape(anchors.size, kk)
+            # the anchor itself is its own 0-distance neighbour (first, or tied first)
+            self_col = np.searchsorted(node_points, anchors)
+            a = np.repeat(self_col, kk)
+            b = inv.reshape(-1)
+            keep = a != b
+            edges = np.unique(np.sort(np.c_[a[keep], b[keep]], axis=1), axis=0)
+    if node_points.size:
+        nb = knn(p, k=min(POINT_K, n), query=p[node_points])
+        x, names = region_features(
+            p, nb.indptr, nb.indices, p[node_points], nb.radius, ground_z=g[node_points],
+            nrgb=nrgb,
+        )  # fmt: skip
+    else:
+        names = feature_names(nrgb is not None)[1]
+        x = np.zeros((0, len(names)), np.float32)
+    return x, names, node_points, edges.astype(np.int64)
 
 
 def feature_names(colour: bool) -> tuple[list[str], list[str]]:
@@ -301,7 +373,13 @@ def classify_block(
     where: str = "block",
     eigen: EigenFeatures | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per point: model class index (-1 none), confidence, and per super-voxel marginals."""
+    """Per point: model class index (-1 none), confidence, and per super-voxel marginals.
+
+    With the point-level CRF (``model = "point"``) the marginals returned are
+    those of the points, shape (n, C).
+    """
+    if model.params.model == "point":
+        return _classify_points(model, xyz, nrgb=nrgb if model.colour else None, where=where)
     bi = block_inputs(
         xyz, sv, nrgb=nrgb if model.colour else None, params=model.params, rng=rng, eigen=eigen
     )
@@ -318,7 +396,48 @@ def classify_block(
     return lab, conf, P
 
 
+def _classify_points(
+    model: ClassifierModel, xyz: np.ndarray, *, nrgb: np.ndarray | None, where: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if model.point is None:
+        raise InputError(
+            f"{where}: this model has no point-level CRF ([mcrf] model = 'point'); it was "
+            "trained before that baseline existed: retrain it with `urbanmodel train`"
+        )
+    n = xyz.shape[0]
+    C = model.class_map.n_classes
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros((0, C))
+    x, names, _, edges = point_graph_inputs(
+        xyz, None, nrgb=nrgb, neighbours=model.params.neighbours
+    )
+    if tuple(names) != model.point_names:
+        raise InputError(
+            f"{where}: the model's point features are {list(model.point_names)}; this block "
+            f"has {names} (use a model trained with the same [mcrf] colour setting)"
+        )
+    P = _marginals(model.point, x, edges, model.params.crf)
+    return P.argmax(axis=1).astype(np.int64), P.max(axis=1).astype(np.float32), P
+
+
 # --------------------------------------------------------------- training
+def point_training_arrays(
+    xyz: np.ndarray,
+    sv: Supervoxels,
+    point_class: np.ndarray,
+    *,
+    nrgb: np.ndarray | None,
+    neighbours: int,
+) -> dict[str, np.ndarray]:
+    """The point-level CRF's training data of a block: star graphs around the seeds."""
+    x, _, nodes, edges = point_graph_inputs(xyz, sv.seeds, nrgb=nrgb, neighbours=neighbours)
+    return {
+        "crf_pt_x": x.astype(np.float32),
+        "crf_pt_y": point_class[nodes].astype(np.int16),
+        "crf_pt_edges": edges,
+    }
+
+
 def training_arrays(
     bi: BlockInputs, sv: Supervoxels, point_class: np.ndarray, n_classes: int
 ) -> dict[str, np.ndarray]:
@@ -370,8 +489,10 @@ def fit_model(
     point_names: list[str],
     config: dict[str, Any],
     info: dict[str, Any],
+    point_graph: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
 ) -> ClassifierModel:
-    """Fit the regional CRF, its logistic regression and the local CRF (eq 5-10)."""
+    """Fit the regional CRF, its logistic regression, the local CRF (eq 5-10) and,
+    given ``point_graph``, the point-level CRF baseline."""
     C = class_map.n_classes
     t0 = time.perf_counter()
     xr, yr, er = _stack(region)
@@ -392,10 +513,17 @@ def fit_model(
     regional = one(xr, yr, er, True)
     regional_lr = one(xr, yr, er, False)
     local = one(xp, yp, ep, True) if xp.shape[0] else regional
+    point = None
+    n_pt = 0
+    if point_graph:
+        xq, yq, eq = _stack(point_graph)
+        n_pt = int(xq.shape[0])
+        point = one(xq, yq, eq, True) if n_pt else None
     info = {
         **info,
         "supervoxels": int(xr.shape[0]),
         "local_nodes": int(xp.shape[0]),
+        "point_crf_nodes": n_pt,
         "regional_edges": int(er.shape[0]),
         "class_counts": {class_map.classes[i]: int(present[i]) for i in range(C)},
         "fit_seconds": round(time.perf_counter() - t0, 3),
@@ -411,4 +539,5 @@ def fit_model(
         local=local,
         config=config,
         info=info,
+        point=point,
     )

@@ -332,10 +332,12 @@ class MCRFConfig(_Section):
 
     model_file : str, default "" (the packaged model)
         A model written by ``urbanmodel train`` (``.npz``).
-    model : str, "" or one of mcrf, local, regional, lr, default ""
+    model : str, "" or one of mcrf, local, regional, lr, point, default ""
         Inference model: "" = the file's own; ``local`` = the CRF without regional
         edges, ``regional`` = without local edges, ``lr`` = logistic regression
-        (node potentials only).
+        (node potentials only), ``point`` = the point-level CRF without
+        super-voxels (thesis 5.5 baseline; every point a node, edges to its
+        ``neighbours`` nearest points).
     class_map : str, default "" (thesis)
         Training: the class map (a built-in name: thesis, oakland5; or a TOML file).
     colour : bool, default False

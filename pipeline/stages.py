@@ -229,6 +229,9 @@ CRF_TABLES = (
     "crf_point_x",
     "crf_point_y",
     "crf_point_edges",
+    "crf_pt_x",
+    "crf_pt_y",
+    "crf_pt_edges",
 )
 
 
@@ -259,7 +262,12 @@ def _mcrf(ctx: BlockContext) -> dict[str, np.ndarray]:
         "mcrf_label": lab.astype(np.int16),  # (the context's "label" is the ground truth)
         "confidence": conf,
         "classification": cls,
-        "sv_probability": P.astype(np.float32),
+        # per super-voxel marginals (none for the point-level CRF, whose P is per point)
+        "sv_probability": (
+            np.zeros((0, P.shape[1]), np.float32)
+            if model.params.model == "point"
+            else P.astype(np.float32)
+        ),
     }
 
 
@@ -267,7 +275,7 @@ def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
     """The classifier's training data of a block (super-voxel and local graphs)."""
     from workers.mcrf import MCRFParams
 
-    from .classifier import block_inputs, training_arrays
+    from .classifier import block_inputs, point_training_arrays, training_arrays
     from .classmaps import ClassMap
 
     prm = ctx.params["mcrf"]
@@ -279,7 +287,12 @@ def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
         ctx.fields["xyz"], sv, nrgb=nrgb, params=params, rng=ctx.rng,
         eigen=ctx.extras.get("supervoxel_eigen"),
     )  # fmt: skip
-    return training_arrays(bi, sv, cmap.index_of(ctx.fields["label"]), cmap.n_classes)
+    y = cmap.index_of(ctx.fields["label"])
+    out = training_arrays(bi, sv, y, cmap.n_classes)
+    out.update(
+        point_training_arrays(ctx.fields["xyz"], sv, y, nrgb=nrgb, neighbours=params.neighbours)
+    )
+    return out
 
 
 STAGES: dict[str, Stage] = {

@@ -67,7 +67,7 @@ def train(
         with dask_client(cfg, say) as c:
             gres = run_graph(store, cfg, c, log=say)
     raise_for_failures(gres, store.path)
-    region, points = [], []
+    region, points, point_graph = [], [], []
     for b in plan_blocks(store):
         have = set(store.block_arrays(b))
         if "crf_region_x" not in have:
@@ -84,6 +84,13 @@ def train(
                 store.read_block(b, "crf_point_x"),
                 store.read_block(b, "crf_point_y"),
                 store.read_block(b, "crf_point_edges").reshape(-1, 2),
+            )
+        )
+        point_graph.append(
+            (
+                store.read_block(b, "crf_pt_x"),
+                store.read_block(b, "crf_pt_y"),
+                store.read_block(b, "crf_pt_edges").reshape(-1, 2),
             )
         )
     rnames, pnames = feature_names(config.mcrf.colour)
@@ -108,6 +115,7 @@ def train(
             "seed": config.seed,
         },
         info=info,
+        point_graph=point_graph,
     )
     save_model(out, model)
     say(

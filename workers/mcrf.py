@@ -449,17 +449,20 @@ def point_labels(
 
 
 # ------------------------------------------------------------- multi-scale
-MODELS = ("mcrf", "local", "regional", "lr")
+MODELS = ("mcrf", "local", "regional", "lr", "point")
 
 
 @dataclass(frozen=True)
 class MCRFParams:
     """The multi-scale CRF (eq 5-6) and its baselines.
 
-    model : {"mcrf", "local", "regional", "lr"}, default "mcrf"
+    model : {"mcrf", "local", "regional", "lr", "point"}, default "mcrf"
         ``mcrf`` = P_l x P_r; ``local`` = the local CRF alone (no regional
         edges); ``regional`` = the regional CRF alone; ``lr`` = logistic
-        regression on the super-voxel features (node potentials only).
+        regression on the super-voxel features (node potentials only);
+        ``point`` = the thesis's point-level CRF baseline without super-voxels
+        (every point a node with its own k-NN region features, edges to its
+        ``neighbours`` nearest points).
     neighbours : int, 0..32, default 4
         Regional edges: each super-voxel to its l nearest super-voxels (the
         thesis's l = 4).

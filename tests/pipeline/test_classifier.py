@@ -175,7 +175,7 @@ def test_points_laz_carries_label_confidence_classification(colour_run, scenes):
     np.testing.assert_array_equal(conf_mat, rep["metrics"]["confusion"])
 
 
-@pytest.mark.parametrize("kind", ["lr", "local", "regional"])
+@pytest.mark.parametrize("kind", ["lr", "local", "regional", "point"])
 def test_baselines_run_from_the_same_model_file(
     kind, colour_model, colour_run, scenes, tmp_path, dask_client
 ):
@@ -222,7 +222,7 @@ def test_model_file_round_trip_without_pickle(colour_model, tmp_path):
         assert m2.colour == model.colour
         assert m2.region_names == model.region_names and m2.point_names == model.point_names
         assert m2.info == model.info and m2.config == json.loads(json.dumps(model.config))
-        for name in ("regional", "regional_lr", "local"):
+        for name in ("regional", "regional_lr", "local", "point"):
             a, b = getattr(model, name), getattr(m2, name)
             np.testing.assert_array_equal(a.weights.node, b.weights.node, err_msg=name)
             np.testing.assert_array_equal(a.weights.edge, b.weights.edge, err_msg=name)
@@ -231,7 +231,52 @@ def test_model_file_round_trip_without_pickle(colour_model, tmp_path):
     # the logistic regression has no edge weights; the CRFs do
     assert model.regional_lr.weights.edge.shape[2] == 0
     assert model.regional.weights.edge.shape[2] > 0 and model.local.weights.edge.shape[2] > 0
+    assert model.point is not None and model.point.weights.edge.shape[2] > 0
+    assert model.info["point_crf_nodes"] > model.info["supervoxels"]
     assert not list(tmp_path.glob("**/*.part.npz"))  # the write is atomic
+
+
+def test_a_model_without_the_point_crf_says_to_retrain(colour_model, scenes, tmp_path):
+    from dataclasses import replace
+
+    from pipeline.classifier import classify_block
+
+    _, model = colour_model
+    old = save_model(tmp_path / "old.npz", replace(model, point=None))
+    m = load_model(old)
+    assert m.point is None
+    with pytest.raises(InputError, match="retrain it"):
+        classify_block(
+            m.with_model("point"), np.zeros((3, 3)), None, nrgb=None,  # type: ignore[arg-type]
+            rng=np.random.default_rng(0), where="block 7",
+        )  # fmt: skip
+
+
+def test_point_graph_inputs_hand_built():
+    from pipeline.classifier import point_graph_inputs
+
+    rng = np.random.default_rng(0)
+    xyz = np.c_[rng.uniform(0, 10, (200, 2)), rng.normal(0, 0.01, 200)]
+    anchors = np.array([3, 50, 120])
+    x, names, nodes, edges = point_graph_inputs(xyz, anchors, nrgb=None, neighbours=4)
+    assert x.shape == (nodes.size, len(names)) and np.isfinite(x).all()
+    assert set(anchors) <= set(nodes.tolist()) and np.unique(nodes).size == nodes.size
+    # a star of 4 edges per anchor, to its 4 nearest points
+    assert edges.shape == (12, 2)
+    d = np.linalg.norm(xyz[:, None] - xyz[None, anchors], axis=2)
+    for j, a in enumerate(anchors):
+        near = set(np.argsort(d[:, j])[1:5].tolist())
+        mine = {int(nodes[v]) for e in edges for v in e if a in (nodes[e[0]], nodes[e[1]])}
+        assert mine - {a} == near
+    # inference: every point a node, 4 nearest each
+    x2, _, nodes2, edges2 = point_graph_inputs(xyz, None, nrgb=None, neighbours=4)
+    assert nodes2.tolist() == list(range(200)) and x2.shape[0] == 200
+    assert edges2.shape[1] == 2 and edges2.min() >= 0 and edges2.max() < 200
+    # degenerate: one point, no anchors
+    _, _, nodes3, edges3 = point_graph_inputs(xyz[:1], np.array([0]), nrgb=None, neighbours=4)
+    assert nodes3.tolist() == [0] and edges3.shape == (0, 2)
+    x4, _, nodes4, _ = point_graph_inputs(xyz, np.zeros(0, np.int64), nrgb=None, neighbours=4)
+    assert nodes4.size == 0 and x4.shape == (0, len(names))
 
 
 def _bad_files(tmp_path, good):
