@@ -8,7 +8,8 @@
    train`` with colour and BP training, see the README), or ``--model FILE``,
    or ``--train`` (train it here on seed 1, about 6 min). One ``run_job`` per
    inference model of the same file: ``mcrf`` (local x regional, eq 5-6),
-   ``local`` (no regional edges), ``regional``, ``lr`` (logistic regression).
+   ``local`` (no regional edges), ``regional``, ``lr`` (logistic regression),
+   ``point`` (the point-level CRF without super-voxels).
    OA and mIoU over the five thesis classes, per-class IoU.
 2. **Division effect**: ``mcrf`` with ``grid.divisions = 1`` (one block, no
    division) against the default 400 x 400 (with the 2 m halo). The thesis lost
@@ -38,7 +39,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 THESIS_PTS_S = 1_009_942 / (1.6 * 3600)  # the thesis's 400 x 400 run (5.5)
-MODELS = ("mcrf", "local", "regional", "lr")
+MODELS = ("mcrf", "local", "regional", "lr", "point")
 
 
 def _scene(n: int, seed: int, folder: Path) -> list[Path]:

@@ -1,7 +1,7 @@
 """The classifier on Oakland 3-D (real MLS data): train part3_an, validate part3_am, test 15.
 
     .venv/bin/python benchmarks/oakland_eval.py [--data ../shared/data/oakland3d]
-        [--models mcrf local regional lr] [--config FILE] [--workdir DIR] [--json OUT]
+        [--models mcrf local regional lr point] [--config FILE] [--workdir DIR] [--json OUT]
 
 Trains one model with ``urbanmodel train`` semantics (``pipeline.train.train``,
 class map ``oakland5``: vegetation, wire, pole/trunk, ground, facade from the
@@ -40,7 +40,7 @@ TRAIN, VALID = "part3_an", "part3_am"
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "oakland3d")
-    ap.add_argument("--models", nargs="+", default=["mcrf", "local", "regional", "lr"])
+    ap.add_argument("--models", nargs="+", default=["mcrf", "local", "regional", "lr", "point"])
     ap.add_argument("--config", type=Path, help="TOML config (default: the defaults)")
     ap.add_argument("--workdir", type=Path, help="work folder (default: a temporary one)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "oakland_report.md")

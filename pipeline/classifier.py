@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from workers.features import EigenFeatures, local_ground, region_features
+from workers.features import EigenFeatures, context_features, local_ground, region_features
 from workers.mcrf import (
     CRFParams,
     CRFWeights,
@@ -53,6 +53,8 @@ from workers.mcrf import (
     combine,
     crf_marginals,
     edge_features,
+    expand_bins,
+    fit_bins,
     fit_crf,
     fit_standardiser,
     knn_edges,
@@ -78,18 +80,19 @@ __all__ = [
     "save_model",
 ]
 
-MODEL_VERSION = 1
+MODEL_VERSION = 2  # 2: context features and quantile bins in the node potentials
 GROUND_CELL = 5.0  # metres: the local-ground cells (height feature)
 POINT_K = 10  # neighbours of a local node's own region
 
 
 @dataclass(frozen=True)
 class SubModel:
-    """One CRF (or logistic regression) with its feature standardisation."""
+    """One CRF (or logistic regression) with its feature standardisation and bins."""
 
     weights: CRFWeights
     mean: np.ndarray
     std: np.ndarray
+    bins: np.ndarray  # (D, b): quantile bin edges of the standardised features (b = 0: none)
 
 
 @dataclass(frozen=True)
@@ -143,6 +146,7 @@ def save_model(path: str | os.PathLike[str], model: ClassifierModel) -> Path:
         arrays.update(sm.weights.to_arrays(f"{name}_"))
         arrays[f"{name}_mean"] = sm.mean
         arrays[f"{name}_std"] = sm.std
+        arrays[f"{name}_bins"] = sm.bins
     tmp = p.with_name(p.name + ".part.npz")
     np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
     os.replace(tmp, p)
@@ -180,6 +184,7 @@ def _load_cached(path: str, _mtime: int) -> ClassifierModel:
             CRFWeights.from_arrays(arrays, f"{name}_"),
             np.asarray(arrays[f"{name}_mean"], dtype=np.float64),
             np.asarray(arrays[f"{name}_std"], dtype=np.float64),
+            np.asarray(arrays[f"{name}_bins"], dtype=np.float64),
         )
 
     return ClassifierModel(
@@ -221,6 +226,16 @@ def _ground(xyz: np.ndarray) -> np.ndarray:
     return local_ground(xyz[:, 2], key)
 
 
+def _with_context(
+    p: np.ndarray, at: np.ndarray, x: np.ndarray, names: list[str], params: MCRFParams
+) -> tuple[np.ndarray, list[str]]:
+    """``x`` with the context features (multi-scale eigen, vertical columns) of ``at``."""
+    if not params.scales and not params.column_cells:
+        return x, list(names)
+    cx, cnames = context_features(p, at, scales=params.scales, cells=params.column_cells)
+    return np.hstack([x, cx]).astype(np.float32), [*names, *cnames]
+
+
 def block_inputs(
     xyz: np.ndarray,
     sv: Supervoxels,
@@ -241,6 +256,7 @@ def block_inputs(
         p, sv.indptr, sv.members, p[seeds], sv.radius, ground_z=ground[seeds], nrgb=nrgb,
         eigen=eigen,
     )  # fmt: skip
+    rx, rnames = _with_context(p, seeds, rx, rnames, params)
     redges = knn_edges(p[seeds], params.neighbours) if seeds.size > 1 else np.zeros((0, 2), int)
     g = local_graph(seeds, sv.indptr, sv.members, params.m, rng)
     if g.points.size:
@@ -249,6 +265,7 @@ def block_inputs(
             p, nb.indptr, nb.indices, p[g.points], nb.radius, ground_z=ground[g.points],
             nrgb=nrgb,
         )  # fmt: skip
+        px, pnames = _with_context(p, g.points, px, pnames, params)
     else:
         px, pnames = np.zeros((0, len(rnames)), np.float32), list(rnames)
     return BlockInputs(rx, rnames, redges, g.points, g.supervoxel, g.mid, g.edges, px, pnames)
@@ -259,13 +276,13 @@ def point_graph_inputs(
     nodes: np.ndarray | None,
     *,
     nrgb: np.ndarray | None,
-    neighbours: int,
+    params: MCRFParams,
     ground: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
     """Nodes, features and edges of the point-level CRF (module notes).
 
-    ``nodes=None``: every point is a node, joined to its ``neighbours`` nearest
-    points (inference). Otherwise ``nodes`` are anchors (the seeds): the graph's
+    ``nodes=None``: every point is a node, joined to its ``params.neighbours``
+    nearest points (inference). Otherwise ``nodes`` are anchors (the seeds): the graph's
     nodes are the anchors and their ``neighbours`` nearest points, with an edge
     from each anchor to each of them (training).
 
@@ -282,6 +299,7 @@ def point_graph_inputs(
         g = ground
     else:
         g = _ground(p) if n else np.zeros(0)
+    neighbours = params.neighbours
     kk = min(neighbours + 1, n)
     if nodes is None:
         node_points = np.arange(n, dtype=np.int64)
@@ -307,14 +325,16 @@ def point_graph_inputs(
             p, nb.indptr, nb.indices, p[node_points], nb.radius, ground_z=g[node_points],
             nrgb=nrgb,
         )  # fmt: skip
+        x, names = _with_context(p, node_points, x, names, params)
     else:
-        names = feature_names(nrgb is not None)[1]
+        names = feature_names(nrgb is not None, params)[1]
         x = np.zeros((0, len(names)), np.float32)
     return x, names, node_points, edges.astype(np.int64)
 
 
-def feature_names(colour: bool) -> tuple[list[str], list[str]]:
-    """The region and point feature names :func:`block_inputs` gives (with or without colour)."""
+def feature_names(colour: bool, params: MCRFParams | None = None) -> tuple[list[str], list[str]]:
+    """The region and point feature names :func:`block_inputs` gives (with or without
+    colour, with the context features of ``params``)."""
     rng = np.random.default_rng(0)
     p = rng.normal(size=(12, 3))
     nrgb = np.full((12, 3), 1 / 3) if colour else None
@@ -322,6 +342,8 @@ def feature_names(colour: bool) -> tuple[list[str], list[str]]:
     _, names = region_features(
         p, ip, np.arange(12), p[:1], np.ones(1), ground_z=np.zeros(1), nrgb=nrgb
     )
+    prm = params if params is not None else MCRFParams()
+    _, names = _with_context(p, np.zeros(1, np.int64), np.zeros((1, len(names))), names, prm)
     return names, list(names)
 
 
@@ -329,7 +351,8 @@ def _marginals(sm: SubModel, x: np.ndarray, edges: np.ndarray, crf: CRFParams) -
     z = standardise(x, sm.mean, sm.std)
     if sm.weights.edge.shape[2] == 0:
         edges = edges[:0]
-    return crf_marginals(sm.weights, z, edges, edge_features(z, edges), crf)
+    # node potentials on the binned features, edge features on the standardised ones
+    return crf_marginals(sm.weights, expand_bins(z, sm.bins), edges, edge_features(z, edges), crf)
 
 
 def supervoxel_marginals(model: ClassifierModel, bi: BlockInputs) -> np.ndarray:
@@ -408,9 +431,7 @@ def _classify_points(
     C = model.class_map.n_classes
     if n == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros((0, C))
-    x, names, _, edges = point_graph_inputs(
-        xyz, None, nrgb=nrgb, neighbours=model.params.neighbours
-    )
+    x, names, _, edges = point_graph_inputs(xyz, None, nrgb=nrgb, params=model.params)
     if tuple(names) != model.point_names:
         raise InputError(
             f"{where}: the model's point features are {list(model.point_names)}; this block "
@@ -427,10 +448,10 @@ def point_training_arrays(
     point_class: np.ndarray,
     *,
     nrgb: np.ndarray | None,
-    neighbours: int,
+    params: MCRFParams,
 ) -> dict[str, np.ndarray]:
     """The point-level CRF's training data of a block: star graphs around the seeds."""
-    x, _, nodes, edges = point_graph_inputs(xyz, sv.seeds, nrgb=nrgb, neighbours=neighbours)
+    x, _, nodes, edges = point_graph_inputs(xyz, sv.seeds, nrgb=nrgb, params=params)
     return {
         "crf_pt_x": x.astype(np.float32),
         "crf_pt_y": point_class[nodes].astype(np.int16),
@@ -507,8 +528,12 @@ def fit_model(
     def one(x: np.ndarray, y: np.ndarray, e: np.ndarray, edges: bool) -> SubModel:
         mean, std = fit_standardiser(x)
         z = standardise(x, mean, std)
-        w, _ = fit_crf(z, y, e, edge_features(z, e), C, params=params.crf, with_edges=edges)
-        return SubModel(w, mean, std)
+        bins = fit_bins(z, params.bins)
+        w, _ = fit_crf(
+            expand_bins(z, bins), y, e, edge_features(z, e), C, params=params.crf,
+            with_edges=edges,
+        )  # fmt: skip
+        return SubModel(w, mean, std, bins)
 
     regional = one(xr, yr, er, True)
     regional_lr = one(xr, yr, er, False)

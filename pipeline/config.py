@@ -346,6 +346,15 @@ class MCRFConfig(_Section):
         Regional edges per super-voxel (the thesis's l = 4).
     m : int, 0..64, default 4
         Local edges per super-voxel (the thesis's m = 4).
+    scales : list of int, each 3..256, default [10, 30, 80]
+        k of the multi-scale eigen-features (linearity, planarity, scattering,
+        |n_z|, normalised saliency, thesis 3.2) added to every node; [] = none.
+    column_cells : list of float, metres > 0, default [0.5, 1.5]
+        Cell sizes of the vertical-column features (z range, height below the
+        column's top, above its bottom); [] = none.
+    bins : int, 0 or 2..64, default 8
+        Quantile bins per feature in the node potentials (a piecewise term on
+        top of eq 5-9's linear one); 0 = linear only.
     prior_sigma : float, > 0, default 1.0
         Gaussian prior of the weights (eq 5-10).
     training : str, "bp" or "pl", default "bp"
@@ -365,6 +374,9 @@ class MCRFConfig(_Section):
     colour: bool = False
     neighbours: int = 4
     m: int = 4
+    scales: tuple[int, ...] = (10, 30, 80)
+    column_cells: tuple[float, ...] = (0.5, 1.5)
+    bins: int = 8
     prior_sigma: float = 1.0
     training: str = "bp"
     max_iter: int = 60
@@ -383,7 +395,7 @@ class MCRFConfig(_Section):
             raise ConfigError(f"[mcrf] colour = {self.colour!r} must be true or false")
         try:
             self.mcrf_params()
-        except (ParameterError, TypeError) as exc:
+        except (ParameterError, TypeError, ValueError) as exc:
             raise ConfigError(f"[mcrf] {exc}") from exc
 
     def mcrf_params(self) -> Any:
@@ -393,6 +405,9 @@ class MCRFConfig(_Section):
             model=self.model or "mcrf",
             neighbours=self.neighbours,
             m=self.m,
+            scales=tuple(self.scales),
+            column_cells=tuple(float(c) for c in self.column_cells),
+            bins=self.bins,
             crf=CRFParams(
                 prior_sigma=self.prior_sigma,
                 training=self.training,

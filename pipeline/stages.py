@@ -290,7 +290,7 @@ def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
     y = cmap.index_of(ctx.fields["label"])
     out = training_arrays(bi, sv, y, cmap.n_classes)
     out.update(
-        point_training_arrays(ctx.fields["xyz"], sv, y, nrgb=nrgb, neighbours=params.neighbours)
+        point_training_arrays(ctx.fields["xyz"], sv, y, nrgb=nrgb, params=params)
     )
     return out
 

@@ -93,7 +93,7 @@ def train(
                 store.read_block(b, "crf_pt_edges").reshape(-1, 2),
             )
         )
-    rnames, pnames = feature_names(config.mcrf.colour)
+    rnames, pnames = feature_names(config.mcrf.colour, config.mcrf.mcrf_params())
     info = {
         "trained_on": [str(Path(p).resolve()) for p in inputs],
         "points": int(store.n_points),

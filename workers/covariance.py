@@ -205,6 +205,7 @@ def region_covariance(
 @numba.njit(parallel=True, cache=True, nogil=True)
 def _csr_eigen_kernel(
     xyz: np.ndarray,
+    ctr: np.ndarray,
     indptr: np.ndarray,
     indices: np.ndarray,
     w_out: np.ndarray,
@@ -230,7 +231,7 @@ def _csr_eigen_kernel(
             n_out[i, 1] = 0.0
             n_out[i, 2] = 1.0
             continue
-        px, py, pz = xyz[i, 0], xyz[i, 1], xyz[i, 2]
+        px, py, pz = ctr[i, 0], ctr[i, 1], ctr[i, 2]
         sx = sy = sz = 0.0
         sxx = sxy = sxz = syy = syz = szz = 0.0
         for e in range(a, b):
@@ -341,6 +342,7 @@ def csr_eigen(
     xyz: np.ndarray,
     *,
     neighbourhoods: Neighbourhoods,
+    centres: np.ndarray | None = None,
     orient_up: bool = False,
     saliency_floor: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -357,9 +359,12 @@ def csr_eigen(
     Parameters
     ----------
     xyz : (n, 3) float array
-        The points; region ``i`` is centred on ``xyz[i]``.
+        The points; region ``i`` is centred on ``xyz[i]`` unless ``centres``.
     neighbourhoods : Neighbourhoods
-        One region per point of ``xyz``.
+        One region per point of ``xyz``, or per centre.
+    centres : (m, 3) float array, optional
+        The regions' centres (e.g. query points of a k-NN); the sums are
+        centred on them, which keeps float64 precision at UTM coordinates.
     orient_up : bool, default False
         Flip the normals to n_z >= 0.
     saliency_floor : float > 0, optional
@@ -380,9 +385,12 @@ def csr_eigen(
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ShapeError(f"xyz must have shape (n, 3), got {pts.shape}")
     nb = neighbourhoods
-    if nb.n != pts.shape[0]:
-        raise ShapeError(f"{nb.n} neighbourhoods for {pts.shape[0]} points")
-    n = pts.shape[0]
+    ctr = pts if centres is None else np.ascontiguousarray(centres, dtype=np.float64)
+    if ctr.ndim != 2 or ctr.shape[1] != 3:
+        raise ShapeError(f"centres must have shape (m, 3), got {ctr.shape}")
+    if nb.n != ctr.shape[0]:
+        raise ShapeError(f"{nb.n} neighbourhoods for {ctr.shape[0]} regions")
+    n = ctr.shape[0]
     w = np.empty((n, 3))
     nrm = np.empty((n, 3))
     want_sal = saliency_floor is not None
@@ -402,6 +410,7 @@ def csr_eigen(
             ind = ind.astype(np.int64)
         _csr_eigen_kernel(
             pts,
+            ctr,
             np.ascontiguousarray(nb.indptr, dtype=np.int64),
             np.ascontiguousarray(ind),
             w,

@@ -33,6 +33,7 @@ from .saliency import SALIENCY_FLOOR, SALIENCY_NAMES, normalised_saliency, salie
 __all__ = [
     "EigenFeatures",
     "PointFeatureParams",
+    "context_features",
     "eigen_features",
     "feature_matrix",
     "local_ground",
@@ -267,6 +268,100 @@ def _point_features(pts: np.ndarray, p: PointFeatureParams) -> EigenFeatures:
     else:
         nrm = orient_up(nrm)
     return EigenFeatures(ef.eigenvalues, nrm, ef.radius, ef.saliency)
+
+
+def _column_extremes(xyz: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Highest and lowest z of each point's vertical column (square xy cells of ``cell`` m)."""
+    c = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell).astype(np.int64)
+    key = c[:, 0] * (int(c[:, 1].max()) + 1) + c[:, 1]
+    _, inv = np.unique(key, return_inverse=True)
+    inv = inv.reshape(-1)
+    m = int(inv.max()) + 1
+    zmax = np.full(m, -np.inf)
+    zmin = np.full(m, np.inf)
+    np.maximum.at(zmax, inv, xyz[:, 2])
+    np.minimum.at(zmin, inv, xyz[:, 2])
+    return zmax[inv], zmin[inv]
+
+
+def context_features(
+    xyz: np.ndarray,
+    query: np.ndarray,
+    *,
+    scales: tuple[int, ...] = (10, 30, 80),
+    cells: tuple[float, ...] = (0.5, 1.5),
+) -> tuple[np.ndarray, list[str]]:
+    """Multi-scale eigen-features and vertical-column features at query points.
+
+    The support region of one scale cannot tell a low wall from a bush or a
+    wire from a branch; several (Weinmann et al. 2015; Brodu & Lague 2012) and
+    the shape of the vertical column around a point can.
+
+    * per k of ``scales`` (the k-NN region of the query point, the point
+      included): linearity (s1 - s2)/s1, planarity (s2 - s3)/s1, scattering
+      s3/s1 (s = sqrt of the eigenvalues, :func:`workers.covariance.csr_eigen`),
+      |n_z| and the normalised saliency (eq 3-2), named e.g. ``lin_k30``;
+    * per cell size of ``cells`` (metres, square xy cells of the block): the
+      column's z range, the height of the column's top above the point and of
+      the point above the column's bottom, e.g. ``zrange_c1.5``.
+
+    Parameters
+    ----------
+    xyz : (n, 3) float array
+        All points of the block.
+    query : (m,) int array
+        Indices of the points whose features are wanted.
+    scales : tuple of int, each 3..256, default (10, 30, 80)
+    cells : tuple of float, each > 0 m, default (0.5, 1.5)
+
+    Returns
+    -------
+    (m, F) float32, finite everywhere, and the F names.
+    """
+    from .covariance import csr_eigen
+
+    p = np.asarray(xyz, dtype=np.float64)
+    q = np.asarray(query, dtype=np.int64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ShapeError(f"xyz must have shape (n, 3), got {p.shape}")
+    if q.size and (q.min() < 0 or q.max() >= p.shape[0]):
+        raise ShapeError(f"query indices must be in 0..{p.shape[0] - 1}")
+    for k in scales:
+        if int(k) != k or not 3 <= k <= 256:
+            raise ParameterError(f"scales: k={k!r} must be an integer in 3..256")
+    for c in cells:
+        if not (np.isfinite(c) and c > 0):
+            raise ParameterError(f"cells: {c!r} must be a finite number of metres > 0")
+    names: list[str] = []
+    for k in scales:
+        names += [f"{n}_k{k}" for n in ("lin", "pla", "sca", "abs_nz", *SALIENCY_NAMES)]
+    for c in cells:
+        names += [f"{n}_c{c:g}" for n in ("zrange", "zabove", "zbelow")]
+    out = np.zeros((q.size, len(names)), dtype=np.float32)
+    if q.size == 0 or p.shape[0] == 0:
+        return out, names
+    j = 0
+    for k in scales:
+        nb = knn(p, k=min(int(k), p.shape[0]), query=p[q], backend="pgeof")
+        w, nrm, sal = csr_eigen(p, neighbourhoods=nb, centres=p[q], saliency_floor=SALIENCY_FLOOR)
+        assert sal is not None
+        sv = np.sqrt(w)
+        s1 = np.where(sv[:, 0] > 0, sv[:, 0], 1.0)
+        out[:, j] = (sv[:, 0] - sv[:, 1]) / s1
+        out[:, j + 1] = (sv[:, 1] - sv[:, 2]) / s1
+        out[:, j + 2] = sv[:, 2] / s1
+        out[:, j + 3] = np.abs(nrm[:, 2])
+        out[:, j + 4 : j + 7] = sal
+        j += 7
+    z = p[q, 2]
+    for c in cells:
+        zmax, zmin = _column_extremes(p, float(c))
+        out[:, j] = zmax[q] - zmin[q]
+        out[:, j + 1] = zmax[q] - z
+        out[:, j + 2] = z - zmin[q]
+        j += 3
+    np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    return out, names
 
 
 def local_ground(z: np.ndarray, groups: np.ndarray, *, quantile: float = 0.02) -> np.ndarray:

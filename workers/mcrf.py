@@ -469,25 +469,48 @@ class MCRFParams:
     m : int, 0..64, default 4
         Local edges: the mid-point (seed) to m points drawn at random inside the
         super-voxel (thesis: 4).
+    scales : tuple of int, each 3..256, default (10, 30, 80)
+        k of the multi-scale eigen-features added to every node
+        (:func:`workers.features.context_features`); () = none.
+    column_cells : tuple of float, metres > 0, default (0.5, 1.5)
+        Cell sizes of the vertical-column features; () = none.
+    bins : int, 0 or 2..64, default 8
+        Quantile bins per feature in the node potentials (:func:`expand_bins`);
+        0 = the linear model of eq 5-9 alone.
     crf : CRFParams
     """
 
     model: str = "mcrf"
     neighbours: int = 4
     m: int = 4
+    scales: tuple[int, ...] = (10, 30, 80)
+    column_cells: tuple[float, ...] = (0.5, 1.5)
+    bins: int = 8
     crf: CRFParams = CRFParams()
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ParameterError(f"model={self.model!r}; valid: {list(MODELS)}")
-        for name, hi in (("neighbours", 32), ("m", 64)):
+        for name, hi in (("neighbours", 32), ("m", 64), ("bins", 64)):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or not 0 <= v <= hi:
                 raise ParameterError(f"{name}={v!r} must be an integer in 0..{hi}")
+        if self.bins == 1:
+            raise ParameterError("bins=1 is not valid: 0 (no bins) or 2..64")
+        object.__setattr__(self, "scales", tuple(self.scales))
+        object.__setattr__(self, "column_cells", tuple(self.column_cells))
+        for k in self.scales:
+            if isinstance(k, bool) or int(k) != k or not 3 <= k <= 256:
+                raise ParameterError(f"scales: {k!r} must be an integer in 3..256")
+        for c in self.column_cells:
+            if isinstance(c, bool) or not (np.isfinite(c) and c > 0):
+                raise ParameterError(f"column_cells: {c!r} must be a number of metres > 0")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["crf"] = self.crf.to_dict()
+        d["scales"] = list(self.scales)
+        d["column_cells"] = list(self.column_cells)
         return d
 
     @classmethod
@@ -552,6 +575,51 @@ def local_graph(
     mid = np.arange(n_sv, dtype=np.int64)
     edges = np.c_[d_sv, n_sv + np.arange(d_pt.size)].astype(np.int64)
     return LocalGraph(points.astype(np.int64), sv_of.astype(np.int64), mid, edges)
+
+
+def fit_bins(z: np.ndarray, n_bins: int) -> np.ndarray:
+    """Quantile bin edges of each feature column for :func:`expand_bins`.
+
+    Returns a (D, n_bins - 1) float64 array, rows padded with +inf where a
+    column has fewer distinct quantiles; (D, 0) for ``n_bins < 2``.
+    """
+    Z = np.asarray(z, dtype=np.float64)
+    if Z.ndim != 2:
+        raise ShapeError(f"features must be 2-D (n, D), got {Z.shape}")
+    if int(n_bins) != n_bins or not 0 <= n_bins <= 64:
+        raise ParameterError(f"n_bins={n_bins!r} must be an integer in 0..64")
+    D = Z.shape[1]
+    if n_bins < 2 or Z.shape[0] == 0:
+        return np.zeros((D, 0))
+    qs = np.quantile(Z, np.linspace(0, 1, n_bins + 1)[1:-1], axis=0).T  # (D, n_bins - 1)
+    out = np.full_like(qs, np.inf)
+    for d in range(D):
+        u = np.unique(qs[d])
+        out[d, : u.size] = u
+    return out
+
+
+def expand_bins(z: np.ndarray, bins: np.ndarray) -> np.ndarray:
+    """Node features ``[z, one-hot(bin of z_d) for each d]``: a piecewise-constant
+    term per feature on top of the linear one, so that the logistic regression
+    of the node potentials (eq 5-9) can fit non-monotone class profiles (a
+    height band, a planarity window). ``bins`` from :func:`fit_bins`; with no
+    bins, ``z`` itself."""
+    Z = np.asarray(z, dtype=np.float64)
+    B = np.asarray(bins, dtype=np.float64)
+    if B.ndim != 2 or B.shape[0] != Z.shape[1]:
+        raise ShapeError(f"bins must have shape ({Z.shape[1]}, b), got {B.shape}")
+    nb = B.shape[1]
+    if nb == 0:
+        return Z
+    n, D = Z.shape
+    out = np.zeros((n, D + D * (nb + 1)))
+    out[:, :D] = Z
+    rows = np.arange(n)
+    for d in range(D):
+        idx = np.searchsorted(B[d], Z[:, d], side="right")
+        out[rows, D + d * (nb + 1) + idx] = 1.0
+    return out
 
 
 def standardise(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:

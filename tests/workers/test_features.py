@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from workers.errors import ParameterError
+from workers.errors import ParameterError, ShapeError
 from workers.features import (
     PointFeatureParams,
     eigen_features,
@@ -149,3 +149,33 @@ def test_shuffled_input_gives_the_same_features_in_input_order():
     bad = shuffled.copy()
     bad[17, 0] = np.nan
     assert spatial_order(bad) is None
+
+
+def test_context_features_hand_built():
+    from workers.features import context_features
+
+    rng = np.random.default_rng(2)
+    # a flat floor, a vertical wall 3 m high and a line (a wire) 5 m up
+    floor = np.c_[rng.uniform(0, 10, (800, 2)), rng.normal(0, 0.005, 800)]
+    wall = np.c_[rng.uniform(0, 10, 600), np.full(600, 12.0), rng.uniform(0, 3, 600)]
+    wire = np.c_[np.linspace(0, 10, 200), np.full(200, 20.0), np.full(200, 5.0)]
+    xyz = np.r_[floor, wall, wire] + [500_000.0, 4_000_000.0, 30.0]
+    q = np.array([10, 805, 1500])  # a floor, a wall and a wire point
+    x, names = context_features(xyz, q, scales=(10, 30), cells=(1.0,))
+    assert x.shape == (3, len(names)) and x.dtype == np.float32 and np.isfinite(x).all()
+    f = dict(zip(names, x.T, strict=True))
+    assert f["pla_k30"][0] > 0.6 and f["sca_k30"][0] < 0.05  # the floor: planar
+    assert f["abs_nz_k30"][0] > 0.99  # with its normal up
+    assert f["pla_k30"][1] > 0.6 and f["abs_nz_k30"][1] < 0.05  # the wall: planar, n level
+    assert f["lin_k30"][2] > 0.95  # the wire: linear
+    assert f["zrange_c1"][1] > 2.5 and f["zrange_c1"][0] < 0.05
+    np.testing.assert_allclose(f["zabove_c1"] + f["zbelow_c1"], f["zrange_c1"], atol=1e-4)
+    # no query, few points, bad parameters
+    assert context_features(xyz, np.zeros(0, np.int64))[0].shape == (0, len(names) + 10)
+    assert np.isfinite(context_features(xyz[:2], np.array([0, 1]))[0]).all()
+    with pytest.raises(ParameterError):
+        context_features(xyz, q, scales=(2,))
+    with pytest.raises(ParameterError):
+        context_features(xyz, q, cells=(0.0,))
+    with pytest.raises(ShapeError):
+        context_features(xyz, np.array([len(xyz)]))

@@ -163,3 +163,43 @@ def test_region_features_are_finite_and_named():
     assert names[-2:] == ["log_radius", "log_count"] and "abs_nz" in names and "nr" in names
     nz = mat[:, names.index("abs_nz")]
     assert np.median(nz[:300]) > 0.99  # the plane's normal is vertical
+
+
+def test_fit_and_expand_bins_hand_built():
+    z = np.c_[np.arange(10.0), np.r_[np.zeros(9), 1.0]]
+    b = M.fit_bins(z, 4)
+    assert b.shape == (2, 3)
+    np.testing.assert_allclose(b[0], np.quantile(np.arange(10.0), [0.25, 0.5, 0.75]))
+    # a column with one distinct quantile is padded with +inf (its other bins stay empty)
+    assert b[1, 0] == 0.0 and np.isinf(b[1, 1:]).all()
+    x = M.expand_bins(z, b)
+    assert x.shape == (10, 2 + 2 * 4)
+    np.testing.assert_array_equal(x[:, :2], z)
+    onehot = x[:, 2:].reshape(10, 2, 4)
+    np.testing.assert_array_equal(onehot.sum(axis=2), 1.0)  # one bin per feature
+    assert onehot[0, 0].argmax() == 0 and onehot[9, 0].argmax() == 3
+    assert (onehot[:9, 1].argmax(axis=1) == 1).all() and onehot[9, 1].argmax() == 1
+    # no bins: the features themselves
+    assert M.expand_bins(z, M.fit_bins(z, 0)) is not None
+    np.testing.assert_array_equal(M.expand_bins(z, M.fit_bins(z, 0)), z)
+    with pytest.raises(ShapeError):
+        M.expand_bins(z, b[:1])
+    with pytest.raises(ParameterError):
+        M.fit_bins(z, 65)
+
+
+def test_binned_logistic_regression_fits_a_band():
+    """A class inside a band of one feature: linear LR cannot, the binned one can."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-3, 3, (3000, 1))
+    y = (np.abs(x[:, 0]) < 1).astype(np.int64)
+    none = np.zeros((0, 2), np.int64)
+    acc = {}
+    for nb in (0, 8):
+        b = M.fit_bins(x, nb)
+        X = M.expand_bins(x, b)
+        w, _ = M.fit_crf(X, y, none, np.zeros((0, 2)), 2, with_edges=False)
+        p = M.crf_marginals(w, X, none, np.zeros((0, 2)), M.CRFParams())
+        acc[nb] = float((p.argmax(1) == y).mean())
+    # bins of 0.75 (uniform quantiles) misplace the band edges by up to 0.25: at best 0.92
+    assert acc[0] < 0.75 and acc[8] > 0.88, acc
