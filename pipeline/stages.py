@@ -289,9 +289,7 @@ def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
     )  # fmt: skip
     y = cmap.index_of(ctx.fields["label"])
     out = training_arrays(bi, sv, y, cmap.n_classes)
-    out.update(
-        point_training_arrays(ctx.fields["xyz"], sv, y, nrgb=nrgb, params=params)
-    )
+    out.update(point_training_arrays(ctx.fields["xyz"], sv, y, nrgb=nrgb, params=params))
     return out
 
 

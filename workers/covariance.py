@@ -139,6 +139,21 @@ def eigh3(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return w[:, ::-1].copy(), v[:, :, ::-1].copy()
 
 
+def _points_and_centres(
+    xyz: np.ndarray, centres: np.ndarray | None, nb: Neighbourhoods
+) -> tuple[np.ndarray, np.ndarray]:
+    """Checked, C-contiguous float64 points and region centres (default: the points)."""
+    pts = np.ascontiguousarray(xyz, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ShapeError(f"xyz must have shape (n, 3), got {pts.shape}")
+    ctr = pts if centres is None else np.ascontiguousarray(centres, dtype=np.float64)
+    if ctr.ndim != 2 or ctr.shape[1] != 3:
+        raise ShapeError(f"centres must have shape (m, 3), got {ctr.shape}")
+    if nb.n != ctr.shape[0]:
+        raise ShapeError(f"{nb.n} neighbourhoods for {ctr.shape[0]} regions")
+    return pts, ctr
+
+
 def region_covariance(
     xyz: np.ndarray,
     *,
@@ -172,15 +187,8 @@ def region_covariance(
         Eigenvalues are clipped at 0 (round-off can make the smallest slightly
         negative); regions of 0 or 1 points have zero covariance.
     """
-    pts = np.asarray(xyz, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ShapeError(f"xyz must have shape (n, 3), got {pts.shape}")
     nb = neighbourhoods
-    ctr = pts if centres is None else np.asarray(centres, dtype=np.float64)
-    if ctr.ndim != 2 or ctr.shape[1] != 3:
-        raise ShapeError(f"centres must have shape (m, 3), got {ctr.shape}")
-    if nb.n != ctr.shape[0]:
-        raise ShapeError(f"{nb.n} neighbourhoods for {ctr.shape[0]} regions")
+    pts, ctr = _points_and_centres(xyz, centres, nb)
     n = ctr.shape[0]
     wts = None
     if weights is not None:
@@ -381,15 +389,8 @@ def csr_eigen(
     saliency : (n, 3) float64 or None
         Normalised saliency when ``saliency_floor`` is given.
     """
-    pts = np.ascontiguousarray(xyz, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ShapeError(f"xyz must have shape (n, 3), got {pts.shape}")
     nb = neighbourhoods
-    ctr = pts if centres is None else np.ascontiguousarray(centres, dtype=np.float64)
-    if ctr.ndim != 2 or ctr.shape[1] != 3:
-        raise ShapeError(f"centres must have shape (m, 3), got {ctr.shape}")
-    if nb.n != ctr.shape[0]:
-        raise ShapeError(f"{nb.n} neighbourhoods for {ctr.shape[0]} regions")
+    pts, ctr = _points_and_centres(xyz, centres, nb)
     n = ctr.shape[0]
     w = np.empty((n, 3))
     nrm = np.empty((n, 3))
