@@ -62,7 +62,7 @@ from workers.mcrf import (
     point_labels,
     standardise,
 )
-from workers.neighbours import knn
+from workers.neighbours import Neighbourhoods, knn
 from workers.supervoxels import Supervoxels
 
 from .classmaps import ClassMap
@@ -226,13 +226,20 @@ def _ground(xyz: np.ndarray) -> np.ndarray:
     return local_ground(xyz[:, 2], key)
 
 
+def _context(
+    p: np.ndarray, at: np.ndarray, params: MCRFParams, near: np.ndarray | None = None
+) -> tuple[np.ndarray, list[str]]:
+    """The context features (multi-scale eigen, vertical columns) of the points ``at``."""
+    if not params.scales and not params.column_cells:
+        return np.zeros((at.size, 0), np.float32), []
+    return context_features(p, at, scales=params.scales, cells=params.column_cells, near=near)
+
+
 def _with_context(
     p: np.ndarray, at: np.ndarray, x: np.ndarray, names: list[str], params: MCRFParams
 ) -> tuple[np.ndarray, list[str]]:
-    """``x`` with the context features (multi-scale eigen, vertical columns) of ``at``."""
-    if not params.scales and not params.column_cells:
-        return x, list(names)
-    cx, cnames = context_features(p, at, scales=params.scales, cells=params.column_cells)
+    """``x`` with the context features of ``at``."""
+    cx, cnames = _context(p, at, params)
     return np.hstack([x, cx]).astype(np.float32), [*names, *cnames]
 
 
@@ -256,16 +263,34 @@ def block_inputs(
         p, sv.indptr, sv.members, p[seeds], sv.radius, ground_z=ground[seeds], nrgb=nrgb,
         eigen=eigen,
     )  # fmt: skip
-    rx, rnames = _with_context(p, seeds, rx, rnames, params)
     redges = knn_edges(p[seeds], params.neighbours) if seeds.size > 1 else np.zeros((0, 2), int)
     g = local_graph(seeds, sv.indptr, sv.members, params.m, rng)
+    # one k-NN query for the seeds and the local nodes together: the context
+    # features at every scale and the local nodes' own regions are its prefixes
+    both = np.unique(np.r_[seeds, g.points])
+    kq = min(max((*params.scales, POINT_K)), p.shape[0])
+    near = (
+        knn(p, k=kq, query=p[both], backend="pgeof").indices.reshape(both.size, kq)
+        if both.size
+        else np.zeros((0, kq), np.int64)
+    )
+    cx, cnames = _context(p, both, params, near=near)
+    rx = np.hstack([rx, cx[np.searchsorted(both, seeds)]]).astype(np.float32)
+    rnames = [*rnames, *cnames]
     if g.points.size:
-        nb = knn(p, k=min(POINT_K, p.shape[0]), query=p[g.points])
+        kp = min(POINT_K, kq)
+        own = near[np.searchsorted(both, g.points), :kp]
+        nb = Neighbourhoods(
+            np.arange(0, (own.shape[0] + 1) * kp, kp, dtype=np.int64),
+            np.ascontiguousarray(own).reshape(-1),
+            np.linalg.norm(p[own[:, -1]] - p[g.points], axis=1),
+        )
         px, pnames = region_features(
             p, nb.indptr, nb.indices, p[g.points], nb.radius, ground_z=ground[g.points],
             nrgb=nrgb,
         )  # fmt: skip
-        px, pnames = _with_context(p, g.points, px, pnames, params)
+        px = np.hstack([px, cx[np.searchsorted(both, g.points)]]).astype(np.float32)
+        pnames = [*pnames, *cnames]
     else:
         px, pnames = np.zeros((0, len(rnames)), np.float32), list(rnames)
     return BlockInputs(rx, rnames, redges, g.points, g.supervoxel, g.mid, g.edges, px, pnames)
@@ -352,7 +377,7 @@ def _marginals(sm: SubModel, x: np.ndarray, edges: np.ndarray, crf: CRFParams) -
     if sm.weights.edge.shape[2] == 0:
         edges = edges[:0]
     # node potentials on the binned features, edge features on the standardised ones
-    return crf_marginals(sm.weights, expand_bins(z, sm.bins), edges, edge_features(z, edges), crf)
+    return crf_marginals(sm.weights, z, edges, edge_features(z, edges), crf, bins=sm.bins)
 
 
 def supervoxel_marginals(model: ClassifierModel, bi: BlockInputs) -> np.ndarray:

@@ -290,6 +290,7 @@ def context_features(
     *,
     scales: tuple[int, ...] = (10, 30, 80),
     cells: tuple[float, ...] = (0.5, 1.5),
+    near: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[str]]:
     """Multi-scale eigen-features and vertical-column features at query points.
 
@@ -313,6 +314,10 @@ def context_features(
         Indices of the points whose features are wanted.
     scales : tuple of int, each 3..256, default (10, 30, 80)
     cells : tuple of float, each > 0 m, default (0.5, 1.5)
+    near : (m, K) int array, optional
+        Each query point's K nearest points, nearest first (itself included),
+        K >= min(max(scales), n), when the caller has them (one k-NN query
+        shared with other features); default: queried here.
 
     Returns
     -------
@@ -341,9 +346,22 @@ def context_features(
     if q.size == 0 or p.shape[0] == 0:
         return out, names
     j = 0
+    pq = p[q]
+    kmax = min(max(scales), p.shape[0]) if scales else 0
+    if near is not None:
+        near = np.asarray(near, dtype=np.int64)
+        if near.shape[0] != q.size or near.ndim != 2 or near.shape[1] < kmax:
+            raise ShapeError(f"near must have shape ({q.size}, >= {kmax}), got {near.shape}")
+    elif kmax:  # one query at the largest k; the smaller regions are its prefixes (sorted)
+        near = knn(p, k=kmax, query=pq, backend="pgeof").indices.reshape(q.size, kmax)
+    else:
+        near = np.zeros((q.size, 0), np.int64)
     for k in scales:
-        nb = knn(p, k=min(int(k), p.shape[0]), query=p[q], backend="pgeof")
-        w, nrm, sal = csr_eigen(p, neighbourhoods=nb, centres=p[q], saliency_floor=SALIENCY_FLOOR)
+        kk = min(int(k), kmax)
+        idx = np.ascontiguousarray(near[:, :kk]).reshape(-1)
+        r = np.linalg.norm(p[near[:, kk - 1]] - pq, axis=1)
+        nb = Neighbourhoods(np.arange(0, (q.size + 1) * kk, kk, dtype=np.int64), idx, r)
+        w, nrm, sal = csr_eigen(p, neighbourhoods=nb, centres=pq, saliency_floor=SALIENCY_FLOOR)
         assert sal is not None
         sv = np.sqrt(w)
         s1 = np.where(sv[:, 0] > 0, sv[:, 0], 1.0)

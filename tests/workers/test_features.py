@@ -179,3 +179,18 @@ def test_context_features_hand_built():
         context_features(xyz, q, cells=(0.0,))
     with pytest.raises(ShapeError):
         context_features(xyz, np.array([len(xyz)]))
+
+
+def test_context_features_with_given_neighbours_match_their_own_query():
+    from workers.features import context_features
+
+    rng = np.random.default_rng(6)
+    xyz = rng.normal(size=(3000, 3)) * [10.0, 10.0, 2.0]
+    q = rng.choice(3000, 300, replace=False)
+    near = knn(xyz, k=40, query=xyz[q]).indices.reshape(300, 40)
+    a, names = context_features(xyz, q, scales=(10, 40))
+    b, names_b = context_features(xyz, q, scales=(10, 40), near=near)
+    assert names == names_b
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ShapeError, match="near must have shape"):
+        context_features(xyz, q, scales=(10, 40), near=near[:, :20])

@@ -203,3 +203,18 @@ def test_binned_logistic_regression_fits_a_band():
         acc[nb] = float((p.argmax(1) == y).mean())
     # bins of 0.75 (uniform quantiles) misplace the band edges by up to 0.25: at best 0.92
     assert acc[0] < 0.75 and acc[8] > 0.88, acc
+
+
+def test_binned_marginals_gather_the_same_scores_as_the_one_hot_matrix():
+    rng = np.random.default_rng(4)
+    z = rng.normal(size=(300, 3))
+    y = (z[:, 0] ** 2 + z[:, 1] > 1).astype(np.int64)
+    b = M.fit_bins(z, 6)
+    e = M.knn_edges(rng.uniform(0, 10, (300, 3)), 3)
+    w, _ = M.fit_crf(M.expand_bins(z, b), y, e, M.edge_features(z, e), 2, with_edges=True)
+    prm = M.CRFParams()
+    a = M.crf_marginals(w, M.expand_bins(z, b), e, M.edge_features(z, e), prm)
+    g = M.crf_marginals(w, z, e, M.edge_features(z, e), prm, bins=b)
+    np.testing.assert_allclose(g, a, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ShapeError, match="do not fit"):
+        M.crf_marginals(w, z[:, :2], e, M.edge_features(z[:, :2], e), prm, bins=b[:2])
