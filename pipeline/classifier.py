@@ -243,6 +243,57 @@ def _with_context(
     return np.hstack([x, cx]).astype(np.float32), [*names, *cnames]
 
 
+@dataclass(frozen=True)
+class _NodeInputs:
+    """Per-point node features of a set of points (:func:`_node_inputs`)."""
+
+    own: np.ndarray  # (q, F1) features of each point's own POINT_K-NN region
+    own_names: list[str]
+    context: np.ndarray  # (q, F2) context features
+    context_names: list[str]
+    near: np.ndarray  # (q, K) nearest points, nearest first (the point included)
+
+    def features(self, rows: np.ndarray) -> tuple[np.ndarray, list[str]]:
+        """Own-region and context features of ``rows``, as one float32 matrix."""
+        x = np.hstack([self.own[rows], self.context[rows]]).astype(np.float32)
+        return x, [*self.own_names, *self.context_names]
+
+
+def _node_inputs(
+    p: np.ndarray,
+    at: np.ndarray,
+    ground: np.ndarray,
+    nrgb: np.ndarray | None,
+    params: MCRFParams,
+) -> _NodeInputs:
+    """Features of the points ``at`` as nodes, from one k-NN query.
+
+    The query is at the largest k needed (the context scales, POINT_K and the
+    point CRF's ``neighbours + 1``); each smaller neighbourhood is a prefix of it.
+    """
+    kq = min(max((*params.scales, POINT_K, params.neighbours + 1)), p.shape[0])
+    if at.size and kq:
+        near = knn(p, k=kq, query=p[at], backend="pgeof").indices.reshape(at.size, kq)
+    else:
+        near = np.zeros((at.size, kq), np.int64)
+    cx, cnames = _context(p, at, params, near=near)
+    if at.size:
+        kp = min(POINT_K, kq)
+        own = near[:, :kp]
+        nb = Neighbourhoods(
+            np.arange(0, (at.size + 1) * kp, kp, dtype=np.int64),
+            np.ascontiguousarray(own).reshape(-1),
+            np.linalg.norm(p[own[:, -1]] - p[at], axis=1),
+        )
+        ox, onames = region_features(
+            p, nb.indptr, nb.indices, p[at], nb.radius, ground_z=ground[at], nrgb=nrgb
+        )
+    else:
+        onames = feature_names(nrgb is not None, MCRFParams(scales=(), column_cells=()))[1]
+        ox = np.zeros((0, len(onames)), np.float32)
+    return _NodeInputs(ox, onames, cx, cnames, near)
+
+
 def block_inputs(
     xyz: np.ndarray,
     sv: Supervoxels,
@@ -265,32 +316,13 @@ def block_inputs(
     )  # fmt: skip
     redges = knn_edges(p[seeds], params.neighbours) if seeds.size > 1 else np.zeros((0, 2), int)
     g = local_graph(seeds, sv.indptr, sv.members, params.m, rng)
-    # one k-NN query for the seeds and the local nodes together: the context
-    # features at every scale and the local nodes' own regions are its prefixes
+    # the seeds and the local nodes together: one k-NN query (_node_inputs)
     both = np.unique(np.r_[seeds, g.points])
-    kq = min(max((*params.scales, POINT_K)), p.shape[0])
-    near = (
-        knn(p, k=kq, query=p[both], backend="pgeof").indices.reshape(both.size, kq)
-        if both.size
-        else np.zeros((0, kq), np.int64)
-    )
-    cx, cnames = _context(p, both, params, near=near)
-    rx = np.hstack([rx, cx[np.searchsorted(both, seeds)]]).astype(np.float32)
-    rnames = [*rnames, *cnames]
+    ni = _node_inputs(p, both, ground, nrgb, params)
+    rx = np.hstack([rx, ni.context[np.searchsorted(both, seeds)]]).astype(np.float32)
+    rnames = [*rnames, *ni.context_names]
     if g.points.size:
-        kp = min(POINT_K, kq)
-        own = near[np.searchsorted(both, g.points), :kp]
-        nb = Neighbourhoods(
-            np.arange(0, (own.shape[0] + 1) * kp, kp, dtype=np.int64),
-            np.ascontiguousarray(own).reshape(-1),
-            np.linalg.norm(p[own[:, -1]] - p[g.points], axis=1),
-        )
-        px, pnames = region_features(
-            p, nb.indptr, nb.indices, p[g.points], nb.radius, ground_z=ground[g.points],
-            nrgb=nrgb,
-        )  # fmt: skip
-        px = np.hstack([px, cx[np.searchsorted(both, g.points)]]).astype(np.float32)
-        pnames = [*pnames, *cnames]
+        px, pnames = ni.features(np.searchsorted(both, g.points))
     else:
         px, pnames = np.zeros((0, len(rnames)), np.float32), list(rnames)
     return BlockInputs(rx, rnames, redges, g.points, g.supervoxel, g.mid, g.edges, px, pnames)
@@ -326,34 +358,32 @@ def point_graph_inputs(
         g = _ground(p) if n else np.zeros(0)
     neighbours = params.neighbours
     kk = min(neighbours + 1, n)
-    if nodes is None:
+    if nodes is None:  # inference: the edges come from the nodes' own k-NN query
         node_points = np.arange(n, dtype=np.int64)
-        edges = knn_edges(p, neighbours) if n > 1 and neighbours else np.zeros((0, 2), np.int64)
+        ni = _node_inputs(p, node_points, g, nrgb, params)
+        edges = np.zeros((0, 2), np.int64)
+        if n > 1 and neighbours:
+            i = np.repeat(node_points, kk)
+            j = ni.near[:, :kk].reshape(-1)
+            e = np.sort(np.c_[i, j], axis=1)
+            edges = np.unique(e[e[:, 0] != e[:, 1]], axis=0)
+        x, names = ni.features(np.arange(n))
+        return x, names, node_points, edges.astype(np.int64)
+    anchors = np.asarray(nodes, dtype=np.int64)
+    if kk < 2 or anchors.size == 0:
+        node_points, edges = anchors, np.zeros((0, 2), np.int64)
     else:
-        anchors = np.asarray(nodes, dtype=np.int64)
-        if kk < 2 or anchors.size == 0:
-            node_points, edges = anchors, np.zeros((0, 2), np.int64)
-        else:
-            nb = knn(p, k=kk, query=p[anchors])
-            near = nb.indices.reshape(anchors.size, kk)
-            node_points, inv = np.unique(near.reshape(-1), return_inverse=True)
-            inv = inv.reshape(anchors.size, kk)
-            # the anchor itself is its own 0-distance neighbour (first, or tied first)
-            self_col = np.searchsorted(node_points, anchors)
-            a = np.repeat(self_col, kk)
-            b = inv.reshape(-1)
-            keep = a != b
-            edges = np.unique(np.sort(np.c_[a[keep], b[keep]], axis=1), axis=0)
-    if node_points.size:
-        nb = knn(p, k=min(POINT_K, n), query=p[node_points])
-        x, names = region_features(
-            p, nb.indptr, nb.indices, p[node_points], nb.radius, ground_z=g[node_points],
-            nrgb=nrgb,
-        )  # fmt: skip
-        x, names = _with_context(p, node_points, x, names, params)
-    else:
-        names = feature_names(nrgb is not None, params)[1]
-        x = np.zeros((0, len(names)), np.float32)
+        nb = knn(p, k=kk, query=p[anchors])
+        near = nb.indices.reshape(anchors.size, kk)
+        node_points, inv = np.unique(near.reshape(-1), return_inverse=True)
+        inv = inv.reshape(anchors.size, kk)
+        # the anchor itself is its own 0-distance neighbour (first, or tied first)
+        self_col = np.searchsorted(node_points, anchors)
+        a = np.repeat(self_col, kk)
+        b = inv.reshape(-1)
+        keep = a != b
+        edges = np.unique(np.sort(np.c_[a[keep], b[keep]], axis=1), axis=0)
+    x, names = _node_inputs(p, node_points, g, nrgb, params).features(np.arange(node_points.size))
     return x, names, node_points, edges.astype(np.int64)
 
 
