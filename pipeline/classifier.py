@@ -80,7 +80,7 @@ __all__ = [
     "save_model",
 ]
 
-MODEL_VERSION = 2  # 2: context features and quantile bins in the node potentials
+MODEL_VERSION = 3  # 2: context features and quantile bins; 3: verticality features (vert, zshare)
 GROUND_CELL = 5.0  # metres: the local-ground cells (height feature)
 POINT_K = 10  # neighbours of a local node's own region
 

@@ -417,7 +417,21 @@ def _copy_input(rec: Any, ch: Any, src: Source, hdr: Any) -> None:
         and np.array_equal(np.asarray(src.info.scales), np.asarray(hdr.scales))
         and np.array_equal(np.asarray(src.info.offsets), np.asarray(hdr.offsets))
     )
-    if same_frame and ch.record is not None:
+    skip = {"X", "Y", "Z", "classification"}
+    if (
+        same_frame
+        and ch.record is not None
+        and ch.record.point_format.id == rec.point_format.id
+        and ch.record.array.flags.c_contiguous
+    ):
+        # the same point format: the standard fields have the same byte layout, so
+        # they are copied as one block of bytes per point (a tenth of the time of
+        # field-by-field assignment, which checks and packs every bit field)
+        nstd = rec.point_format.num_standard_bytes
+        dst = rec.array.view(np.uint8).reshape(len(rec), -1)
+        dst[:, :nstd] = ch.record.array.view(np.uint8).reshape(len(rec), -1)[:, :nstd]
+        skip |= set(rec.point_format.standard_dimension_names)
+    elif same_frame and ch.record is not None:
         rec["X"] = ch.record["X"]
         rec["Y"] = ch.record["Y"]
         rec["Z"] = ch.record["Z"]
@@ -427,7 +441,6 @@ def _copy_input(rec: Any, ch: Any, src: Source, hdr: Any) -> None:
         rec.z = ch.xyz[:, 2]
     if ch.record is not None:
         in_dims = set(ch.record.point_format.dimension_names)
-        skip = {"X", "Y", "Z", "classification"}
         for name in rec.point_format.dimension_names:
             if name in in_dims and name not in skip:
                 rec[name] = ch.record[name]

@@ -222,11 +222,15 @@ def _csr_eigen_kernel(
     floor: float,
     sal_out: np.ndarray,
     orient: bool,
+    vert_out: np.ndarray,
 ) -> None:  # pragma: no cover - compiled; tested through csr_eigen
     """Eigenvalues and normals per region; with ``sal_out`` of n rows also the
-    normalised saliency (eq 3-2, the guards of workers.saliency), and with
-    ``orient`` the normals flipped to n_z >= 0 (the ties of orient_up)."""
+    normalised saliency (eq 3-2, the guards of workers.saliency), with
+    ``orient`` the normals flipped to n_z >= 0 (the ties of orient_up), and with
+    ``vert_out`` of n rows |v1_z| of the major axis and the vertical share of
+    the variance, zz / (xx + yy + zz)."""
     n = indptr.shape[0] - 1
+    want_vert = vert_out.shape[0] == n
     for i in numba.prange(n):
         a = indptr[i]
         b = indptr[i + 1]
@@ -238,6 +242,9 @@ def _csr_eigen_kernel(
             n_out[i, 0] = 0.0
             n_out[i, 1] = 0.0
             n_out[i, 2] = 1.0
+            if want_vert:
+                vert_out[i, 0] = 0.0
+                vert_out[i, 1] = 0.0
             continue
         px, py, pz = ctr[i, 0], ctr[i, 1], ctr[i, 2]
         sx = sy = sz = 0.0
@@ -276,6 +283,9 @@ def _csr_eigen_kernel(
             n_out[i, 0] = 0.0
             n_out[i, 1] = 0.0
             n_out[i, 2] = 1.0
+            if want_vert:  # every direction alike: the RMS |v_z| over the sphere
+                vert_out[i, 0] = 1.0 / math.sqrt(3.0)
+                vert_out[i, 1] = 1.0 / 3.0
             continue
         ip = 1.0 / pp
         det = aa * (bb * ff - yz * yz) - xy * (xy * ff - yz * xz) + xz * (xy * yz - bb * xz)
@@ -327,6 +337,27 @@ def _csr_eigen_kernel(
         w_out[i, 0] = max(l1, 0.0)
         w_out[i, 1] = max(l2, 0.0)
         w_out[i, 2] = max(l3, 0.0)
+        if want_vert:
+            # the major axis: the largest cross product of two rows of C - l1 I
+            a0, b1, c2 = xx - l1, yy - l1, zz - l1
+            u2 = a0 * b1 - xy * xy
+            uu = (xy * yz - xz * b1) ** 2 + (xz * xy - a0 * yz) ** 2 + u2 * u2
+            v2 = a0 * yz - xy * xz
+            vv2 = (xy * c2 - xz * yz) ** 2 + (xz * xz - a0 * c2) ** 2 + v2 * v2
+            t2 = xy * yz - b1 * xz
+            tt = (b1 * c2 - yz * yz) ** 2 + (yz * xz - xy * c2) ** 2 + t2 * t2
+            if uu >= vv2 and uu >= tt:
+                big, cz = uu, u2
+            elif vv2 >= tt:
+                big, cz = vv2, v2
+            else:
+                big, cz = tt, t2
+            if big > 1e-20 * p2 * p2:
+                vert_out[i, 0] = abs(cz) / math.sqrt(big)
+            else:  # l1 = l2: any axis of the plane; the RMS |v_z| over it
+                vert_out[i, 0] = math.sqrt(max(1.0 - n_out[i, 2] ** 2, 0.0) / 2.0)
+            tr = xx + yy + zz
+            vert_out[i, 1] = zz / tr if tr > 0.0 else 1.0 / 3.0
     if sal_out.shape[0] == n or orient:
         for i in numba.prange(n):
             if orient:
@@ -353,7 +384,8 @@ def csr_eigen(
     centres: np.ndarray | None = None,
     orient_up: bool = False,
     saliency_floor: float | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    verticality: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Eigenvalues and TLS normals of each point's support region (fast path).
 
     The same result as :func:`region_covariance` (eigenvalues to about 1e-13
@@ -377,6 +409,14 @@ def csr_eigen(
         Flip the normals to n_z >= 0.
     saliency_floor : float > 0, optional
         Also return the normalised saliency (eq 3-2) with this floor.
+    verticality : bool, default False
+        Also return, per region, |v1_z| (the z component of the major axis,
+        unit eigenvector of l1: 0 for a horizontal wire or kerb, 1 for a pole)
+        and the vertical share of the variance zz / (xx + yy + zz) (0 for
+        ground, about 1/2 for a wall, 1 for a pole). Where l1 = l2 the major
+        axis is any direction of that plane and |v1_z| is its RMS over them,
+        sqrt((1 - n_z^2) / 2); isotropic regions get 1/sqrt(3) and 1/3, regions
+        of fewer than 2 points 0 and 0.
 
     Returns
     -------
@@ -388,6 +428,8 @@ def csr_eigen(
         undefined (fewer than 2 points, isotropic or identical points).
     saliency : (n, 3) float64 or None
         Normalised saliency when ``saliency_floor`` is given.
+    vertical : (n, 2) float64 or None
+        |v1_z| and the vertical variance share when ``verticality``.
     """
     nb = neighbourhoods
     pts, ctr = _points_and_centres(xyz, centres, nb)
@@ -399,6 +441,7 @@ def csr_eigen(
     if not (np.isfinite(floor) and floor > 0):
         raise ShapeError(f"saliency_floor={saliency_floor!r} must be a finite number > 0")
     sal = np.empty((n if want_sal else 0, 3))
+    vert = np.zeros((n if verticality else 0, 2))
     rad = np.asarray(nb.radius, dtype=np.float64)
     if want_sal:
         if rad.shape != (n,):
@@ -420,5 +463,6 @@ def csr_eigen(
             floor,
             sal,
             bool(orient_up),
+            vert,
         )
-    return w, nrm, (sal if want_sal else None)
+    return w, nrm, (sal if want_sal else None), (vert if verticality else None)

@@ -138,7 +138,7 @@ def eigen_features(
         z = np.zeros((0, 3))
         return EigenFeatures(z, z, np.zeros(0), z)
     if backend == "pgeof":
-        w, nrm, _ = csr_eigen(pts, neighbourhoods=neighbourhoods)
+        w, nrm, _, _ = csr_eigen(pts, neighbourhoods=neighbourhoods)
     elif backend == "numpy":
         from .covariance import region_covariance
 
@@ -170,7 +170,7 @@ def _adaptive(pts: np.ndarray, p: PointFeatureParams) -> tuple[EigenFeatures, Ne
     # the regions actually used: the first k_opt neighbours of each point
     keep = np.arange(kk)[None, :] < k_opt[:, None]
     nb_opt = Neighbourhoods(nb_opt.indptr, np.asarray(idx)[keep].astype(np.int64), radius)
-    w, nrm, _ = csr_eigen(pts, neighbourhoods=nb_opt)
+    w, nrm, _, _ = csr_eigen(pts, neighbourhoods=nb_opt)
     return EigenFeatures(w, nrm, radius, normalised_saliency(w, radius)), nb_opt
 
 
@@ -250,7 +250,7 @@ def _point_features(pts: np.ndarray, p: PointFeatureParams) -> EigenFeatures:
             np.arange(0, (n + 1) * kk, kk, dtype=np.int64), np.asarray(idx).reshape(-1), radius
         )
         fused = p.orientation == "up" and not p.robust_iterations
-        w, nrm0, sal = csr_eigen(
+        w, nrm0, sal, _ = csr_eigen(
             pts, neighbourhoods=nb, orient_up=fused, saliency_floor=SALIENCY_FLOOR
         )
         assert sal is not None
@@ -301,7 +301,12 @@ def context_features(
     * per k of ``scales`` (the k-NN region of the query point, the point
       included): linearity (s1 - s2)/s1, planarity (s2 - s3)/s1, scattering
       s3/s1 (s = sqrt of the eigenvalues, :func:`workers.covariance.csr_eigen`),
-      |n_z| and the normalised saliency (eq 3-2), named e.g. ``lin_k30``;
+      |n_z|, the normalised saliency (eq 3-2), |v1_z| of the major axis
+      (``vert``: a wire's is 0, a pole's 1) and the vertical share of the
+      variance (``zshare``: ground 0, wall about 1/2, pole 1), named e.g.
+      ``lin_k30``. The last two tell a tall facade's scan lines (horizontal
+      lines stacked in a vertical plane) from wires where height cannot: the
+      training scans' walls may all be low;
     * per cell size of ``cells`` (metres, square xy cells of the block): the
       column's z range, the height of the column's top above the point and of
       the point above the column's bottom, e.g. ``zrange_c1.5``.
@@ -339,7 +344,9 @@ def context_features(
             raise ParameterError(f"cells: {c!r} must be a finite number of metres > 0")
     names: list[str] = []
     for k in scales:
-        names += [f"{n}_k{k}" for n in ("lin", "pla", "sca", "abs_nz", *SALIENCY_NAMES)]
+        names += [
+            f"{n}_k{k}" for n in ("lin", "pla", "sca", "abs_nz", *SALIENCY_NAMES, "vert", "zshare")
+        ]
     for c in cells:
         names += [f"{n}_c{c:g}" for n in ("zrange", "zabove", "zbelow")]
     out = np.zeros((q.size, len(names)), dtype=np.float32)
@@ -361,8 +368,10 @@ def context_features(
         idx = np.ascontiguousarray(near[:, :kk]).reshape(-1)
         r = np.linalg.norm(p[near[:, kk - 1]] - pq, axis=1)
         nb = Neighbourhoods(np.arange(0, (q.size + 1) * kk, kk, dtype=np.int64), idx, r)
-        w, nrm, sal = csr_eigen(p, neighbourhoods=nb, centres=pq, saliency_floor=SALIENCY_FLOOR)
-        assert sal is not None
+        w, nrm, sal, vert = csr_eigen(
+            p, neighbourhoods=nb, centres=pq, saliency_floor=SALIENCY_FLOOR, verticality=True
+        )
+        assert sal is not None and vert is not None
         sv = np.sqrt(w)
         s1 = np.where(sv[:, 0] > 0, sv[:, 0], 1.0)
         out[:, j] = (sv[:, 0] - sv[:, 1]) / s1
@@ -370,7 +379,8 @@ def context_features(
         out[:, j + 2] = sv[:, 2] / s1
         out[:, j + 3] = np.abs(nrm[:, 2])
         out[:, j + 4 : j + 7] = sal
-        j += 7
+        out[:, j + 7 : j + 9] = vert
+        j += 9
     z = p[q, 2]
     for c in cells:
         zmax, zmin = _column_extremes(p, float(c))
@@ -494,7 +504,7 @@ def region_features(
     -------
     (matrix, names) as :func:`feature_matrix`: float32, finite everywhere.
     """
-    from .covariance import region_covariance
+    from .covariance import csr_eigen
 
     c = np.asarray(centres, dtype=np.float64)
     r = np.asarray(radius, dtype=np.float64)
@@ -503,9 +513,12 @@ def region_features(
     nb = Neighbourhoods(ip, mb, r)
     if eigen is not None and eigen.eigenvalues.shape[0] == c.shape[0]:
         ef = eigen
-    else:
-        rc = region_covariance(xyz, neighbourhoods=nb, centres=c)
-        ef = EigenFeatures(rc.eigenvalues, rc.normals, r, normalised_saliency(rc.eigenvalues, r))
+    else:  # the compiled pass (region_covariance's eigenvalues to 1e-13, normals up to sign)
+        w, nrm, sal, _ = csr_eigen(
+            xyz, neighbourhoods=nb, centres=c, saliency_floor=SALIENCY_FLOOR
+        )
+        assert sal is not None
+        ef = EigenFeatures(w, nrm, r, sal)
     counts = np.diff(ip)
     owner = np.repeat(np.arange(c.shape[0]), counts)
     safe = np.maximum(counts, 1)[:, None]
@@ -513,8 +526,10 @@ def region_features(
     def mean_of(v: np.ndarray) -> np.ndarray:
         v2 = np.asarray(v, dtype=np.float64)
         v2 = v2 if v2.ndim == 2 else v2.reshape(-1, 1)
-        out = np.zeros((c.shape[0], v2.shape[1]))
-        np.add.at(out, owner, v2[mb])
+        g = v2[mb]
+        out = np.column_stack(
+            [np.bincount(owner, weights=g[:, j], minlength=c.shape[0]) for j in range(g.shape[1])]
+        )
         return out / safe
 
     mat, names = feature_matrix(

@@ -203,6 +203,21 @@ def _binned_scores(w: CRFWeights, Z: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------- BP
+def _is_forest(n: int, edges: np.ndarray) -> bool:
+    """True when the undirected graph has no cycle (and no repeated edge)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if edges.shape[0] >= n:
+        return False
+    lo, hi = edges.min(axis=1), edges.max(axis=1)
+    a = coo_matrix((np.ones(edges.shape[0]), (lo, hi)), shape=(n, n)).tocsr()
+    if a.nnz != edges.shape[0] or (a.diagonal() != 0).any():  # repeated edges, self-loops
+        return False
+    k, _ = connected_components(a, directed=False)
+    return edges.shape[0] == n - k
+
+
 def loopy_bp(
     node_log: np.ndarray,
     edges: np.ndarray,
@@ -255,6 +270,11 @@ def loopy_bp(
             out[:, c] = np.bincount(dst, weights=m[:, c], minlength=n)
         return out
 
+    if E and _is_forest(n, e):
+        # on a tree, BP without damping is exact after (diameter + 1) sweeps; the
+        # damping that loopy graphs need would only slow it down (the local model's
+        # graphs are stars: 3 sweeps instead of about 15)
+        damping = 0.0
     sweeps = 0
     for sweeps in range(1, iterations + 1):  # noqa: B007 (the count is returned)
         cav = (phi + incoming(msg))[src] - msg[rev]  # belief at src without dst's message

@@ -86,7 +86,7 @@ def test_csr_eigen_matches_the_lapack_reference(n, k, seed, ragged):
         nb = radius_neighbourhoods(xyz, radius=float(rng.uniform(0.5, 4.0)))
     else:
         nb = knn(xyz, k=min(k, n))
-    w, nrm, _ = csr_eigen(xyz, neighbourhoods=nb)
+    w, nrm, _, _ = csr_eigen(xyz, neighbourhoods=nb)
     ref = region_covariance(xyz, neighbourhoods=nb)
     scale = np.maximum(ref.eigenvalues[:, :1], 1e-300)
     assert np.all(np.abs(w - ref.eigenvalues) <= 1e-9 * scale + 1e-300)
@@ -107,7 +107,7 @@ def test_csr_eigen_degenerate_regions():
     # region per point: pad with empty regions so there is one per point
     indptr = np.r_[ptr, np.full(xyz.shape[0] - 3, 11)]
     nb = Neighbourhoods(indptr, regions.indices, np.zeros(xyz.shape[0]))
-    w, nrm, _ = csr_eigen(xyz, neighbourhoods=nb)
+    w, nrm, _, _ = csr_eigen(xyz, neighbourhoods=nb)
     assert np.isfinite(w).all() and np.isfinite(nrm).all()
     np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0)
     # the line: l1 = var(0..5), l2 = l3 = 0, the normal orthogonal to the line
@@ -133,11 +133,52 @@ def test_csr_eigen_fused_orientation_and_saliency_match_the_separate_functions()
         rng.normal(0, 1, (300, 3)),
     ]
     nb = knn(xyz, k=10)
-    w, nrm, sal = csr_eigen(xyz, neighbourhoods=nb)
+    w, nrm, sal, _ = csr_eigen(xyz, neighbourhoods=nb)
     assert sal is None
-    w2, nrm2, sal2 = csr_eigen(xyz, neighbourhoods=nb, orient_up=True, saliency_floor=1e-12)
+    w2, nrm2, sal2, _ = csr_eigen(xyz, neighbourhoods=nb, orient_up=True, saliency_floor=1e-12)
     np.testing.assert_array_equal(w2, w)
     np.testing.assert_array_equal(nrm2, orient_up(nrm))
     np.testing.assert_allclose(sal2, normalised_saliency(w, nb.radius), rtol=1e-12, atol=1e-12)
     with pytest.raises(ShapeError, match="saliency_floor"):
         csr_eigen(xyz, neighbourhoods=nb, saliency_floor=0.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from([1e-3, 0.05, 1.0]))
+def test_csr_eigen_verticality_matches_the_lapack_major_axis(seed, flat):
+    rng = np.random.default_rng(seed)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]  # random orientation of the blobs
+    xyz = (rng.normal(0, 1, (300, 3)) * [4.0, 1.0, flat]) @ R.T + [500_000.0, 4e6, 30.0]
+    nb = knn(xyz, k=20)
+    w, nrm, _, vert = csr_eigen(xyz, neighbourhoods=nb, verticality=True)
+    w0, nrm0, _, _ = csr_eigen(xyz, neighbourhoods=nb)
+    np.testing.assert_array_equal(w, w0)  # the extra outputs change nothing else
+    np.testing.assert_array_equal(nrm, nrm0)
+    ref = region_covariance(xyz, neighbourhoods=nb)
+    major = ref.eigenvectors[:, :, 0]  # columns in descending eigenvalue order
+    scale = ref.eigenvalues[:, 0]
+    sep = ref.eigenvalues[:, 0] - ref.eigenvalues[:, 1] > 1e-3 * scale
+    np.testing.assert_allclose(vert[sep, 0], np.abs(major[sep, 2]), atol=1e-6)
+    d = xyz[nb.indices] - np.repeat(ref.centroid, np.diff(nb.indptr), axis=0)
+    owner = np.repeat(np.arange(xyz.shape[0]), np.diff(nb.indptr))
+    zz = np.bincount(owner, d[:, 2] ** 2)
+    tot = np.bincount(owner, (d**2).sum(axis=1))
+    np.testing.assert_allclose(vert[:, 1], zz / tot, rtol=1e-6, atol=1e-9)
+    assert np.all((vert >= 0) & (vert <= 1 + 1e-12))
+
+
+def test_csr_eigen_verticality_of_a_pole_a_wire_a_wall_and_the_ground():
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0, 5, 50)
+    pole = np.c_[0.01 * rng.normal(size=(50, 2)), t]
+    wire = np.c_[t + 10, np.zeros(50), np.full(50, 6.0)]
+    wall = np.c_[rng.uniform(20, 25, 50), np.zeros(50), rng.uniform(0, 5, 50)]
+    ground = np.c_[rng.uniform(30, 35, (50, 2)), np.zeros(50)]
+    xyz = np.r_[pole, wire, wall, ground]
+    ip = np.arange(0, 201, 50)
+    nb = Neighbourhoods(ip, np.arange(200), np.ones(4))
+    _, _, _, vert = csr_eigen(xyz, neighbourhoods=nb, centres=xyz[ip[:-1]], verticality=True)
+    assert vert[0, 0] > 0.99 and vert[0, 1] > 0.99  # pole: vertical axis, all variance in z
+    assert vert[1, 0] < 1e-9 and vert[1, 1] < 1e-9  # wire: horizontal, none in z
+    assert 0.3 < vert[2, 1] < 0.7  # wall: about half the variance in z
+    assert vert[3, 1] < 1e-9  # ground

@@ -168,10 +168,14 @@ def test_context_features_hand_built():
     assert f["abs_nz_k30"][0] > 0.99  # with its normal up
     assert f["pla_k30"][1] > 0.6 and f["abs_nz_k30"][1] < 0.05  # the wall: planar, n level
     assert f["lin_k30"][2] > 0.95  # the wire: linear
+    # verticality: the floor and the horizontal wire have none; the wall has about
+    # half its variance in z
+    assert f["zshare_k30"][0] < 0.01 and f["zshare_k30"][2] < 1e-6
+    assert f["vert_k30"][2] < 1e-6 and 0.2 < f["zshare_k30"][1] < 0.8
     assert f["zrange_c1"][1] > 2.5 and f["zrange_c1"][0] < 0.05
     np.testing.assert_allclose(f["zabove_c1"] + f["zbelow_c1"], f["zrange_c1"], atol=1e-4)
     # no query, few points, bad parameters
-    assert context_features(xyz, np.zeros(0, np.int64))[0].shape == (0, len(names) + 10)
+    assert context_features(xyz, np.zeros(0, np.int64))[0].shape == (0, len(names) + 12)
     assert np.isfinite(context_features(xyz[:2], np.array([0, 1]))[0]).all()
     with pytest.raises(ParameterError):
         context_features(xyz, q, scales=(2,))

@@ -40,6 +40,24 @@ def test_bp_is_exact_on_trees(n, C, seed):
     assert sweeps < 200
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(2, 7), st.integers(0, 2**31))
+def test_bp_on_a_forest_drops_the_damping_and_stops_after_the_diameter(n, seed):
+    rng = np.random.default_rng(seed)
+    parent = [int(rng.integers(0, i)) for i in range(1, n)]
+    edges = np.array([[p, i] for i, p in zip(range(1, n), parent, strict=True)])
+    phi = rng.normal(size=(n, 2))
+    th = rng.normal(size=(n - 1, 2, 2))
+    # damping asked for, but a tree needs none: exact within diameter + 2 sweeps
+    b, _, sweeps = M.loopy_bp(phi, edges, th, iterations=200, damping=0.5, tol=1e-13)
+    np.testing.assert_allclose(b, _brute_marginals(phi, edges, th), atol=1e-9)
+    assert sweeps <= n + 1
+    assert M._is_forest(n, edges) and M._is_forest(n + 3, edges)  # isolated nodes too
+    if n >= 3:  # one more edge closes a loop (or repeats an edge)
+        assert not M._is_forest(n, np.r_[edges, [[0, n - 1]]])
+    assert not M._is_forest(n, np.r_[edges, edges[:1, ::-1]])  # a repeated edge is a loop
+
+
 def test_bp_on_a_loop_is_close_and_damped_bp_converges():
     rng = np.random.default_rng(1)
     edges = np.array([[0, 1], [1, 2], [2, 3], [3, 0]])
