@@ -13,7 +13,25 @@ import numpy as np
 
 from .errors import ParameterError, ShapeError
 
-__all__ = ["DivisionStats", "division_statistics"]
+__all__ = ["DivisionStats", "division_statistics", "grouped_points"]
+
+
+def grouped_points(
+    xyz: np.ndarray, groups: np.ndarray, where: str, name: str = "groups"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Checked (n, 3) float64 points and their (n,) integer group ids (a
+    negative id: in no group); the grouped points must be finite."""
+    p = np.asarray(xyz, dtype=np.float64)
+    g = np.asarray(groups)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ShapeError(f"{where}: xyz must have shape (n, 3), got {p.shape}")
+    if g.shape != (p.shape[0],) or g.dtype.kind not in "iu":
+        raise ShapeError(
+            f"{where}: {name} must be a ({p.shape[0]},) integer array, got {g.shape} {g.dtype}"
+        )
+    if not np.isfinite(p[g >= 0]).all():
+        raise ShapeError(f"{where}: non-finite coordinates")
+    return p, g
 
 
 @dataclass(frozen=True)

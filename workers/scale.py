@@ -389,14 +389,9 @@ def calibrate(
     """
     from scipy.spatial import cKDTree
 
-    p = np.asarray(xyz, dtype=np.float64)
-    g = np.asarray(groups)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise ShapeError(f"xyz must have shape (n, 3), got {p.shape}")
-    if g.shape != (p.shape[0],) or g.dtype.kind not in "iu":
-        raise ShapeError(
-            f"groups must be a ({p.shape[0]},) integer array, got {g.shape} {g.dtype}"
-        )
+    from .divisions import grouped_points
+
+    p, g = grouped_points(xyz, groups, "calibrate")
     if not np.isfinite(p).all():
         raise ShapeError("calibrate: non-finite coordinates")
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
