@@ -16,11 +16,14 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Self
 
+from workers.errors import ParameterError
+from workers.ransac_planes import RansacParams
 from workers.supervoxels import SupervoxelParams
 
 from .errors import ConfigError
 
 _SV = SupervoxelParams()  # the super-voxel defaults, defined once
+_RP = RansacParams()  # the RANSAC defaults
 
 __all__ = [
     "FeaturesConfig",
@@ -201,6 +204,7 @@ class GraphConfig(_Section):
         "supervoxels",
         "features",
         "mcrf",
+        "ransac",
     )
     progress: bool = True
     connect_timeout: float = 20.0
@@ -327,6 +331,68 @@ class SupervoxelsConfig(_Section):
 
 
 @dataclass(frozen=True)
+class RansacConfig(_Section):
+    """RANSAC plane patches per division (thesis 5.4, Algorithm 5-1, eqs 5-13 .. 5-15, 6-1).
+
+    planar_codes : list of int, LAS codes 0..255, default [6, 11, 2]
+        The classes whose points are fitted: the mCRF's classification when the
+        chain has the ``mcrf`` stage, else the inputs' own classification
+        (default: the thesis's man-made, pathway and terrain).
+    sigma : float or None, metres, (0, 10]
+        Noise sigma; absent = the super-voxels' ``sigma`` (the calibrated one).
+    tau_factor : float, (0, 100], default 1.5
+        Inlier threshold tau = tau_factor x sigma (thesis: 1.5).
+    confidence : float, (0, 1), default 0.99
+        p of eq 5-13.
+    batch : int, 1..256, default 16
+        Hypotheses per division per scoring pass.
+    max_hypotheses : int, batch..100000, default 500
+        Cap of eq 5-13's hypotheses per plane.
+    min_inliers : int, points, 3..10^6, default 10
+    min_fraction : float, [0, 1], default 0.05
+        Smallest patch, in points and as a share of the division's planar points.
+    max_planes : int, 1..1000, default 8
+        Planes per division.
+    local_scale : float, metres, >= 0, default 0.5
+        Kernel width of eq 6-1 for the 2nd and 3rd points (0 = uniform).
+    candidates : int, 1..64, default 8
+    refits : int, 1..20, default 3
+    """
+
+    SECTION = "ransac"
+    planar_codes: tuple[int, ...] = (6, 11, 2)
+    sigma: float | None = None
+    tau_factor: float = _RP.tau_factor
+    confidence: float = _RP.confidence
+    batch: int = _RP.batch
+    max_hypotheses: int = _RP.max_hypotheses
+    min_inliers: int = _RP.min_inliers
+    min_fraction: float = _RP.min_fraction
+    max_planes: int = _RP.max_planes
+    local_scale: float = _RP.local_scale
+    candidates: int = _RP.candidates
+    refits: int = _RP.refits
+
+    def __post_init__(self) -> None:
+        codes = tuple(self.planar_codes)
+        if not codes or any(
+            isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= 255 for c in codes
+        ):
+            raise ConfigError(
+                f"[ransac] planar_codes = {list(codes)!r}: a non-empty list of LAS codes 0..255"
+            )
+        try:
+            self.ransac_params(_RP.sigma)
+        except (ParameterError, TypeError) as exc:
+            raise ConfigError(f"[ransac] {exc}") from exc
+
+    def ransac_params(self, default_sigma: float) -> RansacParams:
+        d = {k: v for k, v in self.to_dict().items() if k != "planar_codes"}
+        d["sigma"] = self.sigma if self.sigma is not None else default_sigma
+        return RansacParams.from_dict(d)
+
+
+@dataclass(frozen=True)
 class MCRFConfig(_Section):
     """The classifier (thesis ch. 5): the multi-scale CRF over super-voxels.
 
@@ -426,16 +492,39 @@ class OutputConfig(_Section):
         ``points.laz`` (compressed); False writes ``points.las``.
     write_chunk : int, points, 10_000..100_000_000, default 2_000_000
         Points assembled and written per chunk (bounds the writer's memory).
+    raster_cell : float, metres, 0 or 0.05..1000, default 0.5
+        Cell of the DTM and DSM rasters (thesis 5.3); 0 = no rasters.
+    dtm_codes : list of int, LAS codes, default [2, 11]
+        Classes of the DTM (lowest point per cell): terrain, pathway.
+    dsm_codes : list of int, LAS codes, default [6, 2, 11]
+        Classes of the DSM (highest point per cell): the planar classes.
+    raster_fill : int, cells, 0..1000, default 3
+        Holes up to this many cells deep are filled from their neighbours.
     """
 
     SECTION = "output"
     laz: bool = True
     write_chunk: int = 2_000_000
+    raster_cell: float = 0.5
+    dtm_codes: tuple[int, ...] = (2, 11)
+    dsm_codes: tuple[int, ...] = (6, 2, 11)
+    raster_fill: int = 3
 
     def __post_init__(self) -> None:
         if not isinstance(self.laz, bool):
             raise ConfigError(f"[output] laz = {self.laz!r} must be true or false")
         _check_int(self.SECTION, "write_chunk", self.write_chunk, 10_000, 100_000_000)
+        if self.raster_cell != 0:
+            _check_float(self.SECTION, "raster_cell", self.raster_cell, 0.05, 1000.0)
+        _check_int(self.SECTION, "raster_fill", self.raster_fill, 0, 1000)
+        for name in ("dtm_codes", "dsm_codes"):
+            v = tuple(getattr(self, name))
+            if not v or any(
+                isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= 255 for c in v
+            ):
+                raise ConfigError(
+                    f"[output] {name} = {list(v)!r}: a non-empty list of LAS codes 0..255"
+                )
 
 
 @dataclass(frozen=True)
@@ -451,6 +540,8 @@ class RecordingConfig(_Section):
         ``[xmin, ymin, xmax, ymax]`` (scan coordinates) whose super-voxels are
         shown; empty = a square around the scan's centre holding about
         ``supervoxel_budget`` of them.
+    patch_budget : int, 0..10_000_000, default 200_000
+        Plane patches drawn as a mesh (uniform sample with the job seed; 0 = all).
     supervoxel_budget : int, 0..1_000_000, default 3000
         Most super-voxels shown (0 = none).
     """
@@ -461,6 +552,7 @@ class RecordingConfig(_Section):
     grid_every: int = 0
     supervoxel_region: tuple[float, ...] = ()
     supervoxel_budget: int = 3000
+    patch_budget: int = 200_000
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
@@ -468,6 +560,7 @@ class RecordingConfig(_Section):
         _check_int(self.SECTION, "point_budget", self.point_budget, 0, 10_000_000)
         _check_int(self.SECTION, "grid_every", self.grid_every, 0, 4096)
         _check_int(self.SECTION, "supervoxel_budget", self.supervoxel_budget, 0, 1_000_000)
+        _check_int(self.SECTION, "patch_budget", self.patch_budget, 0, 10_000_000)
         reg = self.supervoxel_region
         if not isinstance(reg, list | tuple):
             raise ConfigError(
@@ -495,6 +588,7 @@ _SECTIONS: dict[str, type[_Section]] = {
     "supervoxels": SupervoxelsConfig,
     "features": FeaturesConfig,
     "mcrf": MCRFConfig,
+    "ransac": RansacConfig,
     "output": OutputConfig,
     "recording": RecordingConfig,
 }
@@ -515,6 +609,7 @@ class JobConfig:
     supervoxels: SupervoxelsConfig = field(default_factory=SupervoxelsConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     mcrf: MCRFConfig = field(default_factory=MCRFConfig)
+    ransac: RansacConfig = field(default_factory=RansacConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
 

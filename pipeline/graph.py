@@ -103,6 +103,10 @@ def stage_params(config: JobConfig, store_fields: Sequence[str] | None = None) -
         "features": config.features.to_dict(),
         "supervoxels": config.supervoxels.to_dict(),
         "mcrf": mcrf,
+        "ransac": {
+            "params": config.ransac.ransac_params(config.supervoxels.sigma).to_dict(),
+            "planar_codes": list(config.ransac.planar_codes),
+        },
     }
 
 

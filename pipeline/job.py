@@ -27,7 +27,16 @@ from .config import JobConfig
 from .errors import JobError
 from .graph import GraphResult, plan_blocks, raise_for_failures, run_graph
 from .ingest import ingest, open_sources
-from .outputs import merge_divisions, merge_tables, supervoxel_summary, write_points
+from .outputs import (
+    merge_divisions,
+    merge_tables,
+    patches_summary,
+    read_patches,
+    supervoxel_summary,
+    write_patches,
+    write_points,
+    write_surface_models,
+)
 from .stages import check_chain
 from .store import TileStore
 
@@ -144,7 +153,10 @@ def run_job(
     out = Path(out_dir)
     sources = open_sources(inputs, config)  # every input checked before any work
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("points.laz", "points.las", "report.json", "recording.rrd", "confusion.png"):
+    for stale in (
+        "points.laz", "points.las", "report.json", "recording.rrd", "confusion.png",
+        "patches.json", "patches.ply", "dtm.png", "dsm.png",
+    ):  # fmt: skip
         (out / stale).unlink(missing_ok=True)
     timings: dict[str, float] = {}
 
@@ -196,6 +208,27 @@ def run_job(
     if written != points_in:
         raise JobError(f"wrote {written} points but read {points_in}; the output is incomplete")
 
+    o = config.output
+    if o.raster_cell > 0 and ("mcrf" in gres.stages or "label" in store.fields):
+        t = time.perf_counter()
+        codes = store.point_results("classification") if "mcrf" in gres.stages else None
+        if codes is None and "label" in store.fields:
+            codes = store.read_range("label", 0, store.n_points)
+        if codes is not None:
+            report["rasters"] = write_surface_models(
+                store, codes, out, cell=o.raster_cell, dtm_codes=o.dtm_codes,
+                dsm_codes=o.dsm_codes, fill=o.raster_fill,
+            )  # fmt: skip
+        timings["rasters"] = time.perf_counter() - t
+    patch_outputs: dict[str, str] = {}
+    if "ransac" in gres.stages:
+        t = time.perf_counter()
+        patches = read_patches(store)
+        if patches is not None:
+            patch_outputs = write_patches(patches, out)
+            report["patches"] = patches_summary(patches, None)
+        timings["patches"] = time.perf_counter() - t
+
     if config.recording.enabled:
         t = time.perf_counter()
         from .observe import write_job_recording
@@ -212,6 +245,7 @@ def run_job(
         "points": name,
         "store": "tiles.zarr",
         "recording": "recording.rrd" if config.recording.enabled else None,
+        **patch_outputs,
     }
     report["recording"] = report_rec
     if tables.get("supervoxels") is not None:

@@ -137,6 +137,28 @@ def supervoxel_region(
     }
 
 
+def _log_patches(rec: Recording, pt: dict[str, np.ndarray], budget: int, seed: int) -> int:
+    """The plane patches' rectangles as one mesh coloured by class (at most ``budget``,
+    a uniform sample with the job seed)."""
+    from .classes import CLASSES
+
+    n = int(pt["id"].size)
+    keep = np.arange(n)
+    if budget and n > budget:
+        keep = np.sort(np.random.default_rng([seed, 11]).choice(n, budget, replace=False))
+    lut = np.full((256, 3), 128, dtype=np.uint8)
+    for c in CLASSES:
+        lut[c.las_code] = c.colour
+    v = pt["rectangle"][keep].reshape(-1, 3)
+    base = 4 * np.arange(keep.size)
+    tri = np.c_[
+        np.repeat(base, 2), np.c_[base + 1, base + 2].ravel(), np.c_[base + 2, base + 3].ravel()
+    ]
+    col = np.repeat(lut[pt["class"][keep].astype(np.int64)], 4, axis=0)
+    rec.log_mesh("world/patches", v, tri, colours=col)
+    return int(keep.size)
+
+
 def write_job_recording(
     path: str | os.PathLike[str], store: TileStore, config: JobConfig, gres: GraphResult
 ) -> dict[str, Any]:
@@ -214,6 +236,20 @@ def write_job_recording(
                 reg["member_xyz"],
                 rgb=id_colours(reg["member_sv"]),
             )
+        if "ransac" in gres.stages:
+            from .outputs import read_patches
+
+            pt = read_patches(store)
+            if pt is not None and pt["id"].size:
+                logged["patches"] = _log_patches(rec, pt, rc.patch_budget, config.seed)
+        from workers.surface_models import hillshade
+
+        from .outputs import read_raster
+
+        for name in ("dtm", "dsm"):
+            r = read_raster(store, name)
+            if r is not None:
+                logged[name] = list(rec.log_image(f"rasters/{name}", hillshade(r)))
         states = store.block_states()
         ids = np.array(sorted(states), dtype=np.int64)
         if ids.size:

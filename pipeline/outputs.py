@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import itertools
+import json
 import os
 import shutil
 from collections.abc import Sequence
@@ -95,7 +96,7 @@ def merge_divisions(
 
 
 # -------------------------------------------------------------------- tables
-TABLE_GROUPS = {"sv_": "supervoxels"}  # block table prefix -> job-wide group in the store
+TABLE_GROUPS = {"sv_": "supervoxels", "patch_": "patches"}  # block table prefix -> store group
 
 
 def merge_tables(
@@ -129,7 +130,7 @@ def merge_tables(
         if prefix is None or not arrs:
             continue
         a = np.concatenate(arrs)
-        if a.shape[0] == 0 and n != "sv_id":
+        if a.shape[0] == 0 and prefix == "sv_" and n != "sv_id":
             continue  # e.g. super-voxel features of a chain without super-voxels
         group = TABLE_GROUPS[prefix]
         g.create_array(
@@ -139,8 +140,179 @@ def merge_tables(
             chunks=(max(1, min(a.shape[0], 1 << 18)), *a.shape[1:]),
             overwrite=True,
         )[...] = a
-        rows[group] = int(a.shape[0])
+        if n.removeprefix(prefix) == "id":  # a group's rows are its items (not e.g. hull vertices)
+            rows[group] = int(a.shape[0])
     return rows
+
+
+def read_patches(store: TileStore) -> dict[str, np.ndarray] | None:
+    """The job's plane patches (the ``patches/`` tables of the store), or None."""
+    import zarr
+
+    root = store.path / "patches"
+    if not (root / "zarr.json").is_file():
+        return None
+    g = zarr.open_group(str(root), mode="r")
+    return {k: np.asarray(g[k][...]) for k in g.array_keys()}  # type: ignore[index]
+
+
+def patches_summary(patches: dict[str, np.ndarray], points_planar: int | None) -> dict[str, Any]:
+    """Counts and sizes of the plane patches (thesis 5.4: points per patch)."""
+    cnt = patches["count"]
+    n = int(cnt.size)
+    inl = int(cnt.sum())
+    out: dict[str, Any] = {
+        "patches": n,
+        "points_in_patches": inl,
+        "points_per_patch": round(inl / n, 2) if n else None,
+        "median_rms_m": round(float(np.median(patches["rms"])), 5) if n else None,
+        "median_area_m2": round(float(np.median(patches["area"])), 4) if n else None,
+        "by_class": dict(
+            zip(
+                *(a.tolist() for a in np.unique(patches["class"], return_counts=True)),
+                strict=True,
+            )
+        ),
+    }
+    if points_planar is not None:
+        out["planar_points"] = int(points_planar)
+        out["share_of_planar_points_in_patches"] = (
+            round(inl / points_planar, 4) if points_planar else None
+        )
+    return out
+
+
+def write_patches(patches: dict[str, np.ndarray], out_dir: Path) -> dict[str, str]:
+    """``patches.json`` (one record per patch) and ``patches.ply`` (a mesh of the patch
+    rectangles, two triangles each, coloured by class) in ``out_dir``."""
+    from .classes import CLASSES
+
+    n = int(patches["id"].size)
+    hptr = np.r_[0, np.cumsum(patches["hull_count"])].astype(np.int64)
+    records = []
+    for i in range(n):
+        records.append(
+            {
+                "id": int(patches["id"][i]),
+                "division": int(patches["division"][i]),
+                "class": int(patches["class"][i]),
+                "normal": [round(float(v), 7) for v in patches["normal"][i]],
+                "offset": round(float(patches["offset"][i]), 5),
+                "count": int(patches["count"][i]),
+                "centroid": [round(float(v), 4) for v in patches["centroid"][i]],
+                "rms": round(float(patches["rms"][i]), 5),
+                "area": round(float(patches["area"][i]), 5),
+                "hypotheses": int(patches["hypotheses"][i]),
+                "rectangle": np.round(patches["rectangle"][i], 4).tolist(),
+                "hull": np.round(patches["hull"][hptr[i] : hptr[i + 1]], 4).tolist(),
+            }
+        )
+    js = out_dir / "patches.json"
+    tmp = js.with_suffix(".json.part")
+    tmp.write_text(json.dumps({"patches": records}) + "\n")
+    os.replace(tmp, js)
+    # binary PLY: 4 corners per patch (double precision: UTM coordinates), 2 triangles
+    lut = np.full((256, 3), 128, dtype=np.uint8)
+    for c in CLASSES:
+        lut[c.las_code] = c.colour
+    vert = np.zeros(
+        4 * n,
+        dtype=[
+            ("x", "<f8"),
+            ("y", "<f8"),
+            ("z", "<f8"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+        ],
+    )
+    corners = patches["rectangle"].reshape(-1, 3)
+    vert["x"], vert["y"], vert["z"] = corners[:, 0], corners[:, 1], corners[:, 2]
+    col = np.repeat(lut[patches["class"].astype(np.int64)], 4, axis=0)
+    vert["red"], vert["green"], vert["blue"] = col[:, 0], col[:, 1], col[:, 2]
+    face = np.zeros(2 * n, dtype=[("k", "u1"), ("a", "<i4"), ("b", "<i4"), ("c", "<i4")])
+    base = 4 * np.arange(n, dtype=np.int32)
+    face["k"] = 3
+    face["a"] = np.repeat(base, 2)
+    face["b"] = np.c_[base + 1, base + 2].ravel()
+    face["c"] = np.c_[base + 2, base + 3].ravel()
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment urbanmodel plane patches (thesis 5.4)\n"
+        f"element vertex {4 * n}\nproperty double x\nproperty double y\nproperty double z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        f"element face {2 * n}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    ply = out_dir / "patches.ply"
+    tmp = ply.with_suffix(".ply.part")
+    with open(tmp, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
+    os.replace(tmp, ply)
+    return {"patches_json": js.name, "patches_ply": ply.name}
+
+
+def write_surface_models(
+    store: TileStore,
+    codes: np.ndarray,
+    out_dir: Path,
+    *,
+    cell: float,
+    dtm_codes: Sequence[int],
+    dsm_codes: Sequence[int],
+    fill: int,
+) -> dict[str, Any]:
+    """DTM and DSM of the job's points (``workers.surface_models``): ``rasters/dtm``
+    and ``rasters/dsm`` in the store (float32, NaN = no data; attrs origin, cell)
+    and their hillshades ``dtm.png``, ``dsm.png``. ``codes`` are the points' LAS
+    codes in store order."""
+    import cv2
+    import zarr
+
+    from workers.surface_models import fill_holes, hillshade, surface_rasters
+
+    xyz = store.read_range("xyz", 0, store.n_points)
+    b = store.attrs["bounds"]
+    bounds = (b["mins"][0], b["mins"][1], b["maxs"][0], b["maxs"][1])
+    dtm, dsm = surface_rasters(
+        xyz, codes, cell=cell, ground_codes=tuple(dtm_codes), surface_codes=tuple(dsm_codes),
+        bounds=bounds,
+    )  # fmt: skip
+    g = zarr.open_group(str(store.path), mode="r+")
+    info: dict[str, Any] = {"cell_m": cell, "shape": list(dtm.shape)}
+    for name, r in (("dtm", fill_holes(dtm, fill)), ("dsm", fill_holes(dsm, fill))):
+        a = g.create_array(
+            f"rasters/{name}", shape=r.z.shape, dtype="float32",
+            chunks=(min(r.z.shape[0], 1024), min(r.z.shape[1], 1024)), overwrite=True,
+        )  # fmt: skip
+        a[...] = r.z
+        a.attrs.update({"origin": list(r.origin), "cell": r.cell, "north_up": True})
+        png = out_dir / f"{name}.png"
+        if not cv2.imwrite(str(png), hillshade(r)):
+            raise InputError(f"{png}: cannot write the {name.upper()} hillshade")
+        info[name] = {
+            "file": png.name,
+            "cells_with_data": int(np.isfinite(r.z).sum()),
+            "z_range_m": [float(np.nanmin(r.z)), float(np.nanmax(r.z))]
+            if np.isfinite(r.z).any()
+            else None,
+        }
+    return info
+
+
+def read_raster(store: TileStore, name: str) -> Any:
+    """The store's ``rasters/<name>`` (dtm, dsm) as a ``workers.surface_models.Raster``,
+    or None when the job wrote none."""
+    import zarr
+
+    from workers.surface_models import Raster
+
+    if not (store.path / "rasters" / name / "zarr.json").is_file():
+        return None
+    a: Any = zarr.open_array(str(store.path / "rasters" / name), mode="r")
+    attrs: dict[str, Any] = dict(a.attrs)
+    org = [float(v) for v in attrs["origin"]]
+    return Raster(np.asarray(a[...]), (org[0], org[1]), float(attrs["cell"]))
 
 
 def supervoxel_summary(store: TileStore) -> dict[str, Any]:

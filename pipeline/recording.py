@@ -656,6 +656,60 @@ class Recording:
         )
         return int(n)
 
+    def log_mesh(
+        self,
+        entity: str,
+        vertices: np.ndarray,
+        triangles: np.ndarray,
+        *,
+        colours: np.ndarray | None = None,
+    ) -> int:
+        """Log a triangle mesh (static), e.g. plane patches; returns its triangles.
+
+        ``vertices`` (V, 3) finite, in source coordinates; ``triangles`` (T, 3)
+        int indices into them; ``colours`` (V, 3) uint8 per vertex.
+        """
+        self._check_open()
+        _check_entity(entity)
+        v = np.asarray(vertices, dtype=np.float64)
+        t = np.asarray(triangles)
+        if v.ndim != 2 or v.shape[1] != 3 or not np.isfinite(v).all():
+            raise ValueError(f"{entity}: vertices must be finite (V, 3), got {v.shape}")
+        if t.ndim != 2 or t.shape[1] != 3 or t.dtype.kind not in "iu":
+            raise ValueError(
+                f"{entity}: triangles must be (T, 3) integers, got {t.shape} {t.dtype}"
+            )
+        if t.size and (t.min() < 0 or t.max() >= v.shape[0]):
+            raise ValueError(f"{entity}: triangles index vertices outside 0..{v.shape[0] - 1}")
+        kwargs: dict[str, Any] = {}
+        if colours is not None:
+            kwargs["vertex_colors"] = _as_rgb(colours, v.shape[0], entity)
+        if v.shape[0] and self._origin is None:
+            self.set_origin(np.floor(v.min(axis=0)))
+        o = self._world_origin()
+        self._log(
+            entity,
+            rr.Mesh3D(
+                vertex_positions=(v - o).astype(np.float32),
+                triangle_indices=t.astype(np.uint32),
+                **kwargs,
+            ),
+            static=True,
+        )
+        return int(t.shape[0])
+
+    def log_image(self, entity: str, image: np.ndarray) -> tuple[int, int]:
+        """Log a 2-D image (static): (H, W) uint8 grey or (H, W, 3) uint8 RGB."""
+        self._check_open()
+        _check_entity(entity)
+        a = np.asarray(image)
+        if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+            raise ValueError(
+                f"{entity}: image must be (H, W) or (H, W, 3) uint8, got {a.shape} {a.dtype}"
+            )
+        self._log(entity, rr.Image(a), static=True)
+        return int(a.shape[0]), int(a.shape[1])
+
     # --- reports -------------------------------------------------------------
 
     def log_block_timings(

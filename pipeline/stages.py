@@ -10,8 +10,8 @@ kept for the core points only; per-division outputs cover the block's divisions.
 Stages: ``division_stats`` (count, bounds, density per division, 5.5),
 ``normalised_rgb`` (eq 2-3), ``supervoxels`` (Algorithm 4-1, eqs 4-1 .. 4-4)
 and ``features`` (TLS normals eq 3-3, normalised saliency eq 3-2, over each
-super-voxel when the chain has them, else over adaptive k-NN regions). Later
-chapters add the mCRF and RANSAC here.
+super-voxel when the chain has them, else over adaptive k-NN regions), ``mcrf``
+(the classifier, ch. 5) and ``ransac`` (plane patches per division, 5.4).
 
 Super-voxels across block borders: a block grows super-voxels from seeds in
 its own (core) area only, over its points and its halo, until every core
@@ -293,6 +293,81 @@ def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
     return out
 
 
+PATCH_TABLE = (
+    "patch_id",
+    "patch_division",
+    "patch_class",
+    "patch_normal",
+    "patch_offset",
+    "patch_count",
+    "patch_centroid",
+    "patch_rms",
+    "patch_hypotheses",
+    "patch_rectangle",
+    "patch_area",
+    "patch_hull_count",
+    "patch_hull",
+)
+PATCH_ID_STRIDE = 1000  # patch id = division ordinal x this + rank in the division (< 1000)
+
+
+def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """Algorithm 5-1 in every division of the block's core, on its planar points.
+
+    The classes come from the mCRF (its LAS codes) when the chain ran it, else
+    from the inputs' classification. Halo points take no part: a division's
+    patches belong to the block that owns it, so none is found twice. A patch's
+    id is its division's ordinal x 1000 + its rank there: unique across the job
+    and stable for a division.
+    """
+    from workers.ransac_planes import RansacParams, patch_outlines, ransac_planes
+
+    prm = ctx.params["ransac"]
+    f = ctx.fields
+    if "classification" in f:
+        codes = f["classification"]
+    elif "label" in f:
+        codes = f["label"]
+    else:
+        raise StageError(
+            "stage 'ransac' needs point classes: put 'mcrf' before it in [graph] stages, "
+            "or give inputs with a classification"
+        )
+    planar = np.isin(codes, np.asarray(prm["planar_codes"])) & f["core"]
+    group = np.where(planar, f["division"], -1).astype(np.int64)
+    params = RansacParams.from_dict(dict(prm["params"]))
+    pp = ransac_planes(f["xyz"], group, params, rng=ctx.rng)
+    ol = patch_outlines(f["xyz"], pp)
+    first = np.r_[0, np.flatnonzero(np.diff(pp.group)) + 1] if pp.n_patches else np.zeros(0, int)
+    rank = np.arange(pp.n_patches) - np.repeat(first, np.diff(np.r_[first, pp.n_patches]))
+    ids = pp.group * PATCH_ID_STRIDE + rank
+    pid = np.full(pp.point_patch.shape[0], -1, dtype=np.int64)
+    pid[pp.point_patch >= 0] = ids[pp.point_patch[pp.point_patch >= 0]]
+    # each patch's class: the majority code of its points
+    cls = np.zeros(pp.n_patches, dtype=np.uint8)
+    if pp.n_patches:
+        has = pp.point_patch >= 0
+        votes = np.zeros((pp.n_patches, 256), dtype=np.int64)
+        np.add.at(votes, (pp.point_patch[has], np.asarray(codes)[has].astype(np.int64)), 1)
+        cls = votes.argmax(axis=1).astype(np.uint8)
+    return {
+        "patch": pid,
+        "patch_id": ids.astype(np.int64),
+        "patch_division": pp.group,
+        "patch_class": cls,
+        "patch_normal": pp.normal,
+        "patch_offset": pp.offset,
+        "patch_count": pp.count,
+        "patch_centroid": pp.centroid,
+        "patch_rms": pp.rms,
+        "patch_hypotheses": pp.hypotheses,
+        "patch_rectangle": ol.rectangle,
+        "patch_area": ol.area,
+        "patch_hull_count": np.diff(ol.hull_indptr),
+        "patch_hull": ol.hull,
+    }
+
+
 STAGES: dict[str, Stage] = {
     "division_stats": Stage(
         name="division_stats",
@@ -334,6 +409,15 @@ STAGES: dict[str, Stage] = {
         point_outputs=("label", "confidence", "classification"),
         laz_dims=MCRF_DIMS,
         table_outputs=("sv_probability",),
+    ),
+    "ransac": Stage(
+        name="ransac",
+        needs=("xyz", "core", "division"),
+        provides=("patch",),
+        run=_ransac,
+        point_outputs=("patch",),
+        laz_dims=(("patch", "int64"),),
+        table_outputs=PATCH_TABLE,
     ),
     "mcrf_train": Stage(
         name="mcrf_train",

@@ -347,26 +347,78 @@ def _score(
     return cnt, rss
 
 
-def _tls(
-    p: np.ndarray, seg: np.ndarray, w: np.ndarray, n_seg: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares planes of the points with weight 1 in each segment:
-    (normal, offset, centroid, count)."""
-    cnt = np.bincount(seg, weights=w, minlength=n_seg)
-    safe = np.maximum(cnt, 1.0)
-    c = (
-        np.stack([np.bincount(seg, weights=w * p[:, j], minlength=n_seg) for j in range(3)], 1)
-        / safe[:, None]
-    )
-    q = p - c[seg]
-    cov = np.empty((n_seg, 3, 3))
-    for a in range(3):
-        for b in range(a, 3):
-            v = np.bincount(seg, weights=w * q[:, a] * q[:, b], minlength=n_seg) / safe
-            cov[:, a, b] = cov[:, b, a] = v
-    _, vec = np.linalg.eigh(cov) if n_seg else (None, np.zeros((0, 3, 3)))
-    nrm = vec[:, :, 0]
-    return nrm, -(nrm * c).sum(axis=1), c, cnt.astype(np.int64)
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _refit_kernel(
+    q: np.ndarray,
+    start: np.ndarray,
+    size: np.ndarray,
+    nrm: np.ndarray,
+    off: np.ndarray,
+    tau: float,
+    refits: int,
+    inl: np.ndarray,
+    n_out: np.ndarray,
+    d_out: np.ndarray,
+    c_out: np.ndarray,
+    cnt_out: np.ndarray,
+    rms_out: np.ndarray,
+) -> None:  # pragma: no cover - compiled; tested through ransac_planes
+    """Per segment: ``refits`` least-squares refits of the plane (n, d) to its
+    inliers within tau, each refit's inliers feeding the next, then the last
+    inliers (``inl``), their own least-squares plane, centroid, count and RMS
+    distance to it."""
+    S = start.shape[0]
+    for s in numba.prange(S):
+        a = start[s]
+        e = a + size[s]
+        nx, ny, nz, d = nrm[s, 0], nrm[s, 1], nrm[s, 2], off[s]
+        cnt = 0
+        for it in range(refits + 1):
+            # inliers of the current plane, and their centred sums
+            cnt = 0
+            sx = sy = sz = 0.0
+            for i in range(a, e):
+                t = q[i, 0] * nx + q[i, 1] * ny + q[i, 2] * nz + d
+                ok = abs(t) < tau
+                inl[i] = ok
+                if ok:
+                    cnt += 1
+                    sx += q[i, 0]
+                    sy += q[i, 1]
+                    sz += q[i, 2]
+            if cnt < 3:
+                break
+            mx, my, mz = sx / cnt, sy / cnt, sz / cnt
+            m = np.zeros((3, 3))
+            for i in range(a, e):
+                if inl[i]:
+                    dx, dy, dz = q[i, 0] - mx, q[i, 1] - my, q[i, 2] - mz
+                    m[0, 0] += dx * dx
+                    m[0, 1] += dx * dy
+                    m[0, 2] += dx * dz
+                    m[1, 1] += dy * dy
+                    m[1, 2] += dy * dz
+                    m[2, 2] += dz * dz
+            m[1, 0], m[2, 0], m[2, 1] = m[0, 1], m[0, 2], m[1, 2]
+            _, vv = np.linalg.eigh(m)
+            nx, ny, nz = vv[0, 0], vv[1, 0], vv[2, 0]
+            d = -(nx * mx + ny * my + nz * mz)
+            c_out[s, 0], c_out[s, 1], c_out[s, 2] = mx, my, mz
+            if it == refits:
+                break  # the last inliers' own plane: no new inlier set after it
+        if cnt < 3:
+            for i in range(a, e):
+                inl[i] = False
+            cnt_out[s] = 0
+            continue
+        r2 = 0.0
+        for i in range(a, e):
+            if inl[i]:
+                t = q[i, 0] * nx + q[i, 1] * ny + q[i, 2] * nz + d
+                r2 += t * t
+        n_out[s, 0], n_out[s, 1], n_out[s, 2], d_out[s] = nx, ny, nz, d
+        cnt_out[s] = cnt
+        rms_out[s] = math.sqrt(r2 / cnt)
 
 
 def ransac_planes(
@@ -455,14 +507,16 @@ def ransac_planes(
         # refit each best plane to its inliers by least squares and take the refit's
         # inliers, a few times (a hypothesis through 3 noisy points is tilted: its
         # inliers are a tilted slab, and one refit of them keeps part of the tilt)
-        found = best_cnt[aseg] >= 3
-        nrm, off = best_n, best_d
-        for _ in range(prm.refits):
-            inl2 = (np.abs((q * nrm[aseg]).sum(axis=1) + off[aseg]) < tau) & found
-            nrm, off, _, _ = _tls(q, aseg, inl2.astype(np.float64), A.size)
-        inl2 = (np.abs((q * nrm[aseg]).sum(axis=1) + off[aseg]) < tau) & found
-        cnt2 = np.bincount(aseg, weights=inl2, minlength=A.size)
-        keep = (cnt2 >= need_min) & (cnt2 >= prm.min_fraction * initial[A]) & (best_cnt >= 3)
+        inl2 = np.zeros(q.shape[0], dtype=bool)
+        nk_all, dk_all = np.zeros((A.size, 3)), np.zeros(A.size)
+        ck_all, rms_all = np.zeros((A.size, 3)), np.zeros(A.size)
+        cnt2 = np.zeros(A.size, dtype=np.int64)
+        found = best_cnt >= 3
+        _refit_kernel(
+            np.ascontiguousarray(q), start, np.where(found, size, 0), best_n, best_d, tau,
+            int(prm.refits), inl2, nk_all, dk_all, ck_all, cnt2, rms_all,
+        )  # fmt: skip
+        keep = (cnt2 >= need_min) & (cnt2 >= prm.min_fraction * initial[A])
         stopped[A[~keep]] = True
         if not keep.any():
             continue
@@ -474,17 +528,14 @@ def ransac_planes(
         point_patch[order[pts]] = ids[aseg[take]]
         alive[pts] = False
         kk = np.flatnonzero(keep)
-        kseg = np.searchsorted(kk, aseg[take])
-        nk, dk, ck, cntk = _tls(q[take], kseg, np.ones(kseg.size), kk.size)
-        resid = (q[take] * nk[kseg]).sum(axis=1) + dk[kseg]
-        ms = np.bincount(kseg, weights=resid**2, minlength=kk.size)
+        nk, dk, ck, cntk = nk_all[kk], dk_all[kk], ck_all[kk], cnt2[kk]
         # back to world coordinates: p = q + origin, so d_world = d - n . origin
         org = origin[A[kk]]
         out_n.append(nk)
         out_d.append(dk - (nk * org).sum(axis=1))
         out_c.append(ck + org)
         out_cnt.append(cntk)
-        out_rms.append(np.sqrt(ms / np.maximum(cntk, 1)))
+        out_rms.append(rms_all[kk])
         out_g.append(gid_of[A[kk]])
         out_h.append(drawn[kk])
         out_w.append(best_cnt[kk] / np.maximum(size[kk], 1))
