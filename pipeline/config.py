@@ -357,6 +357,16 @@ class RansacConfig(_Section):
         Kernel width of eq 6-1 for the 2nd and 3rd points (0 = uniform).
     candidates : int, 1..64, default 8
     refits : int, 1..20, default 3
+    method : str, "thesis" or "hansen", default "thesis"
+        ``hansen``: the thesis's comparison, direct RANSAC (Hansen et al.): one
+        plane per fixed voxel over all points, whatever their class.
+    voxel : float, metres, (0, 1000], default 1.0
+    min_density : float, points per m^2, >= 0, default 50
+    voxel_fraction : float, [0, 1], default 0.3
+    max_angle : float, degrees, [0, 90], default 5
+    max_offset : float, metres, >= 0, default 0.05
+        ``hansen`` only: the voxel side, the density and share of its voxel a
+        patch needs, and the co-planarity of touching patches that are grouped.
     """
 
     SECTION = "ransac"
@@ -372,8 +382,20 @@ class RansacConfig(_Section):
     local_scale: float = _RP.local_scale
     candidates: int = _RP.candidates
     refits: int = _RP.refits
+    method: str = "thesis"
+    voxel: float = 1.0
+    min_density: float = 50.0
+    voxel_fraction: float = 0.3
+    max_angle: float = 5.0
+    max_offset: float = 0.05
 
     def __post_init__(self) -> None:
+        if self.method not in ("thesis", "hansen"):
+            raise ConfigError(f'[ransac] method = {self.method!r}; valid: "thesis" or "hansen"')
+        try:
+            self.hansen_params(_RP.sigma)
+        except (ParameterError, TypeError) as exc:
+            raise ConfigError(f"[ransac] {exc}") from exc
         codes = tuple(self.planar_codes)
         if not codes or any(
             isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= 255 for c in codes
@@ -387,9 +409,19 @@ class RansacConfig(_Section):
             raise ConfigError(f"[ransac] {exc}") from exc
 
     def ransac_params(self, default_sigma: float) -> RansacParams:
-        d = {k: v for k, v in self.to_dict().items() if k != "planar_codes"}
+        names = {f.name for f in dataclasses.fields(RansacParams)}
+        d = {k: v for k, v in self.to_dict().items() if k in names}
         d["sigma"] = self.sigma if self.sigma is not None else default_sigma
         return RansacParams.from_dict(d)
+
+    def hansen_params(self, default_sigma: float) -> Any:
+        from workers.hansen_planes import HansenParams
+
+        return HansenParams(
+            voxel=self.voxel, min_density=self.min_density, min_fraction=self.voxel_fraction,
+            max_angle=self.max_angle, max_offset=self.max_offset,
+            ransac=self.ransac_params(default_sigma),
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)

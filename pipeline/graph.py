@@ -104,7 +104,9 @@ def stage_params(config: JobConfig, store_fields: Sequence[str] | None = None) -
         "supervoxels": config.supervoxels.to_dict(),
         "mcrf": mcrf,
         "ransac": {
+            "method": config.ransac.method,
             "params": config.ransac.ransac_params(config.supervoxels.sigma).to_dict(),
+            "hansen": config.ransac.hansen_params(config.supervoxels.sigma).to_dict(),
             "planar_codes": list(config.ransac.planar_codes),
         },
     }

@@ -318,7 +318,9 @@ def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
     from the inputs' classification. Halo points take no part: a division's
     patches belong to the block that owns it, so none is found twice. A patch's
     id is its division's ordinal x 1000 + its rank there: unique across the job
-    and stable for a division.
+    and stable for a division. ``[ransac] method = "hansen"`` runs the thesis's
+    comparison instead (one plane per voxel over every core point, whatever its
+    class; ids are the store index of the patch's first point).
     """
     from workers.ransac_planes import RansacParams, patch_outlines, ransac_planes
 
@@ -333,14 +335,33 @@ def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
             "stage 'ransac' needs point classes: put 'mcrf' before it in [graph] stages, "
             "or give inputs with a classification"
         )
-    planar = np.isin(codes, np.asarray(prm["planar_codes"])) & f["core"]
-    group = np.where(planar, f["division"], -1).astype(np.int64)
-    params = RansacParams.from_dict(dict(prm["params"]))
-    pp = ransac_planes(f["xyz"], group, params, rng=ctx.rng)
+    if prm.get("method", "thesis") == "hansen":  # the comparison: all core points, voxels
+        from workers.hansen_planes import HansenParams, hansen_planes
+
+        hp = hansen_planes(
+            f["xyz"], HansenParams.from_dict(dict(prm["hansen"])), eligible=f["core"],
+            rng=ctx.rng,
+        )  # fmt: skip
+        pp = hp.patches
+        # a patch's id and division: those of its first point (its store index is unique)
+        first_pt = np.full(pp.n_patches, f["xyz"].shape[0], dtype=np.int64)
+        has = pp.point_patch >= 0
+        np.minimum.at(first_pt, pp.point_patch[has], np.flatnonzero(has))
+        ids = f["pid"][first_pt] if pp.n_patches else np.zeros(0, np.int64)
+        division = f["division"][first_pt] if pp.n_patches else np.zeros(0, np.int64)
+    else:
+        planar = np.isin(codes, np.asarray(prm["planar_codes"])) & f["core"]
+        group = np.where(planar, f["division"], -1).astype(np.int64)
+        pp = ransac_planes(
+            f["xyz"], group, RansacParams.from_dict(dict(prm["params"])), rng=ctx.rng
+        )
+        division = pp.group
+        first = (
+            np.r_[0, np.flatnonzero(np.diff(pp.group)) + 1] if pp.n_patches else np.zeros(0, int)
+        )
+        rank = np.arange(pp.n_patches) - np.repeat(first, np.diff(np.r_[first, pp.n_patches]))
+        ids = pp.group * PATCH_ID_STRIDE + rank
     ol = patch_outlines(f["xyz"], pp)
-    first = np.r_[0, np.flatnonzero(np.diff(pp.group)) + 1] if pp.n_patches else np.zeros(0, int)
-    rank = np.arange(pp.n_patches) - np.repeat(first, np.diff(np.r_[first, pp.n_patches]))
-    ids = pp.group * PATCH_ID_STRIDE + rank
     pid = np.full(pp.point_patch.shape[0], -1, dtype=np.int64)
     pid[pp.point_patch >= 0] = ids[pp.point_patch[pp.point_patch >= 0]]
     # each patch's class: the majority code of its points
@@ -353,7 +374,7 @@ def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
     return {
         "patch": pid,
         "patch_id": ids.astype(np.int64),
-        "patch_division": pp.group,
+        "patch_division": division,
         "patch_class": cls,
         "patch_normal": pp.normal,
         "patch_offset": pp.offset,

@@ -149,3 +149,36 @@ def test_dtm_and_dsm_rasters(run, city):
     assert np.nanmax(dsm) > np.nanmax(dtm) + 2.0
     img = cv2.imread(str(out / r["dtm"]["file"]), cv2.IMREAD_UNCHANGED)
     assert img is not None and img.shape == dtm.shape and img.dtype == np.uint8
+
+
+def test_hansen_baseline_is_selectable_and_keeps_fewer_plane_points(
+    run, city, tmp_path, dask_client
+):
+    _, out = run
+    _, inputs = city
+    rep_h = run_job(
+        inputs, tmp_path / "hansen", _cfg(**{"ransac.method": "hansen"}), client=dask_client,
+        log=lambda m: None,
+    )  # fmt: skip
+    assert rep_h["patches"]["patches"] > 0
+    pt = read_patches(TileStore.open(tmp_path / "hansen" / "tiles.zarr"))
+    assert pt is not None and np.unique(pt["id"]).size == pt["id"].size
+
+    def shares(folder):
+        las = laspy.read(folder / "points.laz")
+        inp = np.asarray(las["patch"]) >= 0
+        truth = np.asarray(las["truth"])
+        plane = np.asarray(las["plane_id"])
+        veg = np.isin(truth, [5, 64])
+        return inp[plane >= 0].mean(), inp[veg].mean()
+
+    kept_t, veg_t = shares(out)
+    kept_h, veg_h = shares(tmp_path / "hansen")
+    print(
+        f"\nplane points kept / vegetation kept: thesis {kept_t:.3f} / {veg_t:.4f}, "
+        f"hansen {kept_h:.3f} / {veg_h:.4f}"
+    )
+    # measured 0.896 / 0.0031 against 0.399 / 0.0: at its default density threshold the
+    # direct RANSAC drops the sparse crowns, and with them most of the sparse plane points
+    assert kept_t > kept_h + 0.2
+    assert veg_t < 0.02
