@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from pipeline.simulate import SceneConfig, simulate_city_block
-    from workers.ransac_planes import RansacParams, ransac_planes
+    from workers.ransac_planes import RansacParams, ransac_iterations, ransac_planes
 
     t = time.perf_counter()
     scan = simulate_city_block(SceneConfig(n_points=int(args.points), seed=0))
@@ -196,7 +196,49 @@ def main(argv: list[str] | None = None) -> int:
             f"{o['median_err_deg']:.3f} vs {q['median_err_deg']:.3f} deg -> "
             f"{'PASS' if better else 'FAIL'}"
         )
-    res["code"] = code_version(["workers/ransac_planes.py"])
+    # iterations used against eq 5-13 at each patch's final inlier ratio
+    need = np.minimum(
+        np.ceil(ransac_iterations(pp.inlier_ratio, prm.confidence)), prm.max_hypotheses
+    )
+    res["iterations"] = {
+        "median_drawn": float(np.median(pp.hypotheses)),
+        "median_eq_5_13": float(np.median(need)),
+        "share_at_cap": float(np.mean(pp.hypotheses >= prm.max_hypotheses)),
+    }
+    print(
+        f"hypotheses per patch: median {np.median(pp.hypotheses):.0f} drawn, eq 5-13 asks "
+        f"{np.median(need):.0f} at the final inlier ratios (batches of {prm.batch}); "
+        f"{100 * np.mean(pp.hypotheses >= prm.max_hypotheses):.1f} % at the cap"
+    )
+    # the direct RANSAC (Hansen et al.) over every point, whatever its class, at three
+    # density thresholds: share of the plane points and of the vegetation kept in patches
+    from workers.hansen_planes import HansenParams, hansen_planes
+
+    veg = np.isin(scan.classification, (5, 64))
+    on_plane = plane >= 0
+    inp = pp.point_patch >= 0
+    rows = [("ours (ground-truth planar classes)", inp[on_plane].mean(), inp[veg].mean(), t_all)]
+    for dens in (0.0, 10.0, 50.0):
+        t = time.perf_counter()
+        hp = hansen_planes(xyz, HansenParams(min_density=dens, ransac=prm), rng=0)
+        dt = time.perf_counter() - t
+        hin = hp.patches.point_patch >= 0
+        rows.append((f"Hansen, 1 m voxels, >= {dens:g} points/m^2", hin[on_plane].mean(),
+                     hin[veg].mean(), dt))  # fmt: skip
+    res["hansen"] = [
+        {
+            "method": r[0],
+            "plane_points_kept": float(r[1]),
+            "vegetation_kept": float(r[2]),
+            "s": r[3],
+        }
+        for r in rows
+    ]
+    print("| method | plane points in patches | vegetation points in patches | s |")
+    print("|---|---|---|---|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]:.3f} | {r[2]:.4f} | {r[3]:.2f} |")
+    res["code"] = code_version(["workers/ransac_planes.py", "workers/hansen_planes.py"])
     if args.json:
         args.json.write_text(json.dumps(res, indent=2, default=float))
     return 0
