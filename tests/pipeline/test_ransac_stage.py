@@ -182,3 +182,15 @@ def test_hansen_baseline_is_selectable_and_keeps_fewer_plane_points(
     # direct RANSAC drops the sparse crowns, and with them most of the sparse plane points
     assert kept_t > kept_h + 0.2
     assert veg_t < 0.02
+
+
+def test_recording_shows_the_patches_and_the_rasters(run):
+    from pipeline.recording import read_recording
+
+    rep, out = run
+    ents = read_recording(out / "recording.rrd")
+    n = rep["patches"]["patches"]
+    assert ents["world/patches"]["Mesh3D:vertex_positions"] == 4 * n
+    assert ents["world/patches"]["Mesh3D:triangle_indices"] == 2 * n
+    assert "rasters/dtm" in ents and "rasters/dsm" in ents
+    assert rep["recording"]["patches"] == n
