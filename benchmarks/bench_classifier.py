@@ -14,7 +14,9 @@
 2. **Division effect**: ``mcrf`` with ``grid.divisions = 1`` (one block, no
    division) against the default 400 x 400 (with the 2 m halo). The thesis lost
    5.8 points of accuracy; the goal is a loss under 1 point.
-3. **End to end** (benchmark): ``run_job`` with the whole default chain on a
+3. **End to end** (benchmark): ``run_job`` with the chain up to the mCRF
+   (division statistics, normalised RGB, super-voxels, features, mCRF; no
+   RANSAC patches or rasters, which issue 6 measures) on a
    ``--e2e-points`` scan (written as LAS first, not timed), points/s over the
    job's total time and over the block graph alone, and the ratio against the
    thesis (1,009,942 points in 1.6 h). Goal: >= 100 k points/s end to end.
@@ -136,7 +138,13 @@ def main(argv: list[str] | None = None) -> int:
         )
         if args.e2e_points:
             scans = _scene(int(args.e2e_points), 0, work / "e2e")
-            cfg = JobConfig().replace(**quiet)
+            # the issue's chain: super-voxels + features + mCRF (the RANSAC patches and
+            # the DTM/DSM of issue 6 have their own benchmark, bench_ransac.py)
+            cfg = JobConfig().replace(**quiet, **{
+                "graph.stages": ["division_stats", "normalised_rgb", "supervoxels", "features",
+                                 "mcrf"],
+                "output.raster_cell": 0.0,
+            })  # fmt: skip
             rep = run_job(scans, work / "out_e2e", cfg, client=client, log=lambda m: None)
             t = rep["timings"]
             n = rep["points_out"]
