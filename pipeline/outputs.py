@@ -500,8 +500,10 @@ def write_points(
                 idx = store.read_range("index", a, e)
                 rec = np.empty(e - a, dtype=dt)
                 rec["i"] = idx
-                for d in dims:
-                    rec[d.name] = store.read_block(b, d.name)
+                for d, arr in zip(
+                    dims, store.read_block_arrays(b, [d.name for d in dims]), strict=True
+                ):
+                    rec[d.name] = arr
                 key = src * (1 << 40) + idx // window
                 order = np.argsort(key, kind="stable")
                 key, rec = key[order], rec[order]
@@ -536,15 +538,12 @@ def write_points(
                     rec = laspy.ScaleAwarePointRecord.zeros(len(ch), header=hdr)
                     _copy_input(rec, ch, s, hdr)
                     if "truth" in rec.point_format.extra_dimension_names:
-                        rec["truth"] = ch.label if ch.label is not None else -1
+                        _set(rec, "truth", ch.label if ch.label is not None else -1)
                     res = _window_results(tmp_dir, si, wk, len(ch), window, dt, dims)
                     for d in dims:
-                        if d.name == "classification":
-                            rec["classification"] = res[d.name]
-                        else:
-                            rec[d.name] = res[d.name]
+                        _set(rec, d.name, res[d.name])
                     if not any(d.name == "classification" for d in dims):
-                        rec["classification"] = np.full(len(ch), UNCLASSIFIED, dtype=np.uint8)
+                        _set(rec, "classification", UNCLASSIFIED)
                     writer.write_points(rec)
                     n_src += len(ch)
                 if n_src != counts[si]:
@@ -582,6 +581,16 @@ def _window_results(
     return res
 
 
+def _set(rec: Any, name: str, values: Any) -> None:
+    """``rec[name] = values``; straight into the record's array for a whole, unscaled
+    field (format 6/7 classification, our extra dimensions), which skips laspy's
+    per-call checks (a third of writing ``points.laz``)."""
+    if name in rec.array.dtype.names and not rec.point_format.dimension_by_name(name).is_scaled:
+        rec.array[name] = values
+    else:
+        rec[name] = values
+
+
 def _copy_input(rec: Any, ch: Any, src: Source, hdr: Any) -> None:
     """Copy a chunk's original dimensions into the output record."""
     same_frame = (
@@ -591,8 +600,7 @@ def _copy_input(rec: Any, ch: Any, src: Source, hdr: Any) -> None:
     )
     skip = {"X", "Y", "Z", "classification"}
     if (
-        same_frame
-        and ch.record is not None
+        ch.record is not None
         and ch.record.point_format.id == rec.point_format.id
         and ch.record.array.flags.c_contiguous
     ):
@@ -600,9 +608,25 @@ def _copy_input(rec: Any, ch: Any, src: Source, hdr: Any) -> None:
         # they are copied as one block of bytes per point (a tenth of the time of
         # field-by-field assignment, which checks and packs every bit field)
         nstd = rec.point_format.num_standard_bytes
-        dst = rec.array.view(np.uint8).reshape(len(rec), -1)
-        dst[:, :nstd] = ch.record.array.view(np.uint8).reshape(len(rec), -1)[:, :nstd]
+        src_arr = ch.record.array
+        # the input's extra bytes come first in the output's (``_output_header``): when
+        # their fields sit at the same offsets with the same types, the whole input
+        # record is one block too
+        fo, fi = rec.array.dtype.fields, src_arr.dtype.fields
+        whole = all(n in fo and fo[n][:2] == fi[n][:2] for n in src_arr.dtype.names)
+        nb = src_arr.dtype.itemsize if whole else nstd
+
+        def head(a: np.ndarray) -> np.ndarray:  # the first nb bytes of each record, as one field
+            dt = np.dtype({"names": ["h"], "formats": [f"V{nb}"], "offsets": [0],
+                           "itemsize": a.dtype.itemsize})  # fmt: skip
+            return a.view(dt)["h"]
+
+        head(rec.array)[...] = head(src_arr)  # a memcpy per point: 15x a 2-D byte copy
         skip |= set(rec.point_format.standard_dimension_names)
+        if whole:
+            skip |= set(ch.record.point_format.dimension_names)
+        if not same_frame:  # the integer coordinates are in another frame: rescale them
+            rec.x, rec.y, rec.z = ch.xyz[:, 0], ch.xyz[:, 1], ch.xyz[:, 2]
     elif same_frame and ch.record is not None:
         rec["X"] = ch.record["X"]
         rec["Y"] = ch.record["Y"]

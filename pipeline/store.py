@@ -288,6 +288,20 @@ class TileStore:
     def read_block(self, block: int, name: str) -> np.ndarray:
         return np.asarray(self._arr(f"{block_key(block)}/{name}")[...])
 
+    def read_block_arrays(self, block: int, names: Sequence[str]) -> list[np.ndarray]:
+        """Several arrays of a block's group, opened and decoded concurrently."""
+        if not names:
+            return []
+        ag = self.group[block_key(block)]._async_group  # type: ignore[union-attr]
+
+        async def gather() -> list[Any]:
+            arrs = await asyncio.gather(*[ag.getitem(n) for n in names])
+            return await asyncio.gather(
+                *[a.getitem(tuple(slice(None) for _ in a.shape)) for a in arrs]
+            )
+
+        return [np.asarray(r) for r in zarr_sync(gather())]
+
     def point_results(self, name: str) -> np.ndarray | None:
         """A per-point block output of every point, in store order.
 
