@@ -189,24 +189,21 @@ def write_patches(patches: dict[str, np.ndarray], out_dir: Path) -> dict[str, st
 
     n = int(patches["id"].size)
     hptr = np.r_[0, np.cumsum(patches["hull_count"])].astype(np.int64)
-    records = []
-    for i in range(n):
-        records.append(
-            {
-                "id": int(patches["id"][i]),
-                "division": int(patches["division"][i]),
-                "class": int(patches["class"][i]),
-                "normal": [round(float(v), 7) for v in patches["normal"][i]],
-                "offset": round(float(patches["offset"][i]), 5),
-                "count": int(patches["count"][i]),
-                "centroid": [round(float(v), 4) for v in patches["centroid"][i]],
-                "rms": round(float(patches["rms"][i]), 5),
-                "area": round(float(patches["area"][i]), 5),
-                "hypotheses": int(patches["hypotheses"][i]),
-                "rectangle": np.round(patches["rectangle"][i], 4).tolist(),
-                "hull": np.round(patches["hull"][hptr[i] : hptr[i + 1]], 4).tolist(),
-            }
-        )
+    # columns to Python lists once (a per-patch loop of numpy scalar reads was 60 us a patch)
+    cols = {
+        "id": patches["id"].tolist(), "division": patches["division"].tolist(),
+        "class": patches["class"].tolist(), "normal": np.round(patches["normal"], 7).tolist(),
+        "offset": np.round(patches["offset"], 5).tolist(), "count": patches["count"].tolist(),
+        "centroid": np.round(patches["centroid"], 4).tolist(),
+        "rms": np.round(patches["rms"], 5).tolist(), "area": np.round(patches["area"], 5).tolist(),
+        "hypotheses": patches["hypotheses"].tolist(),
+        "rectangle": np.round(patches["rectangle"], 4).tolist(),
+    }  # fmt: skip
+    hull = np.round(patches["hull"], 4).tolist()
+    records = [
+        {**{k: v[i] for k, v in cols.items()}, "hull": hull[hptr[i] : hptr[i + 1]]}
+        for i in range(n)
+    ]
     js = out_dir / "patches.json"
     tmp = js.with_suffix(".json.part")
     tmp.write_text(json.dumps({"patches": records}) + "\n")

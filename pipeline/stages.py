@@ -368,8 +368,8 @@ def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
     cls = np.zeros(pp.n_patches, dtype=np.uint8)
     if pp.n_patches:
         has = pp.point_patch >= 0
-        votes = np.zeros((pp.n_patches, 256), dtype=np.int64)
-        np.add.at(votes, (pp.point_patch[has], np.asarray(codes)[has].astype(np.int64)), 1)
+        key = pp.point_patch[has] * 256 + np.asarray(codes)[has].astype(np.int64)
+        votes = np.bincount(key, minlength=pp.n_patches * 256).reshape(pp.n_patches, 256)
         cls = votes.argmax(axis=1).astype(np.uint8)
     return {
         "patch": pid,
