@@ -32,6 +32,7 @@ __all__ = [
     "IngestConfig",
     "JobConfig",
     "OutputConfig",
+    "PlanesConfig",
     "RecordingConfig",
     "load_config",
 ]
@@ -425,6 +426,95 @@ class RansacConfig(_Section):
 
 
 @dataclass(frozen=True)
+class PlanesConfig(_Section):
+    """The global planes (thesis ch. 6): every plane patch of the job clustered by the
+    modified IGMM (Algorithm 6-1, eqs 6-13 .. 6-16, appendix III).
+
+    enabled : bool, default true
+        Cluster the patches at the end of the job (needs the ``ransac`` stage).
+    method : str, "modified", "plain" or "pcm", default "modified"
+        ``modified``: the thesis's IGMM with point-to-plane residuals (eqs 6-15,
+        6-16); ``plain``: Rasmussen's IGMM on the patch centres; ``pcm``: the
+        thesis's comparison, Possibilistic C-Means on (normal, d) (eqs 6-4 .. 6-6).
+    sweeps : int, 1..100000, default 60
+    burn_in : int, 0..sweeps-1, default 20
+    thin : int, 1..sweeps, default 1
+        Gibbs sweeps, the burn-in and the thinning of the candidate samples; the
+        planes are the maximum a-posteriori sample.
+    nu : float, >= 0, default 2
+        Degrees of freedom of the Student-t residual (0 = the thesis's Gaussian):
+        patch centres near a scanner sit off their plane by up to the range noise,
+        far ones by a tenth of it, and a Gaussian splits such a plane by precision.
+    split_gap : float, metres, >= 0, default 12
+        Members of a plane that no chain of member patches closer than this
+        joins are separate planes (locally delimited planes: coplanar facades of
+        two buildings down a street); 0 = off. Keep it above the widest
+        occlusion gap inside one facade.
+    weighted : bool, default true
+        Patch centres weighted by their inliers in the planes' fits (a plane is
+        then the least-squares plane of its patches' points).
+    min_patches : int, 1..10^6, default 3
+        A cluster of fewer patches is no plane: its patches and points get
+        plane -1 (stray patches on vegetation, poles, people).
+    grow_angle : float, degrees, (0, 90], default 5
+    grow_offset : float, metres, > 0, default 0.05
+        The starting partition (connected co-planar neighbouring patches) and the
+        merge moves' co-planarity.
+    pcm_eta : float, > 0, default 2
+    pcm_max_k : int, 2..1000, default 100
+        ``pcm`` only: the scale eta of eq 6-5 (thesis: 2) and the largest k searched.
+    """
+
+    SECTION = "planes"
+    enabled: bool = True
+    method: str = "modified"
+    sweeps: int = 60
+    burn_in: int = 20
+    thin: int = 1
+    nu: float = 2.0
+    split_gap: float = 12.0
+    weighted: bool = True
+    min_patches: int = 3
+    grow_angle: float = 5.0
+    grow_offset: float = 0.05
+    pcm_eta: float = 2.0
+    pcm_max_k: int = 100
+
+    def __post_init__(self) -> None:
+        if self.method not in ("modified", "plain", "pcm"):
+            raise ConfigError(
+                f'[planes] method = {self.method!r}; valid: "modified", "plain" or "pcm"'
+            )
+        for name in ("enabled", "weighted"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(
+                    f"[planes] {name} = {getattr(self, name)!r}; valid: true or false"
+                )
+        _check_int("planes", "min_patches", self.min_patches, 1, 1_000_000)
+        _check_int("planes", "pcm_max_k", self.pcm_max_k, 2, 1000)
+        if (
+            isinstance(self.pcm_eta, bool)
+            or not isinstance(self.pcm_eta, int | float)
+            or not math.isfinite(self.pcm_eta)
+            or self.pcm_eta <= 0
+        ):
+            raise ConfigError(f"[planes] pcm_eta = {self.pcm_eta!r}; valid: a number > 0")
+        try:
+            self.igmm_params()
+        except (ParameterError, TypeError) as exc:
+            raise ConfigError(f"[planes] {exc}") from exc
+
+    def igmm_params(self) -> Any:
+        from workers.igmm import IgmmParams
+
+        return IgmmParams(
+            model="plain" if self.method == "plain" else "modified",
+            sweeps=self.sweeps, burn_in=self.burn_in, thin=self.thin, nu=self.nu,
+            split_gap=self.split_gap, grow_angle=self.grow_angle, grow_offset=self.grow_offset,
+        )  # fmt: skip
+
+
+@dataclass(frozen=True)
 class MCRFConfig(_Section):
     """The classifier (thesis ch. 5): the multi-scale CRF over super-voxels.
 
@@ -621,6 +711,7 @@ _SECTIONS: dict[str, type[_Section]] = {
     "features": FeaturesConfig,
     "mcrf": MCRFConfig,
     "ransac": RansacConfig,
+    "planes": PlanesConfig,
     "output": OutputConfig,
     "recording": RecordingConfig,
 }
@@ -642,6 +733,7 @@ class JobConfig:
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     mcrf: MCRFConfig = field(default_factory=MCRFConfig)
     ransac: RansacConfig = field(default_factory=RansacConfig)
+    planes: PlanesConfig = field(default_factory=PlanesConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
 

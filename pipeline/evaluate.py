@@ -30,7 +30,7 @@ from workers.metrics import ClassificationReport, classification_report, confusi
 from .classmaps import ClassMap
 from .errors import InputError
 
-__all__ = ["colour_ramp", "evaluation", "write_confusion_png"]
+__all__ = ["colour_ramp", "evaluation", "patch_truth", "plane_evaluation", "write_confusion_png"]
 
 MAX_FIGURE_CLASSES = 64
 
@@ -424,3 +424,62 @@ def _draw(
         _put(img, s, min(max(x - w // 2, grid_x), grid_x + bar_w - w), y_bar_ticks, s_small, _INK)
     _put(img, notes, _MARGIN, y_notes, s_small, _GREY_INK)
     return img
+
+
+def patch_truth(
+    point_patch: np.ndarray, point_truth: np.ndarray, patch_ids: np.ndarray
+) -> np.ndarray:
+    """The true plane of each patch: the most common true plane id of its points
+    (-1 = non-planar truth, -2 = a patch without points)."""
+    ids = np.asarray(patch_ids, dtype=np.int64)
+    pp = np.asarray(point_patch, dtype=np.int64)
+    tt = np.asarray(point_truth, dtype=np.int64)
+    m = pp >= 0
+    order = np.argsort(ids, kind="stable")
+    pos = np.searchsorted(ids[order], pp[m])
+    pos = order[np.minimum(pos, ids.size - 1)]
+    ok = ids[pos] == pp[m]
+    pos, t = pos[ok], tt[m][ok]
+    out = np.full(ids.size, -2, np.int64)
+    if pos.size == 0:
+        return out
+    span = int(t.max()) + 2
+    key = pos * span + (t + 1)
+    u, c = np.unique(key, return_counts=True)
+    patch, val = u // span, u % span - 1
+    best = np.lexsort((-c, patch))
+    first = np.r_[True, patch[best][1:] != patch[best][:-1]]
+    out[patch[best][first]] = val[best][first]
+    return out
+
+
+def plane_evaluation(
+    patch_plane: np.ndarray, truth: np.ndarray, *, min_patches: int = 3
+) -> dict[str, Any]:
+    """Scores of a clustering of plane patches against their true planes (thesis ch. 6).
+
+    ``truth`` is each patch's true plane (:func:`patch_truth`). The adjusted Rand
+    index is over the patches with a true plane; a patch the clustering left
+    out (plane -1) and a patch whose truth is non-planar count as a cluster of
+    their own. Plane counts are of planes with at least ``min_patches`` patches.
+    """
+    from workers.metrics import adjusted_rand_index
+
+    pl = np.asarray(patch_plane, dtype=np.int64)
+    tr = np.asarray(truth, dtype=np.int64)
+    solo = -10 - np.arange(pl.size)
+    has = tr >= 0
+    pred = np.where(pl >= 0, pl, solo)
+    ari = adjusted_rand_index(tr[has], pred[has]) if has.any() else None
+    _, tc = np.unique(tr[has], return_counts=True)
+    _, pc = np.unique(pl[pl >= 0], return_counts=True)
+    n_true = int((tc >= min_patches).sum())
+    n_pred = int((pc >= min_patches).sum())
+    return {
+        "ari": None if ari is None else round(float(ari), 5),
+        "true_planes": n_true,
+        "planes": n_pred,
+        "plane_count_ratio": round(n_pred / n_true, 4) if n_true else None,
+        "patches": int(pl.size),
+        "patches_with_true_plane": int(has.sum()),
+    }

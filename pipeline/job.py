@@ -8,11 +8,13 @@ outputs  ->  points.laz (input order, input frame), report.json, recording.rrd
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import platform
 import resource
+import shutil
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -155,7 +157,7 @@ def run_job(
     out.mkdir(parents=True, exist_ok=True)
     for stale in (
         "points.laz", "points.las", "report.json", "recording.rrd", "confusion.png",
-        "patches.json", "patches.ply", "dtm.png", "dsm.png",
+        "patches.json", "patches.ply", "dtm.png", "dsm.png", "planes.json", "planes.ply",
     ):  # fmt: skip
         (out / stale).unlink(missing_ok=True)
     timings: dict[str, float] = {}
@@ -169,31 +171,56 @@ def run_job(
         f"{store.grid.n_blocks} blocks ({timings['ingest']:.2f} s{', reused' if ing.reused else ''})"
     )
 
-    t = time.perf_counter()
-    if client is not None:
-        gres = run_graph(store, config, client, log=say)
-    else:
-        with dask_client(config, say) as c:
-            gres = run_graph(store, config, c, log=say)
-    timings["graph"] = time.perf_counter() - t
+    with contextlib.ExitStack() as stack:
+        c = client if client is not None else stack.enter_context(dask_client(config, say))
+        t = time.perf_counter()
+        gres = run_graph(store, config, c, log=say)
+        timings["graph"] = time.perf_counter() - t
 
-    report = _report_base(config, sources, store, ing.reused, gres)
-    if gres.failed:
-        report["state"] = "failed"
-        report["failed_blocks"] = {str(k): v for k, v in sorted(gres.failed.items())}
-        report["timings"] = {k: round(v, 4) for k, v in timings.items()}
-        _write_json(out / "report.json", report)
-        raise_for_failures(gres, store.path)
+        report = _report_base(config, sources, store, ing.reused, gres)
+        if gres.failed:
+            report["state"] = "failed"
+            report["failed_blocks"] = {str(k): v for k, v in sorted(gres.failed.items())}
+            report["timings"] = {k: round(v, 4) for k, v in timings.items()}
+            _write_json(out / "report.json", report)
+            raise_for_failures(gres, store.path)
 
-    stages, _ = check_chain(config.graph.stages, store.fields)
-    blocks = plan_blocks(store)
-    t = time.perf_counter()
-    merge_divisions(store, stages, blocks)
-    tables = merge_tables(store, stages, blocks)
-    timings["merge"] = time.perf_counter() - t
+        stages, _ = check_chain(config.graph.stages, store.fields)
+        blocks = plan_blocks(store)
+        t = time.perf_counter()
+        merge_divisions(store, stages, blocks)
+        tables = merge_tables(store, stages, blocks)
+        timings["merge"] = time.perf_counter() - t
+
+        # the global planes: one Dask task over every block's patches (thesis ch. 6)
+        planes_info: dict[str, Any] | None = None
+        old_planes = store.path / "planes"
+        if old_planes.exists():  # planes of an earlier run must not look current
+            shutil.rmtree(old_planes)
+        if config.planes.enabled and "ransac" in gres.stages:
+            from .planes import planes_task
+
+            t = time.perf_counter()
+            fut = c.submit(
+                planes_task, str(store.path), config.planes.to_dict(), config.seed, pure=False
+            )
+            planes_info = fut.result()
+            timings["planes"] = time.perf_counter() - t
+            say(
+                f"planes: {planes_info['patches']} patches -> {planes_info['planes']} planes "
+                f"({planes_info['clusters']} clusters, {config.planes.method}, "
+                f"{timings['planes']:.2f} s)"
+            )
 
     t = time.perf_counter()
     name = "points.laz" if config.output.laz else "points.las"
+    plane_lut = None
+    if planes_info is not None:
+        from .planes import read_planes
+
+        pl = read_planes(store)
+        if pl is not None:
+            plane_lut = (pl["patch_id"], pl["patch_plane"])
     written = write_points(
         out / name,
         store,
@@ -202,6 +229,7 @@ def run_job(
         blocks,
         window=config.output.write_chunk,
         laz=config.output.laz,
+        plane_of_patch=plane_lut,
     )
     timings["write_points"] = time.perf_counter() - t
     points_in = int(sum(store.attrs["source_counts"]))
@@ -228,6 +256,15 @@ def run_job(
             patch_outputs = write_patches(patches, out)
             report["patches"] = patches_summary(patches, None)
         timings["patches"] = time.perf_counter() - t
+    if planes_info is not None:
+        from .planes import planes_summary, read_planes, write_planes
+
+        t = time.perf_counter()
+        pl = read_planes(store)
+        if pl is not None:
+            patch_outputs.update(write_planes(pl, out))
+            report["planes"] = planes_summary(pl, planes_info)
+        timings["planes_out"] = time.perf_counter() - t
 
     if config.recording.enabled:
         t = time.perf_counter()

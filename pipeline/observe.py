@@ -159,6 +159,31 @@ def _log_patches(rec: Recording, pt: dict[str, np.ndarray], budget: int, seed: i
     return int(keep.size)
 
 
+def _log_planes(
+    rec: Recording, pt: dict[str, np.ndarray], pl: dict[str, np.ndarray], budget: int, seed: int
+) -> dict[str, int]:
+    """The patches coloured by their plane (grey: no plane) and the IGMM's convergence
+    (log-likelihood and clusters per sweep)."""
+    n = int(pt["id"].size)
+    keep = np.arange(n)
+    if budget and n > budget:
+        keep = np.sort(np.random.default_rng([seed, 11]).choice(n, budget, replace=False))
+    plane = pl["patch_plane"][keep]
+    col = np.where((plane >= 0)[:, None], id_colours(np.maximum(plane, 0) + 1), 110)
+    v = pt["rectangle"][keep].reshape(-1, 3)
+    base = 4 * np.arange(keep.size)
+    tri = np.c_[
+        np.repeat(base, 2), np.c_[base + 1, base + 2].ravel(), np.c_[base + 2, base + 3].ravel()
+    ]
+    rec.log_mesh("world/planes", v, tri, colours=np.repeat(col.astype(np.uint8), 4, axis=0))
+    out = {"planes_patches": int(keep.size)}
+    out["planes_sweeps"] = rec.log_series(
+        "planes/convergence/loglik", pl["trace_loglik"], name="log-likelihood"
+    )
+    rec.log_series("planes/convergence/clusters", pl["trace_clusters"], name="clusters")
+    return out
+
+
 def write_job_recording(
     path: str | os.PathLike[str], store: TileStore, config: JobConfig, gres: GraphResult
 ) -> dict[str, Any]:
@@ -242,6 +267,11 @@ def write_job_recording(
             pt = read_patches(store)
             if pt is not None and pt["id"].size:
                 logged["patches"] = _log_patches(rec, pt, rc.patch_budget, config.seed)
+                from .planes import read_planes
+
+                pl = read_planes(store)
+                if pl is not None and pl["patch_id"].size == pt["id"].size:
+                    logged.update(_log_planes(rec, pt, pl, rc.patch_budget, config.seed))
         from workers.surface_models import hillshade
 
         from .outputs import read_raster

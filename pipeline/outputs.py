@@ -466,15 +466,26 @@ def write_points(
     *,
     window: int,
     laz: bool = True,
+    plane_of_patch: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> int:
     """Write ``points.laz``; returns the number of points written.
+
+    ``plane_of_patch`` = (patch ids, their plane ids) adds the ``plane``
+    dimension: a point takes its patch's plane (-1 without a patch or plane).
 
     The file is written under a temporary name and renamed at the end, so a
     crash never leaves a file that looks complete.
     """
     import laspy
 
-    dims = laz_dims(stages)
+    store_dims = laz_dims(stages)
+    dims = list(store_dims)
+    lut = None
+    if plane_of_patch is not None and any(d.name == "patch" for d in dims):
+        keys = np.asarray(plane_of_patch[0], dtype=np.int64)
+        order = np.argsort(keys, kind="stable")
+        lut = (keys[order], np.asarray(plane_of_patch[1], dtype=np.int32)[order])
+        dims.append(LazDim("plane", "int32", -1))
     out = Path(path)
     tmp_dir = out.parent / (out.name + ".spill")
     if tmp_dir.exists():
@@ -498,9 +509,13 @@ def write_points(
                 rec = np.empty(e - a, dtype=dt)
                 rec["i"] = idx
                 for d, arr in zip(
-                    dims, store.read_block_arrays(b, [d.name for d in dims]), strict=True
+                    store_dims,
+                    store.read_block_arrays(b, [d.name for d in store_dims]),
+                    strict=True,
                 ):
                     rec[d.name] = arr
+                if lut is not None:
+                    rec["plane"] = _lookup(lut, rec["patch"])
                 key = src * (1 << 40) + idx // window
                 order = np.argsort(key, kind="stable")
                 key, rec = key[order], rec[order]
@@ -556,6 +571,16 @@ def write_points(
         raise
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+def _lookup(lut: tuple[np.ndarray, np.ndarray], key: np.ndarray) -> np.ndarray:
+    """``lut[1][i]`` where ``lut[0][i] == key`` (sorted keys), -1 where the key is absent."""
+    keys, vals = lut
+    k = np.asarray(key, dtype=np.int64)
+    if keys.size == 0:
+        return np.full(k.shape, -1, np.int32)
+    pos = np.minimum(np.searchsorted(keys, k), keys.size - 1)
+    return np.where(keys[pos] == k, vals[pos], -1).astype(np.int32)
 
 
 def _window_results(

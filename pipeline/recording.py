@@ -825,6 +825,25 @@ class Recording:
                 columns=rr.TextLog.columns(text=texts, level=["ERROR"] * len(texts)),
             )
 
+    def log_series(
+        self, entity: str, values: np.ndarray, *, name: str, timeline: str = "sweep"
+    ) -> int:
+        """Log one scalar per step on the sequence timeline ``timeline`` (0, 1, ...),
+        e.g. the IGMM's log-likelihood per Gibbs sweep; non-finite values are left
+        out. Returns the number of values logged."""
+        self._check_open()
+        _check_entity(entity)
+        v = np.asarray(values, dtype=np.float64).reshape(-1)
+        steps = np.flatnonzero(np.isfinite(v))
+        self._log(entity, rr.SeriesLines(names=[name]), static=True)
+        if steps.size:
+            self._stream.send_columns(
+                entity,
+                indexes=[rr.TimeColumn(timeline, sequence=steps.astype(np.int64))],
+                columns=rr.Scalars.columns(scalars=v[steps]),
+            )
+        return int(steps.size)
+
     def log_text(self, entity: str, text: str, *, markdown: bool = True) -> None:
         """Log a static text document, e.g. the job report summary.
 

@@ -23,6 +23,10 @@ sum - TP_k:
 
 Undefined values (a ratio 0 / 0) are ``None``, never NaN, so that a report
 serialises to strict JSON.
+
+Clusterings (the planes of ch. 6) are scored by the adjusted Rand index
+(Hubert & Arabie 1985): the Rand index of two partitions corrected for chance,
+1 for identical partitions, about 0 for independent ones.
 """
 
 from __future__ import annotations
@@ -35,7 +39,13 @@ import numpy as np
 
 from .errors import ParameterError, ShapeError
 
-__all__ = ["MAX_CLASSES", "ClassificationReport", "classification_report", "confusion_matrix"]
+__all__ = [
+    "MAX_CLASSES",
+    "ClassificationReport",
+    "adjusted_rand_index",
+    "classification_report",
+    "confusion_matrix",
+]
 
 MAX_CLASSES = 4096  # the matrix has n_classes^2 int64 entries (128 MiB at 4096)
 
@@ -256,3 +266,44 @@ def classification_report(
         miou=miou,
         miou_all=miou_all,
     )
+
+
+def adjusted_rand_index(truth: np.ndarray, pred: np.ndarray) -> float:
+    """Adjusted Rand index of two partitions of the same items.
+
+    Parameters
+    ----------
+    truth, pred : (n,) integer arrays
+        Cluster ids (any integers; each distinct value is one cluster).
+
+    Returns
+    -------
+    float
+        In [-1, 1]; 1.0 when the partitions are the same up to renaming, and
+        1.0 for fewer than two items or when both partitions are trivial in
+        the same way (all one cluster, or all singletons).
+    """
+    t = _labels("truth", truth)
+    p = _labels("pred", pred)
+    if t.shape != p.shape:
+        raise ShapeError(f"truth has {t.size} items but pred has {p.size}")
+    n = t.size
+    if n < 2:
+        return 1.0
+    _, ti = np.unique(t, return_inverse=True)
+    _, pi = np.unique(p, return_inverse=True)
+    _, nij = np.unique(ti.astype(np.int64) * (int(pi.max()) + 1) + pi, return_counts=True)
+
+    def pairs(c: np.ndarray) -> float:
+        c = c.astype(np.float64)
+        return float((c * (c - 1) / 2).sum())
+
+    s_ij = pairs(nij)
+    s_a = pairs(np.bincount(ti))
+    s_b = pairs(np.bincount(pi))
+    total = n * (n - 1) / 2
+    expected = s_a * s_b / total
+    best = (s_a + s_b) / 2
+    if best == expected:
+        return 1.0
+    return float((s_ij - expected) / (best - expected))

@@ -249,3 +249,17 @@ def test_ignored_points_change_nothing(case, extra, rnd):
     t2, p2 = np.r_[truth, junk_t], np.r_[pred, junk_p]
     order = np.array(rnd.sample(range(t2.size), t2.size), dtype=np.int64)
     assert (confusion_matrix(t2[order], p2[order], n) == c).all()
+
+
+def test_adjusted_rand_index_by_hand() -> None:
+    from workers.metrics import adjusted_rand_index
+
+    assert adjusted_rand_index([0, 0, 1, 1], [5, 5, 9, 9]) == 1.0  # renaming
+    # n_ij = {2, 1, 1}: sum C = 1; rows C = 2, columns C = 3 + 0; total 6 -> expected 1
+    assert adjusted_rand_index([0, 0, 1, 1], [0, 0, 0, 1]) == 0.0
+    # truth pairs 6, predicted pairs 2, shared 2: expected 6 x 2 / 6 = 2 = shared
+    v = adjusted_rand_index([0, 0, 0, 0], [0, 0, 1, 1])
+    assert v == 0.0  # a trivial truth: the index is 0 for anything but itself
+    assert adjusted_rand_index([1], [2]) == 1.0
+    with pytest.raises(ShapeError):
+        adjusted_rand_index([0, 1], [0])

@@ -1,0 +1,351 @@
+"""The global planes (thesis ch. 6): merge every block's plane patches, cluster them.
+
+After the blocks finish, one Dask task (:func:`planes_task`) reads the job's plane
+patches from the store (``patches/``, gathered from the blocks' shards by
+:func:`pipeline.outputs.merge_tables`), checks that every patch id is unique,
+clusters the patches with :func:`workers.igmm.igmm` (the modified IGMM of
+Algorithm 6-1, eqs 6-13 .. 6-16; or the plain IGMM) or :func:`workers.pcm.pcm`
+(the thesis's comparison, eqs 6-4 .. 6-6), and writes ``planes/`` to the store:
+
+* ``patch_id``, ``patch_cluster`` (the sampler's cluster), ``patch_plane``
+  (the plane, -1 when the cluster has fewer than ``min_patches`` patches);
+* per plane: ``id``, ``normal``, ``offset`` (n . x + d = 0, the least-squares
+  plane of its patches' points), ``count`` (inlier points), ``patches``,
+  ``class`` (the LAS code with most points), ``rms`` (of the patch centres),
+  ``hull_count`` / ``hull`` (the convex outline of its patches in the plane);
+* ``trace_loglik``, ``trace_clusters``, ``trace_alpha``: the sampler per sweep.
+
+A patch's inputs to the IGMM are its centroid, its inliers (the weight) and its
+scatter: the second moment of a uniform rectangle of the patch's minimum-area
+rectangle, plus its rms along the normal, so that one patch defines its plane.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import PlanesConfig
+from .errors import JobError
+
+__all__ = [
+    "cluster_patches",
+    "patch_scatter",
+    "planes_summary",
+    "planes_task",
+    "read_planes",
+    "write_planes",
+]
+
+
+def patch_scatter(patches: dict[str, np.ndarray]) -> np.ndarray:
+    """(P, 3, 3) second central moment of each patch: its rectangle as a uniform
+    rectangle (side^2 / 12 along each side) plus rms^2 along its normal."""
+    r = np.asarray(patches["rectangle"], dtype=np.float64)
+    e1 = r[:, 1] - r[:, 0]
+    e2 = r[:, 3] - r[:, 0]
+    n = np.asarray(patches["normal"], dtype=np.float64)
+    rms = np.asarray(patches["rms"], dtype=np.float64)
+    return (
+        np.einsum("pi,pj->pij", e1, e1) / 12.0
+        + np.einsum("pi,pj->pij", e2, e2) / 12.0
+        + (rms**2)[:, None, None] * np.einsum("pi,pj->pij", n, n)
+    )
+
+
+def _hull_2d(uv: np.ndarray) -> np.ndarray:
+    """Indices of the convex hull of 2-D points, counter-clockwise (monotone chain)."""
+    n = uv.shape[0]
+    if n < 3:
+        return np.arange(n)
+    order = np.lexsort((uv[:, 1], uv[:, 0]))
+    p = uv[order]
+
+    def half(idx: np.ndarray) -> list[int]:
+        out: list[int] = []
+        for i in idx.tolist():
+            while len(out) >= 2:
+                a, b = p[out[-2]], p[out[-1]]
+                if (b[0] - a[0]) * (p[i][1] - a[1]) - (b[1] - a[1]) * (p[i][0] - a[0]) > 0:
+                    break
+                out.pop()
+            out.append(i)
+        return out
+
+    lower = half(np.arange(n))
+    upper = half(np.arange(n)[::-1])
+    h = lower[:-1] + upper[:-1]
+    return order[np.asarray(h, dtype=np.int64)] if h else order[:1]
+
+
+def cluster_patches(
+    patches: dict[str, np.ndarray], cfg: PlanesConfig, *, seed: int
+) -> dict[str, np.ndarray | dict[str, Any]]:
+    """Cluster the job's patches into planes; returns the ``planes/`` arrays and a
+    summary (``"summary"``)."""
+    from workers.igmm import igmm, tls_planes
+    from workers.ransac_planes import plane_basis
+
+    ids = np.asarray(patches["id"], dtype=np.int64)
+    P = int(ids.size)
+    u, c = np.unique(ids, return_counts=True)
+    if (c > 1).any():
+        raise JobError(
+            f"patches: id {int(u[c > 1][0])} occurs {int(c[c > 1][0])} times; every patch id "
+            "must be unique across the job (a division's patches belong to one block)"
+        )
+    x = np.asarray(patches["centroid"], dtype=np.float64)
+    count = np.asarray(patches["count"], dtype=np.float64)
+    S = patch_scatter(patches)
+    t0 = time.perf_counter()
+    trace: dict[str, np.ndarray] = {
+        "loglik": np.zeros(0),
+        "clusters": np.zeros(0, np.int64),
+        "alpha": np.zeros(0),
+    }
+    map_sweep = -1
+    if P == 0:
+        lab = np.zeros(0, np.int64)
+    elif cfg.method == "pcm":
+        from workers.pcm import PcmParams, pcm
+
+        pr = pcm(x, patches["normal"], PcmParams(eta=cfg.pcm_eta, max_k=cfg.pcm_max_k), rng=seed)
+        lab = pr.labels.astype(np.int64)
+        trace["costs"] = np.asarray(pr.costs, dtype=np.float64)
+    else:
+        res = igmm(
+            x, cfg.igmm_params(), weights=count if cfg.weighted else None, scatter=S, rng=seed
+        )
+        lab = res.labels
+        trace = {"loglik": res.loglik, "clusters": res.n_clusters, "alpha": res.alpha}
+        map_sweep = res.map_sweep
+    seconds = time.perf_counter() - t0
+    k = int(lab.max()) + 1 if P else 0
+    size = np.bincount(lab, minlength=k)
+    pts = np.bincount(lab, weights=count, minlength=k)
+    # planes: clusters of at least min_patches patches, most points first
+    keep = np.flatnonzero(size >= cfg.min_patches)
+    keep = keep[np.lexsort((keep, -pts[keep]))]
+    plane_of = np.full(k, -1, np.int64)
+    plane_of[keep] = np.arange(keep.size)
+    patch_plane = plane_of[lab] if P else np.zeros(0, np.int64)
+    K = int(keep.size)
+    sel = patch_plane >= 0
+    w = count if cfg.weighted else np.ones(P)
+    nrm, off, cen, _, _ = tls_planes(x[sel], patch_plane[sel], K, weights=w[sel], scatter=S[sel])
+    t = (x[sel] * nrm[patch_plane[sel]]).sum(axis=1) + off[patch_plane[sel]]
+    n_in = np.bincount(patch_plane[sel], minlength=K)
+    rms = np.sqrt(np.bincount(patch_plane[sel], weights=t * t, minlength=K) / np.maximum(n_in, 1))
+    cls = np.asarray(patches["class"], dtype=np.int64)
+    votes = np.bincount(patch_plane[sel] * 256 + cls[sel], weights=count[sel], minlength=K * 256)
+    plane_class = votes.reshape(K, 256).argmax(axis=1).astype(np.uint8)
+    # outlines: the convex hull of the member patches' hull vertices, in the plane
+    hptr = np.r_[0, np.cumsum(patches["hull_count"])].astype(np.int64)
+    hull_pts = np.asarray(patches["hull"], dtype=np.float64)
+    owner = np.repeat(patch_plane, np.diff(hptr))
+    order = np.argsort(owner, kind="stable")
+    owner_s = owner[order]
+    cuts = np.searchsorted(owner_s, np.arange(K + 1))
+    ub, vb = plane_basis(nrm) if K else (np.zeros((0, 3)), np.zeros((0, 3)))
+    hulls: list[np.ndarray] = []
+    for j in range(K):
+        q = hull_pts[order[cuts[j] : cuts[j + 1]]]
+        uv = np.c_[(q - cen[j]) @ ub[j], (q - cen[j]) @ vb[j]]
+        h = _hull_2d(uv)
+        hulls.append(cen[j] + uv[h, :1] * ub[j] + uv[h, 1:] * vb[j])
+    hull_count = np.array([len(h) for h in hulls], dtype=np.int64)
+    hull = np.concatenate(hulls) if hulls else np.zeros((0, 3))
+    summary: dict[str, Any] = {
+        "method": cfg.method,
+        "patches": P,
+        "clusters": k,
+        "planes": K,
+        "patches_in_planes": int(sel.sum()),
+        "points_in_planes": int(count[sel].sum()),
+        "seconds": round(seconds, 3),
+        "sweeps": len(trace["loglik"]),
+        "map_sweep": map_sweep,
+    }
+    if len(trace["loglik"]):
+        summary["seconds_per_sweep"] = round(seconds / len(trace["loglik"]), 5)
+    out: dict[str, Any] = {
+        "patch_id": ids,
+        "patch_cluster": lab.astype(np.int64),
+        "patch_plane": patch_plane.astype(np.int64),
+        "id": np.arange(K, dtype=np.int64),
+        "normal": nrm,
+        "offset": off,
+        "centre": cen,
+        "count": pts[keep].astype(np.int64),
+        "patches": size[keep].astype(np.int64),
+        "class": plane_class,
+        "rms": rms,
+        "hull_count": hull_count,
+        "hull": hull,
+        "trace_loglik": np.asarray(trace["loglik"], dtype=np.float64),
+        "trace_clusters": np.asarray(trace["clusters"], dtype=np.int64),
+        "trace_alpha": np.asarray(trace["alpha"], dtype=np.float64),
+        "summary": summary,
+    }
+    if "costs" in trace:
+        out["trace_pcm_cost"] = trace["costs"]
+    return out
+
+
+def planes_task(store_path: str, cfg_dict: dict[str, Any], seed: int) -> dict[str, Any]:
+    """The Dask task: read ``patches/``, cluster, write ``planes/``; returns the summary."""
+    import zarr
+
+    from .outputs import read_patches
+    from .store import TileStore
+
+    store = TileStore.open(store_path, mode="r")
+    patches = read_patches(store)
+    if patches is None:
+        raise JobError(f"{store_path}: no patches/ to cluster; the chain needs the ransac stage")
+    res = cluster_patches(patches, PlanesConfig.from_dict(cfg_dict), seed=seed)
+    summary = res.pop("summary")
+    root = Path(store_path) / "planes"
+    g = zarr.open_group(str(store_path), mode="r+")
+    if root.exists():
+        import shutil
+
+        shutil.rmtree(root)
+    for name, a in res.items():
+        arr = np.asarray(a)
+        g.create_array(
+            f"planes/{name}",
+            shape=arr.shape,
+            dtype=arr.dtype,
+            chunks=(max(1, min(arr.shape[0], 1 << 18)), *arr.shape[1:]) if arr.ndim else (),
+            overwrite=True,
+        )[...] = arr
+    assert isinstance(summary, dict)
+    zarr.open_group(str(root), mode="r+").attrs.update(
+        {"summary": json.loads(json.dumps(summary))}
+    )
+    return summary
+
+
+def read_planes(store: Any) -> dict[str, np.ndarray] | None:
+    """The job's planes (the ``planes/`` arrays of the store), or None."""
+    import zarr
+
+    root = Path(store.path) / "planes"
+    if not (root / "zarr.json").is_file():
+        return None
+    g = zarr.open_group(str(root), mode="r")
+    return {k: np.asarray(g[k][...]) for k in g.array_keys()}  # type: ignore[index]
+
+
+def planes_summary(planes: dict[str, np.ndarray], summary: dict[str, Any]) -> dict[str, Any]:
+    """``report.json`` ``planes``: counts, sizes and the sampler's run."""
+    K = int(planes["id"].size)
+    out = dict(summary)
+    out["points_per_plane"] = round(float(planes["count"].sum()) / K, 1) if K else None
+    out["by_class"] = dict(
+        zip(*(a.tolist() for a in np.unique(planes["class"], return_counts=True)), strict=True)
+    )
+    if planes["trace_clusters"].size:
+        out["clusters_last_sweep"] = int(planes["trace_clusters"][-1])
+    return out
+
+
+def write_planes(planes: dict[str, np.ndarray], out_dir: Path) -> dict[str, str]:
+    """``planes.json`` (one record per plane) and ``planes.ply`` (each plane's outline
+    as a triangle fan, coloured by plane) in ``out_dir``."""
+    from .classes import CLASSES
+
+    K = int(planes["id"].size)
+    hptr = np.r_[0, np.cumsum(planes["hull_count"])].astype(np.int64)
+    members = planes["patch_plane"]
+    order = np.argsort(members, kind="stable")
+    cuts = np.searchsorted(members[order], np.arange(K + 1))
+    pid = planes["patch_id"][order]
+    names = {c.las_code: c.name for c in CLASSES}
+    cols = {
+        "normal": np.round(planes["normal"], 7).tolist(),
+        "offset": np.round(planes["offset"], 5).tolist(),
+        "centre": np.round(planes["centre"], 4).tolist(),
+        "count": planes["count"].tolist(),
+        "patches": planes["patches"].tolist(),
+        "class": planes["class"].tolist(),
+        "rms": np.round(planes["rms"], 5).tolist(),
+    }
+    hull = np.round(planes["hull"], 4).tolist()
+    recs = []
+    for j in range(K):
+        code = int(cols["class"][j])
+        recs.append(
+            {
+                "id": j,
+                "normal": cols["normal"][j],
+                "offset": cols["offset"][j],
+                "centre": cols["centre"][j],
+                "points": cols["count"][j],
+                "n_patches": cols["patches"][j],
+                "class": code,
+                "class_name": names.get(code, "unknown"),
+                "rms": cols["rms"][j],
+                "outline": hull[hptr[j] : hptr[j + 1]],
+                "patches": pid[cuts[j] : cuts[j + 1]].tolist(),
+            }
+        )
+    unassigned = planes["patch_id"][members < 0].tolist()
+    doc = {
+        "planes": recs,
+        "unassigned_patches": unassigned,
+        "note": "plane: n . x + offset = 0 (metres, the store's frame = the inputs' frame); "
+        "outline: the convex hull of the member patches in the plane",
+    }
+    js = out_dir / "planes.json"
+    tmp = js.with_suffix(".json.part")
+    tmp.write_text(json.dumps(doc, allow_nan=False) + "\n")
+    os.replace(tmp, js)
+    _write_ply(out_dir / "planes.ply", planes["hull"], planes["hull_count"])
+    return {"planes": "planes.json", "planes_mesh": "planes.ply"}
+
+
+def _write_ply(path: Path, hull: np.ndarray, hull_count: np.ndarray) -> None:
+    """Binary PLY: each outline a triangle fan from its first vertex, one colour per plane."""
+    from .observe import id_colours
+
+    K = int(hull_count.size)
+    hptr = np.r_[0, np.cumsum(hull_count)].astype(np.int64)
+    plane_of_v = np.repeat(np.arange(K), hull_count)
+    col = id_colours(plane_of_v) if K else np.zeros((0, 3), np.uint8)
+    faces = []
+    for j in range(K):
+        a, b = int(hptr[j]), int(hptr[j + 1])
+        if b - a >= 3:
+            i = np.arange(a + 1, b - 1)
+            faces.append(np.c_[np.full(i.size, a), i, i + 1])
+    f = np.concatenate(faces).astype(np.int32) if faces else np.zeros((0, 3), np.int32)
+    # double precision: UTM coordinates
+    vt = [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    v = np.empty(len(hull), dtype=vt)
+    for q, name in enumerate("xyz"):
+        v[name] = hull[:, q]
+    for q, name in enumerate(("red", "green", "blue")):
+        v[name] = col[:, q]
+    ft = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+    fa = np.empty(len(f), dtype=ft)
+    fa["n"] = 3
+    fa["i"] = f
+    head = (
+        "ply\nformat binary_little_endian 1.0\ncomment urbanmodel planes (thesis ch. 6)\n"
+        f"element vertex {len(v)}\nproperty double x\nproperty double y\nproperty double z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        f"element face {len(fa)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    tmp = path.with_suffix(".ply.part")
+    with open(tmp, "wb") as fh:
+        fh.write(head.encode("ascii"))
+        fh.write(v.tobytes())
+        fh.write(fa.tobytes())
+    os.replace(tmp, path)

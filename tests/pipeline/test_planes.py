@@ -1,0 +1,183 @@
+"""The global planes through the tiled service (thesis ch. 6; issue: modified IGMM).
+
+Every patch of the job is gathered once from the store, clustered by a Dask task
+and written as ``planes/`` in the store, ``planes.json``, ``planes.ply`` and the
+``plane`` dimension of ``points.laz``; on the synthetic block the planes match the
+scene's true planes.
+"""
+
+from __future__ import annotations
+
+import json
+
+import laspy
+import numpy as np
+import pytest
+
+from pipeline.config import JobConfig, PlanesConfig
+from pipeline.errors import ConfigError, JobError
+from pipeline.evaluate import patch_truth, plane_evaluation
+from pipeline.job import run_job
+from pipeline.outputs import read_patches
+from pipeline.planes import cluster_patches, patch_scatter, read_planes
+from pipeline.simulate import SceneConfig, simulate_city_block, write_scans_las
+from pipeline.store import TileStore
+
+
+def _cfg(**kw):
+    base = {"graph.progress": False}  # the demo's job: 400 x 400 divisions
+    base.update(kw)
+    return JobConfig().replace(**base)
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory):
+    d = tmp_path_factory.mktemp("city_planes")
+    scan = simulate_city_block(SceneConfig())  # the demo scene, 1 M points
+    return scan, write_scans_las(scan, d / "input")
+
+
+@pytest.fixture(scope="module")
+def run(city, tmp_path_factory, dask_client):
+    _, inputs = city
+    out = tmp_path_factory.mktemp("planes_out")
+    rep = run_job(inputs, out, _cfg(), client=dask_client, log=lambda m: None)
+    return rep, out
+
+
+def test_config_round_trip_and_errors() -> None:
+    c = PlanesConfig(method="plain", nu=0.0, split_gap=0.0, min_patches=5)
+    assert PlanesConfig.from_dict(c.to_dict()) == c
+    for bad, word in (
+        ({"method": "kmeans"}, "method"),
+        ({"sweeps": 0}, "sweeps"),
+        ({"min_patches": 0}, "min_patches"),
+        ({"nu": -1.0}, "nu"),
+        ({"enabled": "yes"}, "enabled"),
+        ({"pcm_eta": 0.0}, "pcm_eta"),
+    ):
+        with pytest.raises(ConfigError, match=word):
+            PlanesConfig(**bad)
+
+
+@pytest.mark.slow
+def test_planes_outputs_account_for_every_patch_and_point(run) -> None:
+    rep, out = run
+    store = TileStore.open(out / "tiles.zarr")
+    pt = read_patches(store)
+    pl = read_planes(store)
+    assert pt is not None and pl is not None
+    # every patch once, in the order of the patch table
+    np.testing.assert_array_equal(pl["patch_id"], pt["id"])
+    assert np.unique(pl["patch_id"]).size == pl["patch_id"].size
+    K = pl["id"].size
+    assert K == rep["planes"]["planes"] > 0
+    assert pl["patch_plane"].min() >= -1 and pl["patch_plane"].max() == K - 1
+    np.testing.assert_array_equal(
+        np.bincount(pl["patch_plane"][pl["patch_plane"] >= 0], minlength=K), pl["patches"]
+    )
+    assert (pl["patches"] >= 3).all()
+    # points take their patch's plane; the points of no patch have none
+    las = laspy.read(out / "points.laz")
+    assert len(las.points) == rep["points_in"]
+    patch = np.asarray(las["patch"])
+    plane = np.asarray(las["plane"])
+    assert (plane[patch < 0] == -1).all()
+    pos = np.searchsorted(pl["patch_id"], patch[patch >= 0])
+    np.testing.assert_array_equal(plane[patch >= 0], pl["patch_plane"][pos])
+    np.testing.assert_array_equal(np.bincount(plane[plane >= 0], minlength=K), pl["count"])
+    # planes.json: every plane, its members, an outline on the plane
+    doc = json.loads((out / "planes.json").read_text())
+    assert len(doc["planes"]) == K
+    members = sorted(p for r in doc["planes"] for p in r["patches"])
+    assert len(members) + len(doc["unassigned_patches"]) == pt["id"].size
+    for r in doc["planes"][:5]:
+        n = np.asarray(r["normal"])
+        o = np.asarray(r["outline"])
+        assert abs(np.linalg.norm(n) - 1) < 1e-6 and len(o) >= 3
+        assert np.abs(o @ n + r["offset"]).max() < 1e-3
+    head = (out / "planes.ply").read_bytes()[:400].decode("ascii", "replace")
+    assert head.startswith("ply") and "element face" in head
+    assert rep["outputs"]["planes"] == "planes.json"
+    assert rep["planes"]["seconds"] < 60
+
+
+@pytest.mark.slow
+def test_planes_match_the_true_planes(run) -> None:
+    """Plane count within +-10 %, ARI >= 0.9; the polygonal building's sides apart."""
+    _, out = run
+    store = TileStore.open(out / "tiles.zarr")
+    pl = read_planes(store)
+    assert pl is not None
+    las = laspy.read(out / "points.laz")
+    truth = patch_truth(np.asarray(las["patch"]), np.asarray(las["plane_id"]), pl["patch_id"])
+    ev = plane_evaluation(pl["patch_plane"], truth)
+    assert ev["ari"] >= 0.9
+    assert 0.9 <= ev["plane_count_ratio"] <= 1.1
+    names = {p.plane_id: p.name for p in simulate_city_block(SceneConfig(n_points=2000)).planes}
+    sides = [k for k, v in names.items() if v.startswith("polygon0/face")]
+    major: dict[int, int] = {}
+    for s in sides:
+        m = truth == s
+        if m.sum() >= 5:
+            u, c = np.unique(pl["patch_plane"][m], return_counts=True)
+            major[s] = int(u[c.argmax()])
+    assert len(major) >= 3
+    assert len(set(major.values())) == len(major)  # each side its own plane
+
+
+def test_cluster_patches_rejects_duplicate_ids() -> None:
+    rng = np.random.default_rng(0)
+    P = 6
+    rect = np.zeros((P, 4, 3))
+    rect[:, 1, 0] = rect[:, 2, 0] = 0.4
+    rect[:, 2, 1] = rect[:, 3, 1] = 0.4
+    patches = {
+        "id": np.array([1, 2, 3, 3, 4, 5]),
+        "centroid": np.c_[rng.uniform(0, 5, (P, 2)), np.zeros(P)],
+        "normal": np.tile([0.0, 0.0, 1.0], (P, 1)),
+        "count": np.full(P, 20),
+        "rms": np.full(P, 0.004),
+        "rectangle": rect + np.c_[rng.uniform(0, 5, (P, 2)), np.zeros(P)][:, None, :],
+        "class": np.full(P, 11, np.uint8),
+        "hull_count": np.full(P, 4),
+        "hull": rect.reshape(-1, 3),
+    }
+    with pytest.raises(JobError, match="id 3 occurs 2 times"):
+        cluster_patches(patches, PlanesConfig(), seed=0)
+    patches["id"] = np.arange(P)
+    res = cluster_patches(patches, PlanesConfig(sweeps=10, burn_in=2), seed=0)
+    assert res["id"].size == 1 and res["patches"].tolist() == [P]  # one ground plane
+    S = patch_scatter(patches)
+    np.testing.assert_allclose(S[0, 0, 0], 0.4**2 / 12)
+    np.testing.assert_allclose(S[0, 2, 2], 0.004**2)
+
+
+def test_no_patches_no_planes() -> None:
+    empty = {
+        "id": np.zeros(0, np.int64),
+        "centroid": np.zeros((0, 3)),
+        "normal": np.zeros((0, 3)),
+        "count": np.zeros(0, np.int64),
+        "rms": np.zeros(0),
+        "rectangle": np.zeros((0, 4, 3)),
+        "class": np.zeros(0, np.uint8),
+        "hull_count": np.zeros(0, np.int64),
+        "hull": np.zeros((0, 3)),
+    }
+    res = cluster_patches(empty, PlanesConfig(), seed=0)
+    assert res["id"].size == 0 and res["patch_plane"].size == 0
+
+
+@pytest.mark.slow
+def test_recording_shows_the_planes_and_the_convergence(run) -> None:
+    from pipeline.recording import read_recording
+
+    rep, out = run
+    ents = read_recording(out / "recording.rrd")
+    n = rep["recording"]["planes_patches"]
+    assert n == min(rep["patches"]["patches"], JobConfig().recording.patch_budget or n)
+    assert ents["world/planes"]["Mesh3D:vertex_positions"] == 4 * n
+    sweeps = rep["planes"]["sweeps"]
+    assert rep["recording"]["planes_sweeps"] == sweeps > 0
+    assert "planes/convergence/loglik" in ents and "planes/convergence/clusters" in ents
