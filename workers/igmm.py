@@ -930,7 +930,16 @@ def igmm(
         var_r = max(
             float((om * _residual2(x, np.zeros(N, np.int64), n0, d0, c0, p0)).mean()), 1e-12
         )
-        wv = np.array([var_r])  # w: the residual variance scale (s_j has mean 1/w)
+        # w, the residual variance scale (s_j has mean 1/w), starts at the start
+        # partition's pooled within-component residual variance: started at var_r (one
+        # plane for everything) the first sweep's precisions are so loose that close
+        # parallel planes (a facade and its window panes) merge, and Gibbs never splits
+        k0 = int(lab.max()) + 1
+        n_s, d_s, c_s, _, p_s = tls_planes(x, lab, k0, weights=w, scatter=S)
+        multi = np.bincount(lab, minlength=k0)[lab] > 1  # a singleton's residual is 0
+        r2_s = om * _residual2(x, lab, n_s, d_s, c_s, p_s)
+        pooled = float(r2_s[multi].mean()) if multi.any() else var_r
+        wv = np.array([min(max(pooled, 1e-12), var_r)])
         beta = np.array([1.0])
     else:
         lam = mu_x.copy()
