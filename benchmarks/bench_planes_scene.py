@@ -70,22 +70,25 @@ def main(argv: list[str] | None = None) -> int:
 
     base = PlanesConfig()
     runs = {
-        "modified IGMM (default: nu 2, split 12 m)": base,
+        "modified IGMM (default)": base,
         "modified IGMM, Gaussian (nu 0)": dataclasses.replace(base, nu=0.0),
         "modified IGMM, no split (split_gap 0)": dataclasses.replace(base, split_gap=0.0),
+        "modified IGMM, no bound (max_rms 0)": dataclasses.replace(base, max_rms=0.0),
         "plain IGMM": dataclasses.replace(base, method="plain"),
         "PCM (eta 2)": dataclasses.replace(base, method="pcm"),
     }
     results = {}
-    print("| method | seconds | planes (>= 3 patches) | true planes | ARI | "
+    print("| method | seconds | planes (>= 3 patches) | true planes | ARI | ARI without ground | "
           "building0/face0 one plane | polygon0 sides apart |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for name, pc in runs.items():
         t = time.perf_counter()
         res = cluster_patches(patches, pc, seed=args.seed)
         secs = time.perf_counter() - t
         plane = np.asarray(res["patch_plane"])
         ev = plane_evaluation(plane, truth)
+        # the ground is most of the patches: the index over the other planes' patches too
+        ev["ari_without_ground"] = plane_evaluation(plane[truth != 0], truth[truth != 0])["ari"]
         # claim 1: the occluded facade's patches are (mostly) one plane
         m = truth == occluded[0]
         u, c = np.unique(plane[m], return_counts=True)
@@ -102,10 +105,11 @@ def main(argv: list[str] | None = None) -> int:
                          "polygon_sides": len(major), "polygon_sides_apart": apart}  # fmt: skip
         print(
             f"| {name} | {secs:.1f} | {ev['planes']} | {ev['true_planes']} | {ev['ari']:.4f} | "
+            f"{ev['ari_without_ground']:.4f} | "
             f"{'yes' if one else 'no'} | {'yes' if apart else 'no'} ({len(set(major))} planes "
             f"for {len(major)} sides) |"
         )
-    d = results["modified IGMM (default: nu 2, split 12 m)"]
+    d = results["modified IGMM (default)"]
     ok = (
         0.9 <= d["plane_count_ratio"] <= 1.1
         and d["ari"] >= 0.9

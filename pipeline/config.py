@@ -445,6 +445,10 @@ class PlanesConfig(_Section):
         Degrees of freedom of the Student-t residual (0 = the thesis's Gaussian):
         patch centres near a scanner sit off their plane by up to the range noise,
         far ones by a tenth of it, and a Gaussian splits such a plane by precision.
+    max_rms : float, metres, >= 0, default 0.05
+        A plane's residual scale is at most this (the precision's conditional
+        truncated; 0 = no bound, the thesis): without it large jobs grow a few
+        loose clusters (metres of residual) that soak up patches of many planes.
     split_gap : float, metres, >= 0, default 12
         Members of a plane that no chain of member patches closer than this
         joins are separate planes (locally delimited planes: coplanar facades of
@@ -472,6 +476,7 @@ class PlanesConfig(_Section):
     burn_in: int = 20
     thin: int = 1
     nu: float = 2.0
+    max_rms: float = 0.05
     split_gap: float = 12.0
     weighted: bool = True
     min_patches: int = 3
@@ -510,7 +515,7 @@ class PlanesConfig(_Section):
         return IgmmParams(
             model="plain" if self.method == "plain" else "modified",
             sweeps=self.sweeps, burn_in=self.burn_in, thin=self.thin, nu=self.nu,
-            split_gap=self.split_gap, grow_angle=self.grow_angle, grow_offset=self.grow_offset,
+            max_rms=self.max_rms, split_gap=self.split_gap, grow_angle=self.grow_angle, grow_offset=self.grow_offset,
         )  # fmt: skip
 
 

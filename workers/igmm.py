@@ -120,6 +120,12 @@ class IgmmParams:
         its plane by up to the range noise, far away by a tenth of it); a
         single Gaussian per plane answers that by splitting one plane into
         co-planar components of different precisions. 0 = the Gaussian.
+    max_rms : float, metres, >= 0, default 0 (no bound)
+        Modified model: the residual scale of a component is at most this,
+        1 / sqrt(s_j) <= max_rms (the Gamma conditional of eq 10-8 truncated):
+        a plane is thin. Without a bound, a few loose components (metres of
+        residual) form in large jobs and soak up patches of many planes, and
+        the heavier their share the looser the precision prior (beta) becomes.
     split_gap : float, metres, >= 0, default 0 (off)
         Locally delimited planes: the members of a component that no chain of
         members closer than ``split_gap`` joins become separate components (a
@@ -140,6 +146,7 @@ class IgmmParams:
     grow_offset: float = 0.05
     merge: bool = True
     nu: float = 0.0
+    max_rms: float = 0.0
     split_gap: float = 0.0
 
     def __post_init__(self) -> None:
@@ -158,6 +165,7 @@ class IgmmParams:
             ("grow_offset", 0.0, 1e6, True),
             ("split_gap", 0.0, 1e6, False),
             ("nu", 0.0, 1e6, False),
+            ("max_rms", 0.0, 1e6, False),
         ):
             v = getattr(self, name)
             ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
@@ -827,10 +835,22 @@ def _sample_precision(
     beta: float,
     w: float,
     gen: np.random.Generator,
+    s_min: float = 0.0,
 ) -> np.ndarray:
-    """s_j | residuals (eq 10-8 with the plane residuals): G(beta + n_j, ...)."""
+    """s_j | residuals (eq 10-8 with the plane residuals): G(beta + n_j, ...),
+    truncated to s_j >= ``s_min`` (by the inverse CDF) when ``s_min`` > 0."""
     sr2 = np.bincount(lab, weights=r2, minlength=k)
-    s = _gamma_shape_rate((beta + size) / 2, (beta * w + sr2) / 2, gen)
+    shape = (beta + size) / 2
+    rate = (beta * w + sr2) / 2
+    if s_min <= 0:
+        s = _gamma_shape_rate(shape, rate, gen)
+        return np.maximum(s, 1e-300)
+    from scipy.special import gammainc, gammaincinv
+
+    lo = gammainc(shape, s_min * rate)  # P(s < s_min)
+    u = lo + (1.0 - lo) * gen.uniform(size=k)
+    s = gammaincinv(shape, np.minimum(u, 1.0 - 1e-16)) / rate
+    s = np.where(np.isfinite(s) & (s >= s_min), s, s_min)  # lo -> 1: the bound itself
     return np.maximum(s, 1e-300)
 
 
@@ -948,6 +968,7 @@ def igmm(
         beta = np.ones(3)
 
     nu = float(prm.nu)
+    s_min = 1.0 / prm.max_rms**2 if prm.max_rms > 0 else 0.0
     tau = np.ones(N)
     loglik = np.empty(prm.sweeps)
     ktrace = np.empty(prm.sweeps, np.int64)
@@ -972,7 +993,7 @@ def igmm(
         if modified:
             n_k, d_k, c_k, _, p_k = tls_planes(x, lab, k, weights=w, scatter=S)
             r2 = om * _residual2(x, lab, n_k, d_k, c_k, p_k)
-            s_k = _sample_precision(lab, k, size, tau * r2, beta[0], wv[0], gen)
+            s_k = _sample_precision(lab, k, size, tau * r2, beta[0], wv[0], gen, s_min)
             if nu > 0:  # the scale-mixture weights of the Student-t residual
                 tau = gen.gamma((nu + 1) / 2, 2.0 / (nu + s_k[lab] * r2))
             # hyper-parameters w, beta (eqs 10-11, 10-12)
@@ -990,7 +1011,7 @@ def igmm(
                     size = np.bincount(lab, minlength=k)
                     n_k, d_k, c_k, _, p_k = tls_planes(x, lab, k, weights=w, scatter=S)
                     r2 = om * _residual2(x, lab, n_k, d_k, c_k, p_k)
-                    s_k = _sample_precision(lab, k, size, tau * r2, beta[0], wv[0], gen)
+                    s_k = _sample_precision(lab, k, size, tau * r2, beta[0], wv[0], gen, s_min)
             ll = float(_log_residual_density(r2, s_k[lab], om, nu).sum())
         else:
             xsum = np.stack([np.bincount(lab, weights=x[:, d], minlength=k) for d in range(3)], 1)
@@ -1059,7 +1080,7 @@ def igmm(
             s_new = gen.gamma((beta[0] + 1) / 2, 2.0 / (beta[0] * wv[0]), size=N)
             _sweep_modified(
                 x, om, lab, cnt, nrm, off, cen, pl, prec[:, 0], own_n, own_d, own_ok, order, uu,
-                np.maximum(s_new, 1e-300), log_new, nu,
+                np.maximum(s_new, max(s_min, 1e-300)), log_new, nu,
             )  # fmt: skip
         else:
             mu[:k] = mu_k

@@ -262,3 +262,21 @@ def test_every_observation_labelled(n: int, seed: int, model: str, nu: float) ->
     assert r.labels.min() == 0 and r.labels.max() == r.k - 1
     assert r.size.sum() == n and (r.size > 0).all()
     assert np.all(np.diff(r.weight) <= 1e-9)  # heaviest first
+
+
+def test_max_rms_bounds_the_precision_and_frees_a_trapped_plane() -> None:
+    """One start component over two parallel planes 0.3 m apart is a trap for the
+    thesis's sampler; with a plane's residual scale bounded by 5 cm it splits."""
+    from workers.igmm import _sample_precision
+
+    rng = np.random.default_rng(10)
+    lab = np.repeat(np.arange(3), 50)
+    r2 = np.r_[np.full(50, 1e-6), np.full(50, 1.0), np.full(50, 4.0)]  # 1 mm, 1 m, 2 m
+    size = np.bincount(lab)
+    s = _sample_precision(lab, 3, size, r2, 1.0, 1e-4, rng, s_min=1 / 0.05**2)
+    assert (s >= 1 / 0.05**2).all() and s[0] > 1e5
+    x, S, y = scene(rng, [([1, 0, 0], -3.0), ([1, 0, 0], -3.3)], n_each=120)
+    free = igmm(x, IgmmParams(sweeps=30, burn_in=10, start="one", max_rms=0.05), scatter=S, rng=0)
+    assert free.k == 2 and adjusted_rand_index(y, free.labels) == 1.0
+    trap = igmm(x, IgmmParams(sweeps=30, burn_in=10, start="one", merge=False), scatter=S, rng=0)
+    assert trap.k == 1
