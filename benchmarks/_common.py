@@ -24,7 +24,12 @@ def code_version(files: Sequence[str] = ()) -> dict[str, Any]:
     """Commit, uncommitted files and the sha256 (12 hex) of the ``files`` measured."""
     return {
         "commit": git("log", "-1", "--format=%h"),
-        "dirty_files": [ln[3:] for ln in git("status", "--porcelain").splitlines()],
+        # porcelain lines are "XY path"; git() strips the output, so the first line may
+        # have lost its leading blank (" M path" -> "M path"): split on the first blank
+        "dirty_files": [
+            ln.strip().split(" ", 1)[-1].strip()
+            for ln in git("status", "--porcelain").splitlines()
+        ],
         "sha256_12": {
             f: hashlib.sha256((ROOT / f).read_bytes()).hexdigest()[:12]
             for f in files

@@ -181,3 +181,14 @@ def test_recording_shows_the_planes_and_the_convergence(run) -> None:
     sweeps = rep["planes"]["sweeps"]
     assert rep["recording"]["planes_sweeps"] == sweeps > 0
     assert "planes/convergence/loglik" in ents and "planes/convergence/clusters" in ents
+
+
+@pytest.mark.slow
+def test_same_seed_same_planes(run) -> None:
+    _, out = run
+    pt = read_patches(TileStore.open(out / "tiles.zarr"))
+    assert pt is not None
+    a = cluster_patches(pt, PlanesConfig(), seed=3)
+    b = cluster_patches(pt, PlanesConfig(), seed=3)
+    for k in ("patch_plane", "normal", "offset", "count", "hull", "trace_loglik"):
+        np.testing.assert_array_equal(a[k], b[k])
