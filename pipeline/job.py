@@ -158,6 +158,7 @@ def run_job(
     for stale in (
         "points.laz", "points.las", "report.json", "recording.rrd", "confusion.png",
         "patches.json", "patches.ply", "dtm.png", "dsm.png", "planes.json", "planes.ply",
+        "planes_convergence.png",
     ):  # fmt: skip
         (out / stale).unlink(missing_ok=True)
     timings: dict[str, float] = {}
@@ -262,7 +263,11 @@ def run_job(
         t = time.perf_counter()
         pl = read_planes(store)
         if pl is not None:
-            patch_outputs.update(write_planes(pl, out))
+            patch_outputs.update(
+                write_planes(
+                    pl, out, burn_in=config.planes.burn_in, map_sweep=planes_info["map_sweep"]
+                )
+            )
             report["planes"] = planes_summary(pl, planes_info)
         timings["planes_out"] = time.perf_counter() - t
 

@@ -256,9 +256,12 @@ def planes_summary(planes: dict[str, np.ndarray], summary: dict[str, Any]) -> di
     return out
 
 
-def write_planes(planes: dict[str, np.ndarray], out_dir: Path) -> dict[str, str]:
-    """``planes.json`` (one record per plane) and ``planes.ply`` (each plane's outline
-    as a triangle fan, coloured by plane) in ``out_dir``."""
+def write_planes(
+    planes: dict[str, np.ndarray], out_dir: Path, *, burn_in: int = 0, map_sweep: int = -1
+) -> dict[str, str]:
+    """``planes.json`` (one record per plane), ``planes.ply`` (each plane's outline
+    as a triangle fan, coloured by plane) and, for the IGMM, ``planes_convergence.png``
+    (log-likelihood and clusters per sweep) in ``out_dir``."""
     from .classes import CLASSES
 
     K = int(planes["id"].size)
@@ -308,7 +311,69 @@ def write_planes(planes: dict[str, np.ndarray], out_dir: Path) -> dict[str, str]
     tmp.write_text(json.dumps(doc, allow_nan=False) + "\n")
     os.replace(tmp, js)
     _write_ply(out_dir / "planes.ply", planes["hull"], planes["hull_count"])
-    return {"planes": "planes.json", "planes_mesh": "planes.ply"}
+    out = {"planes": "planes.json", "planes_mesh": "planes.ply"}
+    if planes["trace_loglik"].size:
+        write_convergence_png(
+            out_dir / "planes_convergence.png",
+            planes["trace_loglik"],
+            planes["trace_clusters"],
+            burn_in=burn_in,
+            map_sweep=map_sweep,
+        )
+        out["planes_convergence"] = "planes_convergence.png"
+    return out
+
+
+def write_convergence_png(
+    path: Path, loglik: np.ndarray, clusters: np.ndarray, *, burn_in: int, map_sweep: int
+) -> None:
+    """The sampler's convergence figure: log-likelihood and clusters per Gibbs sweep
+    (two panels; the burn-in shaded, the maximum a-posteriori sweep marked)."""
+    import cv2
+
+    from .evaluate import _put
+
+    W, H, L, R, T, G = 900, 560, 90, 20, 40, 50  # size, margins, gap between the panels
+    img = np.full((H, W, 3), 255, np.uint8)
+    S = len(loglik)
+    ph = (H - T - G - 40) // 2
+    _put(
+        img,
+        f"IGMM convergence ({S} sweeps, MAP sample at sweep {map_sweep})",
+        L,
+        8,
+        0.6,
+        (0, 0, 0),
+    )
+    for row, (vals, name) in enumerate(((loglik, "log-likelihood"), (clusters, "clusters"))):
+        y0 = T + row * (ph + G)
+        x0, x1 = L, W - R
+        v = np.asarray(vals, dtype=np.float64)
+        ok = np.isfinite(v)
+        lo, hi = (float(v[ok].min()), float(v[ok].max())) if ok.any() else (0.0, 1.0)
+        if hi <= lo:
+            lo, hi = lo - 1.0, hi + 1.0
+        if S > 1 and burn_in > 0:
+            bx = x0 + int((x1 - x0) * min(burn_in, S - 1) / (S - 1))
+            img[y0 : y0 + ph, x0:bx] = (235, 235, 235)
+        cv2.rectangle(img, (x0, y0), (x1, y0 + ph), (0, 0, 0), 1)
+        xs = x0 + (x1 - x0) * np.arange(S) / max(S - 1, 1)
+        ys = y0 + ph - (ph - 4) * (v - lo) / (hi - lo) - 2
+        pts = np.c_[xs, np.where(ok, ys, y0 + ph)].astype(np.int32)
+        cv2.polylines(img, [pts[ok]], False, (180, 80, 20), 2, cv2.LINE_AA)
+        if 0 <= map_sweep < S:
+            mx = int(xs[map_sweep])
+            cv2.line(img, (mx, y0), (mx, y0 + ph), (40, 40, 220), 1, cv2.LINE_AA)
+        _put(img, name, x0 + 6, y0 + 4, 0.5, (0, 0, 0))
+        _put(img, f"{hi:.4g}", 4, y0, 0.4, (0, 0, 0))
+        _put(img, f"{lo:.4g}", 4, y0 + ph - 12, 0.4, (0, 0, 0))
+    _put(img, "sweep", W // 2 - 20, H - 24, 0.5, (0, 0, 0))
+    _put(img, "0", L, H - 40, 0.4, (0, 0, 0))
+    _put(img, str(max(S - 1, 0)), W - R - 24, H - 40, 0.4, (0, 0, 0))
+    tmp = path.with_suffix(".part.png")
+    if not cv2.imwrite(str(tmp), img):
+        raise JobError(f"{path}: could not write the convergence figure")
+    os.replace(tmp, path)
 
 
 def _write_ply(path: Path, hull: np.ndarray, hull_count: np.ndarray) -> None:

@@ -99,6 +99,10 @@ def test_planes_outputs_account_for_every_patch_and_point(run) -> None:
     head = (out / "planes.ply").read_bytes()[:400].decode("ascii", "replace")
     assert head.startswith("ply") and "element face" in head
     assert rep["outputs"]["planes"] == "planes.json"
+    import cv2
+
+    fig = cv2.imread(str(out / rep["outputs"]["planes_convergence"]))
+    assert fig is not None and fig.shape[0] > 100
     assert rep["planes"]["seconds"] < 60
 
 
