@@ -108,7 +108,8 @@ def test_planes_outputs_account_for_every_patch_and_point(run) -> None:
 
 @pytest.mark.slow
 def test_planes_match_the_true_planes(run) -> None:
-    """Plane count within +-10 %, ARI >= 0.9; the polygonal building's sides apart."""
+    """Plane count within +-10 %, ARI >= 0.9; the polygonal building's sides apart, the
+    occluded facade one plane (the thesis's two claims)."""
     _, out = run
     store = TileStore.open(out / "tiles.zarr")
     pl = read_planes(store)
@@ -128,6 +129,10 @@ def test_planes_match_the_true_planes(run) -> None:
             major[s] = int(u[c.argmax()])
     assert len(major) >= 3
     assert len(set(major.values())) == len(major)  # each side its own plane
+    # the facade behind tree0 (occluded from station 0) is one plane
+    face = next(k for k, v in names.items() if v == "building0/face0")
+    u, c = np.unique(pl["patch_plane"][truth == face], return_counts=True)
+    assert u[c.argmax()] >= 0 and c.max() >= 0.9 * c.sum()
 
 
 def test_cluster_patches_rejects_duplicate_ids() -> None:
