@@ -155,8 +155,11 @@ def test_cluster_patches_rejects_duplicate_ids() -> None:
     with pytest.raises(JobError, match="id 3 occurs 2 times"):
         cluster_patches(patches, PlanesConfig(), seed=0)
     patches["id"] = np.arange(P)
-    res = cluster_patches(patches, PlanesConfig(sweeps=10, burn_in=2), seed=0)
-    assert res["id"].size == 1 and res["patches"].tolist() == [P]  # one ground plane
+    for method in ("modified", "plain", "pcm"):
+        res = cluster_patches(patches, PlanesConfig(method=method, sweeps=10, burn_in=2), seed=0)
+        assert res["id"].size == 1 and res["patches"].tolist() == [P], method  # one ground
+        np.testing.assert_allclose(np.abs(res["normal"][0]), [0, 0, 1], atol=1e-9)
+    assert "trace_pcm_cost" in res and res["trace_loglik"].size == 0
     S = patch_scatter(patches)
     np.testing.assert_allclose(S[0, 0, 0], 0.4**2 / 12)
     np.testing.assert_allclose(S[0, 2, 2], 0.004**2)
