@@ -18,6 +18,7 @@ __all__ = [
     "UNCLASSIFIED",
     "ThesisClass",
     "class_colours",
+    "code_colours",
     "code_to_index",
     "index_to_code",
 ]
@@ -47,6 +48,14 @@ CLASSES: tuple[ThesisClass, ...] = (
 def class_colours() -> np.ndarray:
     """Colours of the classes, shape (5, 3) uint8, in class-index order."""
     return np.array([c.colour for c in CLASSES], dtype=np.uint8)
+
+
+def code_colours(codes: np.ndarray) -> np.ndarray:
+    """The display colour of each LAS code (grey for codes of no class), (n, 3) uint8."""
+    lut = np.full((256, 3), 128, dtype=np.uint8)
+    for c in CLASSES:
+        lut[c.las_code] = c.colour
+    return lut[np.asarray(codes, dtype=np.int64)]
 
 
 def code_to_index(codes: np.ndarray) -> np.ndarray:

@@ -140,23 +140,22 @@ def supervoxel_region(
 def _log_patches(rec: Recording, pt: dict[str, np.ndarray], budget: int, seed: int) -> int:
     """The plane patches' rectangles as one mesh coloured by class (at most ``budget``,
     a uniform sample with the job seed)."""
-    from .classes import CLASSES
+    from .classes import code_colours
+    from .outputs import rectangle_triangles
 
-    n = int(pt["id"].size)
-    keep = np.arange(n)
-    if budget and n > budget:
-        keep = np.sort(np.random.default_rng([seed, 11]).choice(n, budget, replace=False))
-    lut = np.full((256, 3), 128, dtype=np.uint8)
-    for c in CLASSES:
-        lut[c.las_code] = c.colour
+    keep = _patch_sample(int(pt["id"].size), budget, seed)
     v = pt["rectangle"][keep].reshape(-1, 3)
-    base = 4 * np.arange(keep.size)
-    tri = np.c_[
-        np.repeat(base, 2), np.c_[base + 1, base + 2].ravel(), np.c_[base + 2, base + 3].ravel()
-    ]
-    col = np.repeat(lut[pt["class"][keep].astype(np.int64)], 4, axis=0)
-    rec.log_mesh("world/patches", v, tri, colours=col)
+    col = np.repeat(code_colours(pt["class"][keep]), 4, axis=0)
+    rec.log_mesh("world/patches", v, rectangle_triangles(keep.size), colours=col)
     return int(keep.size)
+
+
+def _patch_sample(n: int, budget: int, seed: int) -> np.ndarray:
+    """The patches drawn in the recording: all, or a uniform sample of ``budget``
+    with the job seed (the same sample for the class and the plane colouring)."""
+    if budget and n > budget:
+        return np.sort(np.random.default_rng([seed, 11]).choice(n, budget, replace=False))
+    return np.arange(n)
 
 
 def _log_planes(
@@ -164,18 +163,18 @@ def _log_planes(
 ) -> dict[str, int]:
     """The patches coloured by their plane (grey: no plane) and the IGMM's convergence
     (log-likelihood and clusters per sweep)."""
-    n = int(pt["id"].size)
-    keep = np.arange(n)
-    if budget and n > budget:
-        keep = np.sort(np.random.default_rng([seed, 11]).choice(n, budget, replace=False))
+    from .outputs import rectangle_triangles
+
+    keep = _patch_sample(int(pt["id"].size), budget, seed)
     plane = pl["patch_plane"][keep]
     col = np.where((plane >= 0)[:, None], id_colours(np.maximum(plane, 0) + 1), 110)
     v = pt["rectangle"][keep].reshape(-1, 3)
-    base = 4 * np.arange(keep.size)
-    tri = np.c_[
-        np.repeat(base, 2), np.c_[base + 1, base + 2].ravel(), np.c_[base + 2, base + 3].ravel()
-    ]
-    rec.log_mesh("world/planes", v, tri, colours=np.repeat(col.astype(np.uint8), 4, axis=0))
+    rec.log_mesh(
+        "world/planes",
+        v,
+        rectangle_triangles(keep.size),
+        colours=np.repeat(col.astype(np.uint8), 4, axis=0),
+    )
     out = {"planes_patches": int(keep.size)}
     out["planes_sweeps"] = rec.log_series(
         "planes/convergence/loglik", pl["trace_loglik"], name="log-likelihood"

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from .classes import UNCLASSIFIED
+from .classes import UNCLASSIFIED, code_colours
 from .errors import InputError
 from .io.readers import Source
 from .stages import Stage
@@ -147,13 +147,7 @@ def merge_tables(
 
 def read_patches(store: TileStore) -> dict[str, np.ndarray] | None:
     """The job's plane patches (the ``patches/`` tables of the store), or None."""
-    import zarr
-
-    root = store.path / "patches"
-    if not (root / "zarr.json").is_file():
-        return None
-    g = zarr.open_group(str(root), mode="r")
-    return {k: np.asarray(g[k][...]) for k in g.array_keys()}  # type: ignore[index]
+    return read_group(store, "patches")
 
 
 def patches_summary(patches: dict[str, np.ndarray], points_planar: int | None) -> dict[str, Any]:
@@ -182,11 +176,58 @@ def patches_summary(patches: dict[str, np.ndarray], points_planar: int | None) -
     return out
 
 
+def write_mesh_ply(
+    path: Path, xyz: np.ndarray, rgb: np.ndarray, triangles: np.ndarray, comment: str
+) -> None:
+    """A binary little-endian PLY mesh (double-precision vertices: UTM coordinates,
+    uchar colours, triangles), written under a temporary name and renamed."""
+    n, f = len(xyz), len(triangles)
+    vert = np.zeros(
+        n,
+        dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
+               ("red", "u1"), ("green", "u1"), ("blue", "u1")],
+    )  # fmt: skip
+    vert["x"], vert["y"], vert["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    vert["red"], vert["green"], vert["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    face = np.zeros(f, dtype=[("k", "u1"), ("i", "<i4", (3,))])
+    face["k"] = 3
+    face["i"] = triangles
+    header = (
+        f"ply\nformat binary_little_endian 1.0\ncomment {comment}\n"
+        f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        f"element face {f}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    tmp = path.with_suffix(".ply.part")
+    with open(tmp, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
+    os.replace(tmp, path)
+
+
+def rectangle_triangles(n: int) -> np.ndarray:
+    """(2n, 3) triangles of n rectangles whose corners are vertices 4i .. 4i + 3."""
+    base = 4 * np.arange(n, dtype=np.int64)
+    return np.c_[
+        np.repeat(base, 2), np.c_[base + 1, base + 2].ravel(), np.c_[base + 2, base + 3].ravel()
+    ]
+
+
+def read_group(store: TileStore, name: str) -> dict[str, np.ndarray] | None:
+    """The arrays of the store's group ``name`` (``patches``, ``planes``), or None."""
+    import zarr
+
+    root = store.path / name
+    if not (root / "zarr.json").is_file():
+        return None
+    g = zarr.open_group(str(root), mode="r")
+    return {k: np.asarray(g[k][...]) for k in g.array_keys()}  # type: ignore[index]
+
+
 def write_patches(patches: dict[str, np.ndarray], out_dir: Path) -> dict[str, str]:
     """``patches.json`` (one record per patch) and ``patches.ply`` (a mesh of the patch
     rectangles, two triangles each, coloured by class) in ``out_dir``."""
-    from .classes import CLASSES
-
     n = int(patches["id"].size)
     hptr = np.r_[0, np.cumsum(patches["hull_count"])].astype(np.int64)
     # columns to Python lists once (a per-patch loop of numpy scalar reads was 60 us a patch)
@@ -208,44 +249,16 @@ def write_patches(patches: dict[str, np.ndarray], out_dir: Path) -> dict[str, st
     tmp = js.with_suffix(".json.part")
     tmp.write_text(json.dumps({"patches": records}) + "\n")
     os.replace(tmp, js)
-    # binary PLY: 4 corners per patch (double precision: UTM coordinates), 2 triangles
-    lut = np.full((256, 3), 128, dtype=np.uint8)
-    for c in CLASSES:
-        lut[c.las_code] = c.colour
-    vert = np.zeros(
-        4 * n,
-        dtype=[
-            ("x", "<f8"),
-            ("y", "<f8"),
-            ("z", "<f8"),
-            ("red", "u1"),
-            ("green", "u1"),
-            ("blue", "u1"),
-        ],
-    )
-    corners = patches["rectangle"].reshape(-1, 3)
-    vert["x"], vert["y"], vert["z"] = corners[:, 0], corners[:, 1], corners[:, 2]
-    col = np.repeat(lut[patches["class"].astype(np.int64)], 4, axis=0)
-    vert["red"], vert["green"], vert["blue"] = col[:, 0], col[:, 1], col[:, 2]
-    face = np.zeros(2 * n, dtype=[("k", "u1"), ("a", "<i4"), ("b", "<i4"), ("c", "<i4")])
-    base = 4 * np.arange(n, dtype=np.int32)
-    face["k"] = 3
-    face["a"] = np.repeat(base, 2)
-    face["b"] = np.c_[base + 1, base + 2].ravel()
-    face["c"] = np.c_[base + 2, base + 3].ravel()
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment urbanmodel plane patches (thesis 5.4)\n"
-        f"element vertex {4 * n}\nproperty double x\nproperty double y\nproperty double z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-        f"element face {2 * n}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
+    # 4 corners per patch, 2 triangles
+    col = np.repeat(code_colours(patches["class"]), 4, axis=0)
     ply = out_dir / "patches.ply"
-    tmp = ply.with_suffix(".ply.part")
-    with open(tmp, "wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(vert.tobytes())
-        fh.write(face.tobytes())
-    os.replace(tmp, ply)
+    write_mesh_ply(
+        ply,
+        patches["rectangle"].reshape(-1, 3),
+        col,
+        rectangle_triangles(n),
+        "urbanmodel plane patches (thesis 5.4)",
+    )
     return {"patches_json": js.name, "patches_ply": ply.name}
 
 

@@ -58,38 +58,13 @@ def patch_scatter(patches: dict[str, np.ndarray]) -> np.ndarray:
     )
 
 
-def _hull_2d(uv: np.ndarray) -> np.ndarray:
-    """Indices of the convex hull of 2-D points, counter-clockwise (monotone chain)."""
-    n = uv.shape[0]
-    if n < 3:
-        return np.arange(n)
-    order = np.lexsort((uv[:, 1], uv[:, 0]))
-    p = uv[order]
-
-    def half(idx: np.ndarray) -> list[int]:
-        out: list[int] = []
-        for i in idx.tolist():
-            while len(out) >= 2:
-                a, b = p[out[-2]], p[out[-1]]
-                if (b[0] - a[0]) * (p[i][1] - a[1]) - (b[1] - a[1]) * (p[i][0] - a[0]) > 0:
-                    break
-                out.pop()
-            out.append(i)
-        return out
-
-    lower = half(np.arange(n))
-    upper = half(np.arange(n)[::-1])
-    h = lower[:-1] + upper[:-1]
-    return order[np.asarray(h, dtype=np.int64)] if h else order[:1]
-
-
 def cluster_patches(
     patches: dict[str, np.ndarray], cfg: PlanesConfig, *, seed: int
 ) -> dict[str, np.ndarray | dict[str, Any]]:
     """Cluster the job's patches into planes; returns the ``planes/`` arrays and a
     summary (``"summary"``)."""
     from workers.igmm import igmm, tls_planes
-    from workers.ransac_planes import plane_basis
+    from workers.ransac_planes import plane_outlines
 
     ids = np.asarray(patches["id"], dtype=np.int64)
     P = int(ids.size)
@@ -145,21 +120,10 @@ def cluster_patches(
     votes = np.bincount(patch_plane[sel] * 256 + cls[sel], weights=count[sel], minlength=K * 256)
     plane_class = votes.reshape(K, 256).argmax(axis=1).astype(np.uint8)
     # outlines: the convex hull of the member patches' hull vertices, in the plane
-    hptr = np.r_[0, np.cumsum(patches["hull_count"])].astype(np.int64)
-    hull_pts = np.asarray(patches["hull"], dtype=np.float64)
-    owner = np.repeat(patch_plane, np.diff(hptr))
-    order = np.argsort(owner, kind="stable")
-    owner_s = owner[order]
-    cuts = np.searchsorted(owner_s, np.arange(K + 1))
-    ub, vb = plane_basis(nrm) if K else (np.zeros((0, 3)), np.zeros((0, 3)))
-    hulls: list[np.ndarray] = []
-    for j in range(K):
-        q = hull_pts[order[cuts[j] : cuts[j + 1]]]
-        uv = np.c_[(q - cen[j]) @ ub[j], (q - cen[j]) @ vb[j]]
-        h = _hull_2d(uv)
-        hulls.append(cen[j] + uv[h, :1] * ub[j] + uv[h, 1:] * vb[j])
-    hull_count = np.array([len(h) for h in hulls], dtype=np.int64)
-    hull = np.concatenate(hulls) if hulls else np.zeros((0, 3))
+    owner = np.repeat(patch_plane, np.asarray(patches["hull_count"], dtype=np.int64))
+    ol = plane_outlines(np.asarray(patches["hull"], dtype=np.float64), owner, nrm, cen)
+    hull_count = np.diff(ol.hull_indptr).astype(np.int64)
+    hull = ol.hull
     summary: dict[str, Any] = {
         "method": cfg.method,
         "patches": P,
@@ -234,13 +198,9 @@ def planes_task(store_path: str, cfg_dict: dict[str, Any], seed: int) -> dict[st
 
 def read_planes(store: Any) -> dict[str, np.ndarray] | None:
     """The job's planes (the ``planes/`` arrays of the store), or None."""
-    import zarr
+    from .outputs import read_group
 
-    root = Path(store.path) / "planes"
-    if not (root / "zarr.json").is_file():
-        return None
-    g = zarr.open_group(str(root), mode="r")
-    return {k: np.asarray(g[k][...]) for k in g.array_keys()}  # type: ignore[index]
+    return read_group(store, "planes")
 
 
 def planes_summary(planes: dict[str, np.ndarray], summary: dict[str, Any]) -> dict[str, Any]:
@@ -377,40 +337,17 @@ def write_convergence_png(
 
 
 def _write_ply(path: Path, hull: np.ndarray, hull_count: np.ndarray) -> None:
-    """Binary PLY: each outline a triangle fan from its first vertex, one colour per plane."""
+    """Each outline a triangle fan from its first vertex, one colour per plane."""
     from .observe import id_colours
+    from .outputs import write_mesh_ply
 
     K = int(hull_count.size)
     hptr = np.r_[0, np.cumsum(hull_count)].astype(np.int64)
-    plane_of_v = np.repeat(np.arange(K), hull_count)
-    col = id_colours(plane_of_v) if K else np.zeros((0, 3), np.uint8)
-    faces = []
-    for j in range(K):
-        a, b = int(hptr[j]), int(hptr[j + 1])
-        if b - a >= 3:
-            i = np.arange(a + 1, b - 1)
-            faces.append(np.c_[np.full(i.size, a), i, i + 1])
-    f = np.concatenate(faces).astype(np.int32) if faces else np.zeros((0, 3), np.int32)
-    # double precision: UTM coordinates
-    vt = [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    v = np.empty(len(hull), dtype=vt)
-    for q, name in enumerate("xyz"):
-        v[name] = hull[:, q]
-    for q, name in enumerate(("red", "green", "blue")):
-        v[name] = col[:, q]
-    ft = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
-    fa = np.empty(len(f), dtype=ft)
-    fa["n"] = 3
-    fa["i"] = f
-    head = (
-        "ply\nformat binary_little_endian 1.0\ncomment urbanmodel planes (thesis ch. 6)\n"
-        f"element vertex {len(v)}\nproperty double x\nproperty double y\nproperty double z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-        f"element face {len(fa)}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    tmp = path.with_suffix(".ply.part")
-    with open(tmp, "wb") as fh:
-        fh.write(head.encode("ascii"))
-        fh.write(v.tobytes())
-        fh.write(fa.tobytes())
-    os.replace(tmp, path)
+    col = id_colours(np.repeat(np.arange(K), hull_count)) if K else np.zeros((0, 3), np.uint8)
+    faces = [
+        np.c_[np.full(b - a - 2, a), np.arange(a + 1, b - 1), np.arange(a + 2, b)]
+        for a, b in zip(hptr[:-1].tolist(), hptr[1:].tolist(), strict=True)
+        if b - a >= 3
+    ]
+    f = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
+    write_mesh_ply(path, hull, col, f, "urbanmodel planes (thesis ch. 6)")

@@ -69,6 +69,7 @@ import numpy as np
 from scipy.special import gammaln
 
 from .errors import ParameterError, ShapeError
+from .ransac_planes import _orient
 
 __all__ = ["IgmmParams", "IgmmResult", "igmm", "split_components", "tls_planes"]
 
@@ -248,12 +249,6 @@ class IgmmResult:
 
 
 # --------------------------------------------------------------------- planes
-def _orient(n: np.ndarray) -> np.ndarray:
-    """Flip normals to n_z >= 0 (then n_y, then n_x >= 0 on ties), like the patches."""
-    flip = (n[:, 2] < 0) | ((n[:, 2] == 0) & ((n[:, 1] < 0) | ((n[:, 1] == 0) & (n[:, 0] < 0))))
-    return np.where(flip[:, None], -n, n)
-
-
 def tls_planes(
     x: np.ndarray,
     labels: np.ndarray,
@@ -298,7 +293,7 @@ def tls_planes(
                 v = v + w * scatter[:, a, b]
             M[:, a, b] = M[:, b, a] = np.bincount(lab, weights=v, minlength=k)
     ev, vec = np.linalg.eigh(M)
-    n = _orient(vec[:, :, 0])
+    n, _ = _orient(vec[:, :, 0], np.zeros(k))  # the patches' convention: n_z >= 0
     scale = np.maximum(ev[:, 2], 1e-300)
     planar = (ev[:, 1] > 1e-12 * scale) & (ev[:, 1] > 1e-18) & (W > 0)
     n = np.where(planar[:, None], n, np.nan)
@@ -726,13 +721,13 @@ def _merge_step(
 ) -> np.ndarray:
     """Greedy merges of co-planar components that raise the collapsed posterior."""
     cos_max = math.cos(math.radians(prm.grow_angle))
+    used, lab = np.unique(lab, return_inverse=True)
+    lab = lab.astype(np.int64)
+    mom = list(_moments(x, lab, used.size, w, S, om))  # additive: merged rows are sums
     for _ in range(100):
-        used, lab = np.unique(lab, return_inverse=True)
-        lab = lab.astype(np.int64)
-        k = used.size
+        k = mom[0].size
         if k < 2:
             return lab
-        mom = _moments(x, lab, k, w, S, om)
         nrm, st2, planar = _plane_fit(*mom)
         cnt = mom[0]
         c = mom[5] / np.maximum(mom[4], 1e-300)[:, None]
@@ -780,7 +775,18 @@ def _merge_step(
                 continue
             taken[ja] = taken[jb] = True
             target[jb] = ja
-        lab = target[lab]
+        _, comp = np.unique(target, return_inverse=True)
+        comp = comp.astype(np.int64)
+        lab = comp[lab]
+        k_new = int(comp.max()) + 1
+        mom = [
+            np.stack(
+                [np.bincount(comp, weights=m[:, q], minlength=k_new) for q in range(m.shape[1])], 1
+            )
+            if m.ndim == 2
+            else np.bincount(comp, weights=m, minlength=k_new)
+            for m in mom
+        ]
     return lab
 
 

@@ -50,6 +50,7 @@ __all__ = [
     "RansacParams",
     "patch_outlines",
     "plane_basis",
+    "plane_outlines",
     "ransac_iterations",
     "ransac_planes",
 ]
@@ -687,25 +688,41 @@ def _hull_rect_kernel(
     return hull_idx[:h_total], hptr, rect, area
 
 
-def patch_outlines(xyz: np.ndarray, patches: PlanePatches) -> PatchOutlines:
-    """Convex hull and minimum-area rectangle of every patch's points, in its plane.
+def plane_outlines(
+    xyz: np.ndarray, group: np.ndarray, normal: np.ndarray, centre: np.ndarray
+) -> PatchOutlines:
+    """Convex hull and minimum-area rectangle of each group of points in its plane.
 
-    ``xyz`` are the points given to :func:`ransac_planes` (``patches.point_patch``
-    says which belong to which patch); they are projected onto the patch's plane.
+    Parameters
+    ----------
+    xyz : (n, 3) float
+    group : (n,) int
+        The group of each point, 0..P-1 (-1: none).
+    normal, centre : (P, 3) float
+        Each group's plane: the points are projected onto it.
     """
-    P = patches.n_patches
-    pp = patches.point_patch
-    pts = np.flatnonzero(pp >= 0)
-    pid = pp[pts]
-    u, v = plane_basis(patches.normal) if P else (np.zeros((0, 3)), np.zeros((0, 3)))
-    rel = np.asarray(xyz, dtype=np.float64)[pts] - patches.centroid[pid]
+    P = int(normal.shape[0])
+    g = np.asarray(group, dtype=np.int64)
+    pts = np.flatnonzero(g >= 0)
+    pid = g[pts]
+    u, v = plane_basis(normal) if P else (np.zeros((0, 3)), np.zeros((0, 3)))
+    rel = np.asarray(xyz, dtype=np.float64)[pts] - centre[pid]
     uv = np.c_[(rel * u[pid]).sum(axis=1), (rel * v[pid]).sum(axis=1)]
     o = np.lexsort((uv[:, 1], uv[:, 0], pid))
     uv = np.ascontiguousarray(uv[o])
     indptr = np.r_[0, np.cumsum(np.bincount(pid, minlength=P))].astype(np.int64)
     hidx, hptr, rect, area = _hull_rect_kernel(uv, indptr)
     owner = np.repeat(np.arange(P), np.diff(hptr))
-    c = patches.centroid
+    c = centre
     hull = c[owner] + uv[hidx, :1] * u[owner] + uv[hidx, 1:] * v[owner]
     r3 = c[:, None, :] + rect[:, :, :1] * u[:, None, :] + rect[:, :, 1:] * v[:, None, :]
     return PatchOutlines(r3, hptr, hull, area)
+
+
+def patch_outlines(xyz: np.ndarray, patches: PlanePatches) -> PatchOutlines:
+    """Convex hull and minimum-area rectangle of every patch's points, in its plane.
+
+    ``xyz`` are the points given to :func:`ransac_planes` (``patches.point_patch``
+    says which belong to which patch); they are projected onto the patch's plane.
+    """
+    return plane_outlines(xyz, patches.point_patch, patches.normal, patches.centroid)
