@@ -23,15 +23,18 @@ scaled conjugate gradients). Two likelihoods are available:
   propagation (the Bethe approximation): the gradient is the data's feature
   counts minus the BP marginals' expected counts.
 
-Inference (eq 5-11): loopy belief propagation in the log domain, vectorised
-over directed edges, with damping; marginals are the node beliefs.
+Inference (eq 5-11): loopy belief propagation in the log domain, all
+messages updated at once per sweep (a compiled loop over the directed edges,
+numba), with damping; marginals are the node beliefs.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -218,6 +221,79 @@ def _is_forest(n: int, edges: np.ndarray) -> bool:
     return edges.shape[0] == n - k
 
 
+@numba.njit(cache=True, nogil=True)
+def _bp_sweeps(
+    phi: np.ndarray,
+    edges: np.ndarray,
+    psi: np.ndarray,
+    iterations: int,
+    damping: float,
+    tol: float,
+) -> tuple[np.ndarray, int]:  # pragma: no cover (compiled)
+    """The sweeps of :func:`loopy_bp`: log messages (2E, C) and the sweeps run.
+
+    Directed edge d < E goes edges[d, 0] -> edges[d, 1] and d + E the other way;
+    psi[e, a, b] is the edge potential (scaled to max 1) for label a at
+    edges[e, 0] and b at edges[e, 1]. Each sweep, for every directed edge: the
+    cavity belief at its source without its target's message, times psi, summed
+    over the source's label, normalised, in logs, damped; the sweeps stop when
+    no message moves by ``tol``.
+    """
+    n, C = phi.shape
+    E = edges.shape[0]
+    msg = np.zeros((2 * E, C))
+    new = np.zeros((2 * E, C))
+    inc = np.zeros((n, C))
+    cav = np.empty(C)
+    out = np.empty(C)
+    sweeps = 0
+    for it in range(iterations):
+        sweeps = it + 1
+        inc[:, :] = 0.0
+        for k in range(E):
+            i = edges[k, 0]
+            j = edges[k, 1]
+            for c in range(C):
+                inc[j, c] += msg[k, c]
+                inc[i, c] += msg[k + E, c]
+        delta = 0.0
+        for d in range(2 * E):
+            k = d if d < E else d - E
+            fwd = d < E
+            s = edges[k, 0] if fwd else edges[k, 1]
+            r = d + E if fwd else d - E
+            mx = -np.inf
+            for a in range(C):
+                v = phi[s, a] + inc[s, a] - msg[r, a]
+                cav[a] = v
+                if v > mx:
+                    mx = v
+            for a in range(C):
+                cav[a] = math.exp(cav[a] - mx)
+            tot = 0.0
+            for b in range(C):
+                v = 0.0
+                if fwd:
+                    for a in range(C):
+                        v += cav[a] * psi[k, a, b]
+                else:
+                    for a in range(C):
+                        v += cav[a] * psi[k, b, a]
+                out[b] = v
+                tot += v
+            for b in range(C):
+                v = math.log(max(out[b] / tot, 1e-300))
+                v = damping * msg[d, b] + (1.0 - damping) * v
+                dv = abs(v - msg[d, b])
+                if dv > delta:
+                    delta = dv
+                new[d, b] = v
+        msg, new = new, msg
+        if delta < tol:
+            break
+    return msg, sweeps
+
+
 def loopy_bp(
     node_log: np.ndarray,
     edges: np.ndarray,
@@ -226,8 +302,12 @@ def loopy_bp(
     iterations: int = 30,
     damping: float = 0.5,
     tol: float = 1e-4,
+    edge_beliefs: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Sum-product loopy belief propagation in the log domain (eq 5-11).
+
+    All messages are updated at once from the previous sweep's (a parallel
+    schedule), in a compiled loop over the directed edges (:func:`_bp_sweeps`).
 
     Parameters
     ----------
@@ -239,13 +319,16 @@ def loopy_bp(
         and b at edges[e, 1].
     iterations, damping, tol
         See :class:`CRFParams`.
+    edge_beliefs : bool, default True
+        Also compute the pairwise marginals (training needs them, inference
+        does not).
 
     Returns
     -------
     beliefs : (n, C) float64
         Node marginals (rows sum to 1).
     edge_beliefs : (E, C, C) float64
-        Pairwise marginals.
+        Pairwise marginals; (0, C, C) when ``edge_beliefs`` is False.
     sweeps : int
         Sweeps run (``iterations`` when it did not converge).
     """
@@ -254,44 +337,28 @@ def loopy_bp(
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     th = np.asarray(edge_log, dtype=np.float64).reshape(e.shape[0], C, C)
     E = e.shape[0]
-    src = np.r_[e[:, 0], e[:, 1]]  # directed edges: 0..E-1 are i->j, E..2E-1 are j->i
-    dst = np.r_[e[:, 1], e[:, 0]]
-    # the messages are computed in the probability domain: exp(theta - its max per
-    # edge) once, then per sweep one exp, one batched matrix product and one log
+    # directed edges: 0..E-1 are i->j, E..2E-1 are j->i. The messages are computed in
+    # the probability domain: exp(theta - its max per edge) once, then per sweep and
+    # directed edge C exps, a C x C product and C logs
     th_max = th.reshape(E, -1).max(axis=1) if E else np.zeros(0)
     psi = np.exp(th - th_max[:, None, None])
-    psi_d = np.concatenate([psi, psi.transpose(0, 2, 1)])  # [d, label at src, label at dst]
-    rev = np.r_[np.arange(E, 2 * E), np.arange(E)]
-    msg = np.zeros((2 * E, C))
-
-    def incoming(m: np.ndarray) -> np.ndarray:
-        out = np.empty((n, C))
-        for c in range(C):
-            out[:, c] = np.bincount(dst, weights=m[:, c], minlength=n)
-        return out
-
     if E and _is_forest(n, e):
         # on a tree, BP without damping is exact after (diameter + 1) sweeps; the
         # damping that loopy graphs need would only slow it down (the local model's
         # graphs are stars: 3 sweeps instead of about 15)
         damping = 0.0
-    sweeps = 0
-    for sweeps in range(1, iterations + 1):  # noqa: B007 (the count is returned)
-        cav = (phi + incoming(msg))[src] - msg[rev]  # belief at src without dst's message
-        cav -= cav.max(axis=1, keepdims=True)
-        new = np.einsum("da,dab->db", np.exp(cav), psi_d)
-        new /= new.sum(axis=1, keepdims=True)
-        new = np.log(np.maximum(new, 1e-300))
-        new = damping * msg + (1.0 - damping) * new
-        delta = float(np.abs(new - msg).max()) if new.size else 0.0
-        msg = new
-        if delta < tol:
-            break
-    inc = incoming(msg)
+    msg, sweeps = _bp_sweeps(
+        np.ascontiguousarray(phi), np.ascontiguousarray(e), psi, int(iterations),
+        float(damping), float(tol),
+    )  # fmt: skip
+    dst = np.r_[e[:, 1], e[:, 0]]
+    inc = np.empty((n, C))
+    for c in range(C):
+        inc[:, c] = np.bincount(dst, weights=msg[:, c], minlength=n)
     lb = phi + inc
     lb -= _lse(lb, axis=1)[:, None]
     b = np.exp(lb)
-    if E:
+    if E and edge_beliefs:
         ci = (phi + inc)[e[:, 0]] - msg[E:]  # i without j's message (j->i is E + e)
         cj = (phi + inc)[e[:, 1]] - msg[:E]
         le = th + ci[:, :, None] + cj[:, None, :]
@@ -328,8 +395,9 @@ def crf_marginals(
     if e.shape[0] == 0 or w.edge.shape[2] == 0:
         return np.exp(node - _lse(node, axis=1)[:, None])
     b, _, _ = loopy_bp(
-        node, e, th, iterations=prm.bp_iterations, damping=prm.bp_damping, tol=prm.bp_tol
-    )
+        node, e, th, iterations=prm.bp_iterations, damping=prm.bp_damping, tol=prm.bp_tol,
+        edge_beliefs=False,
+    )  # fmt: skip
     return b
 
 

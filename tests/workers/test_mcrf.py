@@ -25,6 +25,56 @@ def _brute_marginals(phi, edges, th):
     return np.array([P.sum(axis=tuple(j for j in range(n) if j != i)) for i in range(n)])
 
 
+def _reference_bp(phi, edges, th, iterations, damping, tol):
+    """Parallel-schedule log-domain BP written plainly with numpy (the compiled sweeps'
+    reference): node beliefs and sweeps."""
+    n, C = phi.shape
+    E = edges.shape[0]
+    src, dst = np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]]
+    rev = np.r_[np.arange(E, 2 * E), np.arange(E)]
+    pot = np.concatenate([th, th.transpose(0, 2, 1)])
+    msg = np.zeros((2 * E, C))
+    sweeps = 0
+    for sweeps in range(1, iterations + 1):  # noqa: B007
+        inc = np.zeros((n, C))
+        np.add.at(inc, dst, msg)
+        cav = (phi + inc)[src] - msg[rev]
+        lm = cav[:, :, None] + pot
+        new = np.log(np.exp(lm - lm.max(axis=(1, 2), keepdims=True)).sum(axis=1))
+        new -= np.log(np.exp(new).sum(axis=1, keepdims=True))
+        new = damping * msg + (1 - damping) * new
+        delta = np.abs(new - msg).max()
+        msg = new
+        if delta < tol:
+            break
+    inc = np.zeros((n, C))
+    np.add.at(inc, dst, msg)
+    b = np.exp(phi + inc - (phi + inc).max(axis=1, keepdims=True))
+    return b / b.sum(axis=1, keepdims=True), sweeps
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(3, 40), st.integers(2, 5), st.floats(0.0, 0.9), st.integers(0, 2**31))
+def test_bp_sweeps_match_the_plain_numpy_schedule(n, C, damping, seed):
+    """The compiled sweeps give the messages of the plain numpy parallel schedule on
+    loopy graphs (same beliefs, same number of sweeps)."""
+    rng = np.random.default_rng(seed)
+    e = np.unique(np.sort(rng.integers(0, n, (2 * n, 2)), axis=1), axis=0)
+    e = e[e[:, 0] != e[:, 1]]
+    phi = rng.normal(size=(n, C))
+    th = rng.normal(size=(e.shape[0], C, C))
+    if M._is_forest(n, e):
+        damping = 0.0  # loopy_bp drops the damping on forests
+    b, _, sweeps = M.loopy_bp(phi, e, th, iterations=40, damping=damping, tol=1e-6)
+    ref, ref_sweeps = _reference_bp(phi, e, th, 40, damping, 1e-6)
+    assert sweeps == ref_sweeps
+    np.testing.assert_allclose(b, ref, atol=1e-9)
+    b2, be2, _ = M.loopy_bp(phi, e, th, iterations=40, damping=damping, tol=1e-6,
+                            edge_beliefs=False)  # fmt: skip
+    np.testing.assert_array_equal(b2, b)
+    assert be2.shape == (0, C, C)
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(2, 6), st.integers(2, 3), st.integers(0, 2**31))
 def test_bp_is_exact_on_trees(n, C, seed):
