@@ -19,7 +19,10 @@ cells (``GROUND_CELL``).
 
 Models are files (``.npz``, no pickle) holding the weights of all sub-models
 (regional CRF, its logistic regression without edges, local CRF), their
-feature standardisation, and a JSON document: version, class map, feature
+feature standardisation and the range each feature had in training (inputs
+are clipped to it before the potentials: nothing is extrapolated beyond what
+the training scans showed; models written before it was kept do not clip),
+and a JSON document: version, class map, feature
 names, the parameters and the config sections that produced the features, and
 what it was trained on. ``[mcrf] model`` picks the sub-models used at inference,
 so the baselines need no other training.
@@ -55,6 +58,7 @@ from workers.mcrf import (
     edge_features,
     expand_bins,
     fit_bins,
+    fit_bounds,
     fit_crf,
     fit_standardiser,
     knn_edges,
@@ -93,6 +97,9 @@ class SubModel:
     mean: np.ndarray
     std: np.ndarray
     bins: np.ndarray  # (D, b): quantile bin edges of the standardised features (b = 0: none)
+    # (lo, hi) (D,) each: the training range of each feature, inputs are clipped to it
+    # (standardise); None in models written before it was kept (no clipping)
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
@@ -147,6 +154,8 @@ def save_model(path: str | os.PathLike[str], model: ClassifierModel) -> Path:
         arrays[f"{name}_mean"] = sm.mean
         arrays[f"{name}_std"] = sm.std
         arrays[f"{name}_bins"] = sm.bins
+        if sm.bounds is not None:
+            arrays[f"{name}_lo"], arrays[f"{name}_hi"] = sm.bounds
     tmp = p.with_name(p.name + ".part.npz")
     np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
     os.replace(tmp, p)
@@ -185,6 +194,14 @@ def _load_cached(path: str, _mtime: int) -> ClassifierModel:
             np.asarray(arrays[f"{name}_mean"], dtype=np.float64),
             np.asarray(arrays[f"{name}_std"], dtype=np.float64),
             np.asarray(arrays[f"{name}_bins"], dtype=np.float64),
+            (
+                (
+                    np.asarray(arrays[f"{name}_lo"], dtype=np.float64),
+                    np.asarray(arrays[f"{name}_hi"], dtype=np.float64),
+                )
+                if f"{name}_lo" in arrays
+                else None
+            ),
         )
 
     return ClassifierModel(
@@ -403,7 +420,7 @@ def feature_names(colour: bool, params: MCRFParams | None = None) -> tuple[list[
 
 
 def _marginals(sm: SubModel, x: np.ndarray, edges: np.ndarray, crf: CRFParams) -> np.ndarray:
-    z = standardise(x, sm.mean, sm.std)
+    z = standardise(x, sm.mean, sm.std, sm.bounds)
     if sm.weights.edge.shape[2] == 0:
         edges = edges[:0]
     # node potentials on the binned features, edge features on the standardised ones
@@ -588,7 +605,7 @@ def fit_model(
             expand_bins(z, bins), y, e, edge_features(z, e), C, params=params.crf,
             with_edges=edges,
         )  # fmt: skip
-        return SubModel(w, mean, std, bins)
+        return SubModel(w, mean, std, bins, fit_bounds(x))
 
     regional = one(xr, yr, er, True)
     regional_lr = one(xr, yr, er, False)

@@ -42,6 +42,7 @@ __all__ = [
     "CRFWeights",
     "crf_marginals",
     "edge_features",
+    "fit_bounds",
     "fit_crf",
     "knn_edges",
     "loopy_bp",
@@ -671,10 +672,36 @@ def expand_bins(z: np.ndarray, bins: np.ndarray) -> np.ndarray:
     return out
 
 
-def standardise(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
-    """(x - mean) / std, finite (features the training never saw vary become 0)."""
-    z = (np.asarray(x, dtype=np.float64) - mean) / std
+def standardise(
+    x: np.ndarray,
+    mean: np.ndarray,
+    std: np.ndarray,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """(x - mean) / std, finite (features the training never saw vary become 0).
+
+    With ``bounds`` (:func:`fit_bounds`), each feature is first clipped to the
+    range it had in training: the linear term of the node potentials (eq 5-9)
+    and the edge features then never extrapolate beyond what the training
+    data showed (a facade twice as tall as any in training would otherwise
+    take its height's weight twice over: the wires' side of it).
+    """
+    xx = np.asarray(x, dtype=np.float64)
+    if bounds is not None:
+        xx = np.clip(xx, bounds[0], bounds[1])
+    z = (xx - mean) / std
     return np.where(np.isfinite(z), z, 0.0)
+
+
+def fit_bounds(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature minimum and maximum of the training features ``x`` (n, D), for
+    :func:`standardise`; (-inf, +inf) for a feature when ``x`` has no rows."""
+    X = np.asarray(x, dtype=np.float64)
+    if X.ndim != 2:
+        raise ShapeError(f"features must be 2-D (n, D), got {X.shape}")
+    if X.shape[0] == 0:
+        return np.full(X.shape[1], -np.inf), np.full(X.shape[1], np.inf)
+    return X.min(axis=0), X.max(axis=0)
 
 
 def fit_standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -228,6 +228,9 @@ def test_model_file_round_trip_without_pickle(colour_model, tmp_path):
             np.testing.assert_array_equal(a.weights.edge, b.weights.edge, err_msg=name)
             np.testing.assert_array_equal(a.mean, b.mean, err_msg=name)
             np.testing.assert_array_equal(a.std, b.std, err_msg=name)
+            assert a.bounds is not None and b.bounds is not None, name
+            for u, v in zip(a.bounds, b.bounds, strict=True):
+                np.testing.assert_array_equal(u, v, err_msg=name)
     # the logistic regression has no edge weights; the CRFs do
     assert model.regional_lr.weights.edge.shape[2] == 0
     assert model.regional.weights.edge.shape[2] > 0 and model.local.weights.edge.shape[2] > 0
@@ -250,6 +253,32 @@ def test_a_model_without_the_point_crf_says_to_retrain(colour_model, scenes, tmp
             m.with_model("point"), np.zeros((3, 3)), None, nrgb=None,  # type: ignore[arg-type]
             rng=np.random.default_rng(0), where="block 7",
         )  # fmt: skip
+
+
+def test_a_model_without_feature_bounds_loads_and_does_not_clip(colour_model, tmp_path):
+    from dataclasses import replace
+
+    from pipeline.classifier import _marginals
+
+    _, model = colour_model
+    old = load_model(
+        save_model(
+            tmp_path / "old.npz",
+            replace(model, regional_lr=replace(model.regional_lr, bounds=None)),
+        )
+    )
+    assert old.regional_lr.bounds is None and old.regional.bounds is not None
+    sm = model.regional_lr
+    assert sm.bounds is not None
+    # a node far outside the training range: clipped, it scores as the range's edge
+    x = np.vstack([sm.bounds[1] + 100.0 * sm.std, sm.bounds[1]])
+    crf = model.params.crf
+    none = np.zeros((0, 2), np.int64)
+    p = _marginals(sm, x, none, crf)
+    np.testing.assert_allclose(p[0], p[1])
+    q = _marginals(old.regional_lr, x, none, crf)
+    assert not np.allclose(q[0], q[1])
+    np.testing.assert_allclose(q[1], p[1])
 
 
 def test_point_graph_inputs_hand_built():

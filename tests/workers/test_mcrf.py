@@ -236,3 +236,25 @@ def test_binned_marginals_gather_the_same_scores_as_the_one_hot_matrix():
     np.testing.assert_allclose(g, a, rtol=1e-9, atol=1e-12)
     with pytest.raises(ShapeError, match="do not fit"):
         M.crf_marginals(w, z[:, :2], e, M.edge_features(z[:, :2], e), prm, bins=b[:2])
+
+
+def test_standardise_clips_to_the_training_range():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(200, 3)) * [1.0, 5.0, 0.0]  # the last feature never varies
+    mean, std = M.fit_standardiser(x)
+    lo, hi = M.fit_bounds(x)
+    np.testing.assert_array_equal(lo, x.min(axis=0))
+    np.testing.assert_array_equal(hi, x.max(axis=0))
+    # inside the range: the plain standardisation
+    np.testing.assert_array_equal(
+        M.standardise(x, mean, std, (lo, hi)), M.standardise(x, mean, std)
+    )
+    far = np.array([[100.0, -100.0, 3.0]])
+    z = M.standardise(far, mean, std, (lo, hi))
+    np.testing.assert_allclose(z[0, :2], [(hi[0] - mean[0]) / std[0], (lo[1] - mean[1]) / std[1]])
+    assert z[0, 2] == 0.0  # a constant feature stays 0
+    # no training rows: no bounds
+    lo0, hi0 = M.fit_bounds(np.zeros((0, 2)))
+    assert np.isneginf(lo0).all() and np.isposinf(hi0).all()
+    with pytest.raises(ShapeError):
+        M.fit_bounds(np.zeros(3))
