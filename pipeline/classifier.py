@@ -247,9 +247,12 @@ def _context(
     p: np.ndarray, at: np.ndarray, params: MCRFParams, near: np.ndarray | None = None
 ) -> tuple[np.ndarray, list[str]]:
     """The context features (multi-scale eigen, vertical columns) of the points ``at``."""
-    if not params.scales and not params.column_cells:
+    if not (params.scales or params.column_cells or params.slab_cells):
         return np.zeros((at.size, 0), np.float32), []
-    return context_features(p, at, scales=params.scales, cells=params.column_cells, near=near)
+    return context_features(
+        p, at, scales=params.scales, cells=params.column_cells, near=near,
+        slab_cells=params.slab_cells, slab_heights=params.slab_heights,
+    )  # fmt: skip
 
 
 def _with_context(

@@ -558,6 +558,13 @@ class MCRFConfig(_Section):
     bp_iterations : int, 1..1000, default 15
         Loopy BP sweeps, in training and inference.
     bp_damping : float, [0, 1), default 0.5
+    slab_cells : list of float, metres > 0, default [] (none)
+        Cell sizes of the slab features (the z spread of the points of a
+        node's column cell within ``slab_heights`` of it and their share off
+        its level, :func:`workers.features.slab_features`); opt-in: on Oakland
+        they lift the test mIoU but not the validation one.
+    slab_heights : list of float, metres > 0, default [1.0]
+        Half-heights of the slabs.
     """
 
     SECTION = "mcrf"
@@ -575,6 +582,8 @@ class MCRFConfig(_Section):
     max_iter: int = 60
     bp_iterations: int = 15
     bp_damping: float = 0.5
+    slab_cells: tuple[float, ...] = ()
+    slab_heights: tuple[float, ...] = (1.0,)
 
     def __post_init__(self) -> None:
         from workers.errors import ParameterError
@@ -601,6 +610,8 @@ class MCRFConfig(_Section):
             scales=tuple(self.scales),
             column_cells=tuple(float(c) for c in self.column_cells),
             bins=self.bins,
+            slab_cells=tuple(float(c) for c in self.slab_cells),
+            slab_heights=tuple(float(c) for c in self.slab_heights),
             crf=CRFParams(
                 prior_sigma=self.prior_sigma,
                 training=self.training,

@@ -284,6 +284,59 @@ def _column_extremes(xyz: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarr
     return zmax[inv], zmin[inv]
 
 
+SLAB_LEVEL = 0.15  # metres: the points of a slab within this height of the point are "its level"
+
+
+def slab_features(
+    xyz: np.ndarray, query: np.ndarray, cell: float, half_height: float
+) -> np.ndarray:
+    """Metric vertical context: the points of a query point's xy column cell within
+    ``half_height`` of its z (its slab).
+
+    Unlike k-NN regions these do not depend on how densely a surface is scanned:
+    a wire's slab holds the wire alone (its points at one level), a tall facade's
+    the scan lines above and below the point, however far apart they are.
+
+    Parameters
+    ----------
+    xyz : (n, 3) float array
+    query : (m,) int array, indices into ``xyz``
+    cell : float, > 0 m
+        Side of the square xy cells (the grid of :func:`_column_extremes`).
+    half_height : float, > 0 m
+
+    Returns
+    -------
+    (m, 2) float64: the standard deviation of the slab's z (m) and the share of
+    its points more than ``SLAB_LEVEL`` above or below the point (the point
+    included in both). Not its point count, which grows with the scan density
+    as k-NN radii shrink with it.
+    """
+    p = np.asarray(xyz, dtype=np.float64)
+    q = np.asarray(query, dtype=np.int64)
+    if q.size == 0:
+        return np.zeros((0, 2))
+    c = np.floor((p[:, :2] - p[:, :2].min(axis=0)) / cell).astype(np.int64)
+    key = c[:, 0] * (int(c[:, 1].max()) + 1) + c[:, 1]
+    z = p[:, 2] - p[:, 2].min()
+    span = float(z.max()) + 2.0 * half_height + 1.0  # one cell's z interval, with a gap
+    v = key * span + z  # sorted: cell by cell, z within a cell
+    vs = np.sort(v)
+    zs = vs - np.floor(vs / span) * span
+    cs1 = np.r_[0.0, np.cumsum(zs)]
+    cs2 = np.r_[0.0, np.cumsum(zs * zs)]
+    vq = v[q]
+    lo = np.searchsorted(vs, vq - half_height, "left")
+    hi = np.searchsorted(vs, vq + half_height, "right")
+    n = np.maximum(hi - lo, 1)
+    mean = (cs1[hi] - cs1[lo]) / n
+    var = np.maximum((cs2[hi] - cs2[lo]) / n - mean * mean, 0.0)
+    lev = np.searchsorted(vs, vq + SLAB_LEVEL, "right") - np.searchsorted(
+        vs, vq - SLAB_LEVEL, "left"
+    )
+    return np.c_[np.sqrt(var), 1.0 - lev / n]
+
+
 def context_features(
     xyz: np.ndarray,
     query: np.ndarray,
@@ -291,6 +344,8 @@ def context_features(
     scales: tuple[int, ...] = (10, 30, 80),
     cells: tuple[float, ...] = (0.5, 1.5),
     near: np.ndarray | None = None,
+    slab_cells: tuple[float, ...] = (),
+    slab_heights: tuple[float, ...] = (1.0,),
 ) -> tuple[np.ndarray, list[str]]:
     """Multi-scale eigen-features and vertical-column features at query points.
 
@@ -309,7 +364,10 @@ def context_features(
       training scans' walls may all be low;
     * per cell size of ``cells`` (metres, square xy cells of the block): the
       column's z range, the height of the column's top above the point and of
-      the point above the column's bottom, e.g. ``zrange_c1.5``.
+      the point above the column's bottom, e.g. ``zrange_c1.5``;
+    * per cell size of ``slab_cells`` and half-height of ``slab_heights``: the
+      z spread of the point's slab and the share of it off the point's level
+      (:func:`slab_features`), e.g. ``slabz_c0.5_h1``, ``slaboff_c0.5_h1``.
 
     Parameters
     ----------
@@ -323,6 +381,8 @@ def context_features(
         Each query point's K nearest points, nearest first (itself included),
         K >= min(max(scales), n), when the caller has them (one k-NN query
         shared with other features); default: queried here.
+    slab_cells : tuple of float, each > 0 m, default () (none)
+    slab_heights : tuple of float, each > 0 m, default (1.0,)
 
     Returns
     -------
@@ -339,9 +399,14 @@ def context_features(
     for k in scales:
         if int(k) != k or not 3 <= k <= 256:
             raise ParameterError(f"scales: k={k!r} must be an integer in 3..256")
-    for c in cells:
-        if not (np.isfinite(c) and c > 0):
-            raise ParameterError(f"cells: {c!r} must be a finite number of metres > 0")
+    for name, vals in (
+        ("cells", cells),
+        ("slab_cells", slab_cells),
+        ("slab_heights", slab_heights),
+    ):
+        for c in vals:
+            if not (np.isfinite(c) and c > 0):
+                raise ParameterError(f"{name}: {c!r} must be a finite number of metres > 0")
     names: list[str] = []
     for k in scales:
         names += [
@@ -349,6 +414,9 @@ def context_features(
         ]
     for c in cells:
         names += [f"{n}_c{c:g}" for n in ("zrange", "zabove", "zbelow")]
+    for c in slab_cells:
+        for h in slab_heights:
+            names += [f"{n}_c{c:g}_h{h:g}" for n in ("slabz", "slaboff")]
     out = np.zeros((q.size, len(names)), dtype=np.float32)
     if q.size == 0 or p.shape[0] == 0:
         return out, names
@@ -388,6 +456,10 @@ def context_features(
         out[:, j + 1] = zmax[q] - z
         out[:, j + 2] = z - zmin[q]
         j += 3
+    for c in slab_cells:
+        for h in slab_heights:
+            out[:, j : j + 2] = slab_features(p, q, float(c), float(h))
+            j += 2
     np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
     return out, names
 

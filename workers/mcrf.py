@@ -528,6 +528,12 @@ class MCRFParams:
         Quantile bins per feature in the node potentials (:func:`expand_bins`);
         0 = the linear model of eq 5-9 alone.
     crf : CRFParams
+    slab_cells : tuple of float, metres > 0, default ()
+        Cell sizes of the slab features (:func:`workers.features.slab_features`:
+        the z spread of the points of the point's column cell within a height
+        of it, and their share off its level); () = none.
+    slab_heights : tuple of float, metres > 0, default (1.0,)
+        Half-heights of the slabs (one feature pair per cell and height).
     """
 
     model: str = "mcrf"
@@ -537,6 +543,8 @@ class MCRFParams:
     column_cells: tuple[float, ...] = (0.5, 1.5)
     bins: int = 8
     crf: CRFParams = CRFParams()
+    slab_cells: tuple[float, ...] = ()
+    slab_heights: tuple[float, ...] = (1.0,)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -549,18 +557,23 @@ class MCRFParams:
             raise ParameterError("bins=1 is not valid: 0 (no bins) or 2..64")
         object.__setattr__(self, "scales", tuple(self.scales))
         object.__setattr__(self, "column_cells", tuple(self.column_cells))
+        object.__setattr__(self, "slab_cells", tuple(self.slab_cells))
+        object.__setattr__(self, "slab_heights", tuple(self.slab_heights))
         for k in self.scales:
             if isinstance(k, bool) or int(k) != k or not 3 <= k <= 256:
                 raise ParameterError(f"scales: {k!r} must be an integer in 3..256")
-        for c in self.column_cells:
-            if isinstance(c, bool) or not (np.isfinite(c) and c > 0):
-                raise ParameterError(f"column_cells: {c!r} must be a number of metres > 0")
+        for name in ("column_cells", "slab_cells", "slab_heights"):
+            for c in getattr(self, name):
+                if isinstance(c, bool) or not (np.isfinite(c) and c > 0):
+                    raise ParameterError(f"{name}: {c!r} must be a number of metres > 0")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["crf"] = self.crf.to_dict()
         d["scales"] = list(self.scales)
         d["column_cells"] = list(self.column_cells)
+        for k in ("slab_cells", "slab_heights"):
+            d[k] = list(getattr(self, k))
         return d
 
     @classmethod

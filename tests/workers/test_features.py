@@ -198,3 +198,29 @@ def test_context_features_with_given_neighbours_match_their_own_query():
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
     with pytest.raises(ShapeError, match="near must have shape"):
         context_features(xyz, q, scales=(10, 40), near=near[:, :20])
+
+
+def test_slab_features_hand_built():
+    from workers.features import SLAB_LEVEL, context_features, slab_features
+
+    # a wire (one level) and a facade of scan lines 0.3 m apart, in separate 1 m cells
+    wire = np.c_[np.linspace(0.05, 0.95, 30), np.full(30, 0.5), np.full(30, 6.0)]
+    zs = 5.0 + 0.3 * np.arange(8)  # 5.0 .. 7.1
+    lines = np.c_[np.tile(np.linspace(3.05, 3.95, 10), 8), np.full(80, 0.5), np.repeat(zs, 10)]
+    ground = np.c_[np.linspace(0.05, 3.95, 40), np.full(40, 0.5), np.zeros(40)]
+    xyz = np.r_[wire, lines, ground]
+    q = np.array([5, 30 + 3 * 10 + 4])  # a wire point; a point of the line at z = 5.9
+    f = slab_features(xyz, q, 1.0, 1.0)
+    assert f.shape == (2, 2)
+    np.testing.assert_allclose(f[0], [0.0, 0.0], atol=1e-9)  # the wire alone, one level
+    inside = zs[np.abs(zs - 5.9) <= 1.0]  # 5.0 .. 6.8 (the ground is 5.9 m below)
+    np.testing.assert_allclose(f[1, 0], inside.std(), atol=1e-9)
+    np.testing.assert_allclose(f[1, 1], 1 - np.mean(np.abs(inside - 5.9) <= SLAB_LEVEL))
+    assert slab_features(xyz, np.zeros(0, np.int64), 1.0, 1.0).shape == (0, 2)
+    x, names = context_features(
+        xyz, q, scales=(), cells=(), slab_cells=(1.0,), slab_heights=(1.0,)
+    )
+    assert names == ["slabz_c1_h1", "slaboff_c1_h1"]
+    np.testing.assert_allclose(x, f, atol=1e-6)
+    with pytest.raises(ParameterError):
+        context_features(xyz, q, slab_cells=(0.0,))
