@@ -45,6 +45,7 @@ __all__ = [
     "CRFWeights",
     "crf_marginals",
     "edge_features",
+    "fit_bounds",
     "fit_crf",
     "knn_edges",
     "loopy_bp",
@@ -595,6 +596,12 @@ class MCRFParams:
         Quantile bins per feature in the node potentials (:func:`expand_bins`);
         0 = the linear model of eq 5-9 alone.
     crf : CRFParams
+    slab_cells : tuple of float, metres > 0, default ()
+        Cell sizes of the slab features (:func:`workers.features.slab_features`:
+        the z spread of the points of the point's column cell within a height
+        of it, and their share off its level); () = none.
+    slab_heights : tuple of float, metres > 0, default (1.0,)
+        Half-heights of the slabs (one feature pair per cell and height).
     """
 
     model: str = "mcrf"
@@ -604,6 +611,8 @@ class MCRFParams:
     column_cells: tuple[float, ...] = (0.5, 1.5)
     bins: int = 8
     crf: CRFParams = CRFParams()
+    slab_cells: tuple[float, ...] = ()
+    slab_heights: tuple[float, ...] = (1.0,)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -616,18 +625,23 @@ class MCRFParams:
             raise ParameterError("bins=1 is not valid: 0 (no bins) or 2..64")
         object.__setattr__(self, "scales", tuple(self.scales))
         object.__setattr__(self, "column_cells", tuple(self.column_cells))
+        object.__setattr__(self, "slab_cells", tuple(self.slab_cells))
+        object.__setattr__(self, "slab_heights", tuple(self.slab_heights))
         for k in self.scales:
             if isinstance(k, bool) or int(k) != k or not 3 <= k <= 256:
                 raise ParameterError(f"scales: {k!r} must be an integer in 3..256")
-        for c in self.column_cells:
-            if isinstance(c, bool) or not (np.isfinite(c) and c > 0):
-                raise ParameterError(f"column_cells: {c!r} must be a number of metres > 0")
+        for name in ("column_cells", "slab_cells", "slab_heights"):
+            for c in getattr(self, name):
+                if isinstance(c, bool) or not (np.isfinite(c) and c > 0):
+                    raise ParameterError(f"{name}: {c!r} must be a number of metres > 0")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["crf"] = self.crf.to_dict()
         d["scales"] = list(self.scales)
         d["column_cells"] = list(self.column_cells)
+        for k in ("slab_cells", "slab_heights"):
+            d[k] = list(getattr(self, k))
         return d
 
     @classmethod
@@ -739,10 +753,36 @@ def expand_bins(z: np.ndarray, bins: np.ndarray) -> np.ndarray:
     return out
 
 
-def standardise(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
-    """(x - mean) / std, finite (features the training never saw vary become 0)."""
-    z = (np.asarray(x, dtype=np.float64) - mean) / std
+def standardise(
+    x: np.ndarray,
+    mean: np.ndarray,
+    std: np.ndarray,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """(x - mean) / std, finite (features the training never saw vary become 0).
+
+    With ``bounds`` (:func:`fit_bounds`), each feature is first clipped to the
+    range it had in training: the linear term of the node potentials (eq 5-9)
+    and the edge features then never extrapolate beyond what the training
+    data showed (a facade twice as tall as any in training would otherwise
+    take its height's weight twice over: the wires' side of it).
+    """
+    xx = np.asarray(x, dtype=np.float64)
+    if bounds is not None:
+        xx = np.clip(xx, bounds[0], bounds[1])
+    z = (xx - mean) / std
     return np.where(np.isfinite(z), z, 0.0)
+
+
+def fit_bounds(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature minimum and maximum of the training features ``x`` (n, D), for
+    :func:`standardise`; (-inf, +inf) for a feature when ``x`` has no rows."""
+    X = np.asarray(x, dtype=np.float64)
+    if X.ndim != 2:
+        raise ShapeError(f"features must be 2-D (n, D), got {X.shape}")
+    if X.shape[0] == 0:
+        return np.full(X.shape[1], -np.inf), np.full(X.shape[1], np.inf)
+    return X.min(axis=0), X.max(axis=0)
 
 
 def fit_standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
