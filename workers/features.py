@@ -308,12 +308,21 @@ def slab_features(
     Returns
     -------
     (m, 2) float64: the standard deviation of the slab's z (m) and the share of
-    its points more than ``SLAB_LEVEL`` above or below the point (the point
-    included in both). Not its point count, which grows with the scan density
+    its points more than ``SLAB_LEVEL`` (or ``half_height`` if smaller) above or
+    below the point (the point included in both). Not its point count, which grows with the scan density
     as k-NN radii shrink with it.
     """
     p = np.asarray(xyz, dtype=np.float64)
     q = np.asarray(query, dtype=np.int64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ShapeError(f"xyz must have shape (n, 3), got {p.shape}")
+    for name, v in (("cell", cell), ("half_height", half_height)):
+        if not (np.isfinite(v) and v > 0):
+            raise ParameterError(
+                f"slab_features: {name}={v!r} must be a finite number of metres > 0"
+            )
+    if q.size and (q.min() < 0 or q.max() >= p.shape[0]):
+        raise ShapeError(f"query indices must be in 0..{p.shape[0] - 1}")
     if q.size == 0:
         return np.zeros((0, 2))
     c = np.floor((p[:, :2] - p[:, :2].min(axis=0)) / cell).astype(np.int64)
@@ -321,8 +330,9 @@ def slab_features(
     z = p[:, 2] - p[:, 2].min()
     span = float(z.max()) + 2.0 * half_height + 1.0  # one cell's z interval, with a gap
     v = key * span + z  # sorted: cell by cell, z within a cell
-    vs = np.sort(v)
-    zs = vs - np.floor(vs / span) * span
+    order = np.argsort(v)
+    vs = v[order]
+    zs = z[order]  # (not vs mod span: a point at z = 0 can round into the cell before)
     cs1 = np.r_[0.0, np.cumsum(zs)]
     cs2 = np.r_[0.0, np.cumsum(zs * zs)]
     vq = v[q]
@@ -331,9 +341,8 @@ def slab_features(
     n = np.maximum(hi - lo, 1)
     mean = (cs1[hi] - cs1[lo]) / n
     var = np.maximum((cs2[hi] - cs2[lo]) / n - mean * mean, 0.0)
-    lev = np.searchsorted(vs, vq + SLAB_LEVEL, "right") - np.searchsorted(
-        vs, vq - SLAB_LEVEL, "left"
-    )
+    lv = min(SLAB_LEVEL, half_height)  # the level is part of the slab
+    lev = np.searchsorted(vs, vq + lv, "right") - np.searchsorted(vs, vq - lv, "left")
     return np.c_[np.sqrt(var), 1.0 - lev / n]
 
 

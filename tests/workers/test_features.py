@@ -224,3 +224,44 @@ def test_slab_features_hand_built():
     np.testing.assert_allclose(x, f, atol=1e-6)
     with pytest.raises(ParameterError):
         context_features(xyz, q, slab_cells=(0.0,))
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.integers(1, 200),
+    st.floats(0.2, 3.0),
+    st.floats(0.1, 2.0),
+    st.integers(0, 2**31),
+)
+def test_slab_features_match_brute_force(n, cell, h, seed):
+    """Every slab is the points of the query's xy cell within h of its z (brute force),
+    and bad inputs name what is wrong."""
+    from workers.features import SLAB_LEVEL, slab_features
+
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform([0, 0, 0], [6, 6, 4], (n, 3))
+    q = rng.integers(0, n, min(n, 20))
+    f = slab_features(xyz, q, cell, h)
+    c = np.floor((xyz[:, :2] - xyz[:, :2].min(axis=0)) / cell)
+    for row, i in enumerate(q):
+        same = (c == c[i]).all(axis=1)
+        z = xyz[same, 2]
+        slab = z[np.abs(z - xyz[i, 2]) <= h]
+        # the spread comes from prefix sums of z and z^2: about 1e-7 m of cancellation
+        np.testing.assert_allclose(f[row, 0], slab.std(), atol=1e-5)
+        off = np.mean(np.abs(slab - xyz[i, 2]) > min(SLAB_LEVEL, h))
+        np.testing.assert_allclose(f[row, 1], off, atol=1e-9)
+
+
+def test_slab_features_bad_input():
+    from workers.features import slab_features
+
+    xyz = np.zeros((4, 3))
+    with pytest.raises(ParameterError, match="cell=0.0"):
+        slab_features(xyz, np.array([0]), 0.0, 1.0)
+    with pytest.raises(ParameterError, match="half_height=nan"):
+        slab_features(xyz, np.array([0]), 1.0, float("nan"))
+    with pytest.raises(ShapeError, match=r"\(n, 3\)"):
+        slab_features(xyz[:, :2], np.array([0]), 1.0, 1.0)
+    with pytest.raises(ShapeError, match="query indices"):
+        slab_features(xyz, np.array([4]), 1.0, 1.0)
