@@ -595,6 +595,15 @@ class MCRFConfig(_Section):
             raise ConfigError(f'[mcrf] model = {self.model!r}; valid: "" or one of {list(MODELS)}')
         if not isinstance(self.colour, bool):
             raise ConfigError(f"[mcrf] colour = {self.colour!r} must be true or false")
+        for key in ("column_cells", "slab_cells", "slab_heights"):
+            vals = getattr(self, key)
+            bad = [v for v in (vals if isinstance(vals, tuple | list) else [vals])
+                   if isinstance(v, bool) or not isinstance(v, int | float)]  # fmt: skip
+            if bad or not isinstance(vals, tuple | list):
+                raise ConfigError(
+                    f"[mcrf] {key} = {vals!r}: must be a list of numbers of metres > 0 "
+                    f"(not {bad[0] if bad else vals!r})"
+                )
         try:
             self.mcrf_params()
         except (ParameterError, TypeError, ValueError) as exc:

@@ -58,6 +58,13 @@ def test_precedence_defaults_file_flags(tmp_path):
         ("seed = -3\n", "seed = -3"),
         ("[grid\n", "not valid TOML"),
         ("[graph]\nmemory_limit = 'lots'\n", r"memory_limit = 'lots' is not a size"),
+        ("[mcrf]\nslab_cells = [-0.5]\n", r"\[mcrf\] slab_cells: -0.5 must be a number of metres"),
+        (
+            "[mcrf]\nslab_cells = ['a']\n",
+            r"\[mcrf\] slab_cells = \('a',\): must be a list of numbers",
+        ),
+        ("[mcrf]\nslab_heights = 1.0\n", r"\[mcrf\] slab_heights = 1.0: must be a list"),
+        ("[mcrf]\ncolumn_cells = [true]\n", r"\[mcrf\] column_cells = \(True,\)"),
     ],
 )
 def test_bad_values_name_key_value_and_range(tmp_path, text, match):
