@@ -440,21 +440,16 @@ def main(argv: list[str] | None = None) -> int:
         print(_row(name, entry.get("bgm"), true_ge3, bgm_note))
         print()
         mo = entry["modified"]
-        if "bgm" in entry:
-            bg = entry["bgm"]
-            entry["bgm_over_modified_seconds"] = bg["seconds"] / mo["seconds"]
-            entry["ari_modified_minus_bgm"] = mo["ari"] - bg["ari"]
+        for key, label in (("bgm", "BGM"), ("plain", "plain IGMM")):
+            if key not in entry:
+                continue
+            other = entry[key]
+            entry[f"{key}_over_modified_seconds"] = other["seconds"] / mo["seconds"]
+            entry[f"ari_modified_minus_{key}"] = mo["ari"] - other["ari"]
             print(
-                f"BGM time / modified IGMM time: {bg['seconds'] / mo['seconds']:.2f}x; "
-                f"ARI modified - BGM: {mo['ari'] - bg['ari']:+.4f}"
-            )
-        if "plain" in entry:
-            pl = entry["plain"]
-            entry["plain_over_modified_seconds"] = pl["seconds"] / mo["seconds"]
-            entry["ari_modified_minus_plain"] = mo["ari"] - pl["ari"]
-            print(
-                f"plain IGMM time / modified IGMM time: {pl['seconds'] / mo['seconds']:.2f}x; "
-                f"ARI modified - plain: {mo['ari'] - pl['ari']:+.4f}"
+                f"{label} time / modified IGMM time: {other['seconds'] / mo['seconds']:.2f}x; "
+                f"ARI modified - {key if key == 'plain' else label}: "
+                f"{mo['ari'] - other['ari']:+.4f}"
             )
         ari_ng = ", ".join(
             f"{name} {entry[key]['ari_without_ground']:.4f}"
