@@ -247,11 +247,12 @@ def _context(
     p: np.ndarray, at: np.ndarray, params: MCRFParams, near: np.ndarray | None = None
 ) -> tuple[np.ndarray, list[str]]:
     """The context features (multi-scale eigen, vertical columns) of the points ``at``."""
-    if not (params.scales or params.column_cells or params.slab_cells):
+    if not (params.scales or params.column_cells or params.slab_cells or params.spin_scales):
         return np.zeros((at.size, 0), np.float32), []
     return context_features(
         p, at, scales=params.scales, cells=params.column_cells, near=near,
         slab_cells=params.slab_cells, slab_heights=params.slab_heights,
+        spin_scales=params.spin_scales,
     )  # fmt: skip
 
 
@@ -291,7 +292,9 @@ def _node_inputs(
     The query is at the largest k needed (the context scales, POINT_K and the
     point CRF's ``neighbours + 1``); each smaller neighbourhood is a prefix of it.
     """
-    kq = min(max((*params.scales, POINT_K, params.neighbours + 1)), p.shape[0])
+    kq = min(
+        max((*params.scales, *params.spin_scales, POINT_K, params.neighbours + 1)), p.shape[0]
+    )
     if at.size and kq:
         near = knn(p, k=kq, query=p[at], backend="pgeof").indices.reshape(at.size, kq)
     else:

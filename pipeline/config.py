@@ -565,6 +565,9 @@ class MCRFConfig(_Section):
         they lift the test mIoU but not the validation one.
     slab_heights : list of float, metres > 0, default [1.0]
         Half-heights of the slabs.
+    spin_scales : list of int, each 3..256, default [] (none)
+        k of the spin-image features (thesis ch. 5: a node's k-NN region about
+        its normal, 4 x 3 bins, :func:`workers.features.context_features`).
     """
 
     SECTION = "mcrf"
@@ -584,6 +587,7 @@ class MCRFConfig(_Section):
     bp_damping: float = 0.5
     slab_cells: tuple[float, ...] = ()
     slab_heights: tuple[float, ...] = (1.0,)
+    spin_scales: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         from workers.errors import ParameterError
@@ -595,13 +599,14 @@ class MCRFConfig(_Section):
             raise ConfigError(f'[mcrf] model = {self.model!r}; valid: "" or one of {list(MODELS)}')
         if not isinstance(self.colour, bool):
             raise ConfigError(f"[mcrf] colour = {self.colour!r} must be true or false")
-        for key in ("column_cells", "slab_cells", "slab_heights"):
+        for key in ("column_cells", "slab_cells", "slab_heights", "spin_scales"):
             vals = getattr(self, key)
             bad = [v for v in (vals if isinstance(vals, tuple | list) else [vals])
                    if isinstance(v, bool) or not isinstance(v, int | float)]  # fmt: skip
             if bad or not isinstance(vals, tuple | list):
+                what = "integers k in 3..256" if key == "spin_scales" else "numbers of metres > 0"
                 raise ConfigError(
-                    f"[mcrf] {key} = {vals!r}: must be a list of numbers of metres > 0 "
+                    f"[mcrf] {key} = {vals!r}: must be a list of {what} "
                     f"(not {bad[0] if bad else vals!r})"
                 )
         try:
@@ -621,6 +626,7 @@ class MCRFConfig(_Section):
             bins=self.bins,
             slab_cells=tuple(float(c) for c in self.slab_cells),
             slab_heights=tuple(float(c) for c in self.slab_heights),
+            spin_scales=tuple(self.spin_scales),
             crf=CRFParams(
                 prior_sigma=self.prior_sigma,
                 training=self.training,

@@ -284,6 +284,28 @@ def _column_extremes(xyz: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarr
     return zmax[inv], zmin[inv]
 
 
+SPIN_ALPHA_BINS = 4  # spin-image bins of alpha (distance from the normal line) over [0, R]
+SPIN_BETA_BINS = 3  # and of |beta| (height off the tangent plane) over [0, R]
+
+
+def _folded_spin(
+    p: np.ndarray, pq: np.ndarray, nb: Neighbourhoods, nrm: np.ndarray | None
+) -> np.ndarray:
+    """Spin images of the centres ``pq`` over ``nb`` with |beta| (sign-free normals)."""
+    from .spin_images import SpinImageParams, spin_images
+
+    if nrm is None:
+        nrm = csr_eigen(p, neighbourhoods=nb, centres=pq)[1]
+    b = SPIN_BETA_BINS
+    img = spin_images(
+        p, nrm, neighbourhoods=nb, centres=pq,
+        params=SpinImageParams(alpha_bins=SPIN_ALPHA_BINS, beta_bins=2 * b),
+    ).reshape(pq.shape[0], SPIN_ALPHA_BINS, 2 * b)  # fmt: skip
+    # beta bins b-1-j and b+j hold |beta| in [j, j + 1] R / b
+    folded = img[:, :, b:] + img[:, :, b - 1 :: -1]
+    return folded.reshape(pq.shape[0], -1)
+
+
 SLAB_LEVEL = 0.15  # metres: the points of a slab within this height of the point are "its level"
 
 
@@ -355,6 +377,7 @@ def context_features(
     near: np.ndarray | None = None,
     slab_cells: tuple[float, ...] = (),
     slab_heights: tuple[float, ...] = (1.0,),
+    spin_scales: tuple[int, ...] = (),
 ) -> tuple[np.ndarray, list[str]]:
     """Multi-scale eigen-features and vertical-column features at query points.
 
@@ -376,7 +399,15 @@ def context_features(
       the point above the column's bottom, e.g. ``zrange_c1.5``;
     * per cell size of ``slab_cells`` and half-height of ``slab_heights``: the
       z spread of the point's slab and the share of it off the point's level
-      (:func:`slab_features`), e.g. ``slabz_c0.5_h1``, ``slaboff_c0.5_h1``.
+      (:func:`slab_features`), e.g. ``slabz_c0.5_h1``, ``slaboff_c0.5_h1``;
+    * per k of ``spin_scales``: the spin image (thesis ch. 5's feature list,
+      :func:`workers.spin_images.spin_images`) of the query point's k-NN region
+      about its normal at that scale, support R = the region's radius (so the
+      image does not depend on the scan density), ``SPIN_ALPHA_BINS`` bins of
+      alpha over [0, R] by ``SPIN_BETA_BINS`` bins of |beta| over [0, R]
+      (folded: a normal's sign is arbitrary), normalised to sum 1, e.g.
+      ``spin_k30_a0_b0`` (the share of the region at the point's own normal
+      line and tangent plane).
 
     Parameters
     ----------
@@ -392,6 +423,7 @@ def context_features(
         shared with other features); default: queried here.
     slab_cells : tuple of float, each > 0 m, default () (none)
     slab_heights : tuple of float, each > 0 m, default (1.0,)
+    spin_scales : tuple of int, each 3..256, default () (none)
 
     Returns
     -------
@@ -405,9 +437,10 @@ def context_features(
         raise ShapeError(f"xyz must have shape (n, 3), got {p.shape}")
     if q.size and (q.min() < 0 or q.max() >= p.shape[0]):
         raise ShapeError(f"query indices must be in 0..{p.shape[0] - 1}")
-    for k in scales:
-        if int(k) != k or not 3 <= k <= 256:
-            raise ParameterError(f"scales: k={k!r} must be an integer in 3..256")
+    for key, ks in (("scales", scales), ("spin_scales", spin_scales)):
+        for k in ks:
+            if int(k) != k or not 3 <= k <= 256:
+                raise ParameterError(f"{key}: k={k!r} must be an integer in 3..256")
     for name, vals in (
         ("cells", cells),
         ("slab_cells", slab_cells),
@@ -426,12 +459,16 @@ def context_features(
     for c in slab_cells:
         for h in slab_heights:
             names += [f"{n}_c{c:g}_h{h:g}" for n in ("slabz", "slaboff")]
+    for k in spin_scales:
+        names += [
+            f"spin_k{k}_a{i}_b{j}" for i in range(SPIN_ALPHA_BINS) for j in range(SPIN_BETA_BINS)
+        ]
     out = np.zeros((q.size, len(names)), dtype=np.float32)
     if q.size == 0 or p.shape[0] == 0:
         return out, names
     j = 0
     pq = p[q]
-    kmax = min(max(scales), p.shape[0]) if scales else 0
+    kmax = min(max((*scales, *spin_scales)), p.shape[0]) if scales or spin_scales else 0
     if near is not None:
         near = np.asarray(near, dtype=np.int64)
         if near.shape[0] != q.size or near.ndim != 2 or near.shape[1] < kmax:
@@ -440,15 +477,21 @@ def context_features(
         near = knn(p, k=kmax, query=pq, backend="pgeof").indices.reshape(q.size, kmax)
     else:
         near = np.zeros((q.size, 0), np.int64)
-    for k in scales:
+
+    def region(k: int) -> Neighbourhoods:  # the k-NN prefix of ``near`` as CSR
         kk = min(int(k), kmax)
         idx = np.ascontiguousarray(near[:, :kk]).reshape(-1)
         r = np.linalg.norm(p[near[:, kk - 1]] - pq, axis=1)
-        nb = Neighbourhoods(np.arange(0, (q.size + 1) * kk, kk, dtype=np.int64), idx, r)
+        return Neighbourhoods(np.arange(0, (q.size + 1) * kk, kk, dtype=np.int64), idx, r)
+
+    normals: dict[int, np.ndarray] = {}
+    for k in scales:
+        nb = region(k)
         w, nrm, sal, vert = csr_eigen(
             p, neighbourhoods=nb, centres=pq, saliency_floor=SALIENCY_FLOOR, verticality=True
         )
         assert sal is not None and vert is not None
+        normals[int(k)] = nrm
         sv = np.sqrt(w)
         s1 = np.where(sv[:, 0] > 0, sv[:, 0], 1.0)
         out[:, j] = (sv[:, 0] - sv[:, 1]) / s1
@@ -469,6 +512,10 @@ def context_features(
         for h in slab_heights:
             out[:, j : j + 2] = slab_features(p, q, float(c), float(h))
             j += 2
+    nspin = SPIN_ALPHA_BINS * SPIN_BETA_BINS
+    for k in spin_scales:
+        out[:, j : j + nspin] = _folded_spin(p, pq, region(k), normals.get(int(k)))
+        j += nspin
     np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
     return out, names
 

@@ -602,6 +602,10 @@ class MCRFParams:
         of it, and their share off its level); () = none.
     slab_heights : tuple of float, metres > 0, default (1.0,)
         Half-heights of the slabs (one feature pair per cell and height).
+    spin_scales : tuple of int, each 3..256, default ()
+        k of the spin-image features (thesis ch. 5's feature list; the folded
+        spin image of a node's k-NN region, :func:`workers.features.context_features`);
+        () = none.
     """
 
     model: str = "mcrf"
@@ -613,6 +617,7 @@ class MCRFParams:
     crf: CRFParams = CRFParams()
     slab_cells: tuple[float, ...] = ()
     slab_heights: tuple[float, ...] = (1.0,)
+    spin_scales: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -627,9 +632,11 @@ class MCRFParams:
         object.__setattr__(self, "column_cells", tuple(self.column_cells))
         object.__setattr__(self, "slab_cells", tuple(self.slab_cells))
         object.__setattr__(self, "slab_heights", tuple(self.slab_heights))
-        for k in self.scales:
-            if isinstance(k, bool) or int(k) != k or not 3 <= k <= 256:
-                raise ParameterError(f"scales: {k!r} must be an integer in 3..256")
+        object.__setattr__(self, "spin_scales", tuple(self.spin_scales))
+        for name in ("scales", "spin_scales"):
+            for k in getattr(self, name):
+                if isinstance(k, bool) or int(k) != k or not 3 <= k <= 256:
+                    raise ParameterError(f"{name}: {k!r} must be an integer in 3..256")
         for name in ("column_cells", "slab_cells", "slab_heights"):
             for c in getattr(self, name):
                 if isinstance(c, bool) or not (np.isfinite(c) and c > 0):
@@ -639,6 +646,7 @@ class MCRFParams:
         d = asdict(self)
         d["crf"] = self.crf.to_dict()
         d["scales"] = list(self.scales)
+        d["spin_scales"] = list(self.spin_scales)
         d["column_cells"] = list(self.column_cells)
         for k in ("slab_cells", "slab_heights"):
             d[k] = list(getattr(self, k))

@@ -65,6 +65,8 @@ def test_precedence_defaults_file_flags(tmp_path):
         ),
         ("[mcrf]\nslab_heights = 1.0\n", r"\[mcrf\] slab_heights = 1.0: must be a list"),
         ("[mcrf]\ncolumn_cells = [true]\n", r"\[mcrf\] column_cells = \(True,\)"),
+        ("[mcrf]\nspin_scales = [2]\n", r"\[mcrf\] spin_scales: 2 must be an integer in 3..256"),
+        ("[mcrf]\nspin_scales = ['a']\n", r"spin_scales = \('a',\): must be a list of integers"),
     ],
 )
 def test_bad_values_name_key_value_and_range(tmp_path, text, match):

@@ -226,6 +226,59 @@ def test_slab_features_hand_built():
         context_features(xyz, q, slab_cells=(0.0,))
 
 
+def test_spin_features_tell_a_line_from_a_plane():
+    """Folded spin images (context_features ``spin_scales``): on a line every neighbour
+    sits on the tangent plane at uniform alpha; on a plane the alpha shares grow as the
+    annuli's areas (1 : 3 : 5 : 7); rows sum to 1 and do not depend on the density."""
+    from workers.features import SPIN_ALPHA_BINS, SPIN_BETA_BINS, context_features
+
+    rng = np.random.default_rng(3)
+
+    def scene(step: float) -> tuple[np.ndarray, np.ndarray]:
+        g = np.arange(-5, 5 + 1e-9, step) + step / 3  # no point exactly at the centre
+        plane = np.c_[np.stack(np.meshgrid(g, g), -1).reshape(-1, 2), np.zeros(g.size**2)]
+        t = np.arange(-5, 5, step / 20)
+        line = np.c_[t, np.full_like(t, 30.0), np.full_like(t, 3.0)]
+        xyz = np.r_[plane, line]
+        centre = int(np.argmin(np.linalg.norm(plane[:, :2], axis=1)))
+        return xyz, np.array([centre, plane.shape[0] + line.shape[0] // 2])
+
+    xyz, q = scene(0.05)
+    x, names = context_features(xyz, q, scales=(), cells=(), spin_scales=(256,))
+    A, B = SPIN_ALPHA_BINS, SPIN_BETA_BINS
+    assert names[: B + 1] == ["spin_k256_a0_b0", "spin_k256_a0_b1", "spin_k256_a0_b2",
+                              "spin_k256_a1_b0"]  # fmt: skip
+    img = x.reshape(2, A, B)
+    np.testing.assert_allclose(img.sum(axis=(1, 2)), 1.0, atol=1e-6)
+    np.testing.assert_allclose(img[:, :, 1:], 0.0, atol=1e-9)  # nothing off the plane
+    np.testing.assert_allclose(img[0, :, 0], np.array([1, 3, 5, 7]) / 16, atol=0.02)
+    np.testing.assert_allclose(img[1, :, 0], 0.25, atol=0.01)
+    # a quarter of the density: the same images (the support is the k-NN radius)
+    xyz2, q2 = scene(0.1)
+    x2, _ = context_features(xyz2, q2, scales=(), cells=(), spin_scales=(256,))
+    np.testing.assert_allclose(x2, x, atol=1e-6)
+    # a scattered (volumetric) region puts mass off the tangent plane
+    blob = rng.normal(size=(500, 3))
+    xb, _ = context_features(blob, np.array([0]), scales=(30,), cells=(), spin_scales=(30,))
+    assert xb[0, -A * B :].reshape(A, B)[:, 1:].sum() > 0.3
+    with pytest.raises(ParameterError, match="spin_scales"):
+        context_features(xyz, q, spin_scales=(2,))
+
+
+def test_folded_spin_does_not_depend_on_the_normal_sign():
+    from workers.features import _folded_spin
+    from workers.neighbours import knn
+
+    rng = np.random.default_rng(5)
+    xyz = rng.normal(size=(300, 3)) * [3, 2, 0.5]
+    nb = knn(xyz, k=25, query=xyz[:20])
+    nrm = rng.normal(size=(20, 3))
+    a = _folded_spin(xyz, xyz[:20], nb, nrm)
+    b = _folded_spin(xyz, xyz[:20], nb, -nrm)
+    np.testing.assert_allclose(a, b, atol=1e-7)
+    np.testing.assert_allclose(a.sum(axis=1), 1.0, atol=1e-6)
+
+
 @settings(max_examples=30, deadline=None)
 @given(
     st.integers(1, 200),
