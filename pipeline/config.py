@@ -565,9 +565,11 @@ class MCRFConfig(_Section):
         they lift the test mIoU but not the validation one.
     slab_heights : list of float, metres > 0, default [1.0]
         Half-heights of the slabs.
-    spin_scales : list of int, each 3..256, default [] (none)
+    spin_scales : list of int, each 3..256, default [10]
         k of the spin-image features (thesis ch. 5: a node's k-NN region about
-        its normal, 4 x 3 bins, :func:`workers.features.context_features`).
+        its normal, 4 x 3 bins, :func:`workers.features.context_features`); [] =
+        none. k = 10 was chosen on the Oakland validation block (validation
+        mIoU 0.787 -> 0.806 against none, 30, 80 and their combinations).
     """
 
     SECTION = "mcrf"
@@ -587,7 +589,7 @@ class MCRFConfig(_Section):
     bp_damping: float = 0.5
     slab_cells: tuple[float, ...] = ()
     slab_heights: tuple[float, ...] = (1.0,)
-    spin_scales: tuple[int, ...] = ()
+    spin_scales: tuple[int, ...] = (10,)
 
     def __post_init__(self) -> None:
         from workers.errors import ParameterError
