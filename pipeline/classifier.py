@@ -12,7 +12,11 @@ Per block (core + halo):
    super-voxels (l = 4), local edges from each mid-point to its drawn points.
 3. **Marginals** by loopy BP (eq 5-11) in each model, combined per
    super-voxel as P_l x P_r (eq 5-6), and per point the argmax of the product
-   over the super-voxels holding it (eq 5-12).
+   over the super-voxels holding it (eq 5-12). P_l is the mid-point's local
+   marginal (``local_term = "mid"``, the thesis) or the geometric mean over
+   all the super-voxel's local nodes (``"mean"``); at inference the local
+   graph draws ``m_inference`` points per super-voxel when that is set
+   (training always draws ``m``).
 
 The local ground is the 2 % height quantile of the block's points in 5 m x 5 m
 cells (``GROUND_CELL``).
@@ -38,6 +42,7 @@ still load; asking them for ``point`` is an error that says to retrain.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -63,6 +68,7 @@ from workers.mcrf import (
     fit_standardiser,
     knn_edges,
     local_graph,
+    local_term,
     point_labels,
     standardise,
 )
@@ -444,7 +450,8 @@ def supervoxel_marginals(model: ClassifierModel, bi: BlockInputs) -> np.ndarray:
         pr = _marginals(model.regional_lr, bi.region_x, bi.regional_edges[:0], crf)
     if kind in ("mcrf", "local"):
         full = _marginals(model.local, bi.point_x, bi.local_edges, crf)
-        pl = full[bi.local_mid]
+        n_sv = bi.region_x.shape[0]
+        pl = local_term(full, bi.local_sv, bi.local_mid, n_sv, model.params.local_term)
     return combine(pl, pr)
 
 
@@ -481,8 +488,11 @@ def classify_block(
     """
     if model.params.model == "point":
         return _classify_points(model, xyz, nrgb=nrgb if model.colour else None, where=where)
+    prm = model.params
+    if prm.m_inference:  # the local graph drawn at inference (module notes)
+        prm = dataclasses.replace(prm, m=prm.m_inference)
     bi = block_inputs(
-        xyz, sv, nrgb=nrgb if model.colour else None, params=model.params, rng=rng, eigen=eigen
+        xyz, sv, nrgb=nrgb if model.colour else None, params=prm, rng=rng, eigen=eigen
     )
     check_features(model, bi, where)
     if sv.n_supervoxels == 0:

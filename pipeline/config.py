@@ -538,7 +538,10 @@ class MCRFConfig(_Section):
     neighbours : int, 0..32, default 4
         Regional edges per super-voxel (the thesis's l = 4).
     m : int, 0..64, default 4
-        Local edges per super-voxel (the thesis's m = 4).
+        Local edges per super-voxel (the thesis's m = 4), in training.
+    m_inference : int, 0..64, default 8
+        Points drawn per super-voxel for the local CRF at inference (0 = ``m``):
+        with ``local_term = "mean"`` they are its votes (``benchmarks/README.md``).
     scales : list of int, each 3..256, default [10, 30, 80]
         k of the multi-scale eigen-features (linearity, planarity, scattering,
         |n_z|, normalised saliency, thesis 3.2) added to every node; [] = none.
@@ -570,6 +573,10 @@ class MCRFConfig(_Section):
         its normal, 4 x 3 bins, :func:`workers.features.context_features`); [] =
         none. k = 10 was chosen on the Oakland validation block (validation
         mIoU 0.787 -> 0.806 against none, 30, 80 and their combinations).
+    local_term : str, "mean" or "mid", default "mean"
+        A super-voxel's P_l (eq 5-6): the geometric mean of the local CRF's
+        marginals over its m + 1 local nodes, or the mid-point's marginal (the
+        thesis), :func:`workers.mcrf.local_term`.
     """
 
     SECTION = "mcrf"
@@ -590,6 +597,8 @@ class MCRFConfig(_Section):
     slab_cells: tuple[float, ...] = ()
     slab_heights: tuple[float, ...] = (1.0,)
     spin_scales: tuple[int, ...] = (10,)
+    local_term: str = "mean"
+    m_inference: int = 8
 
     def __post_init__(self) -> None:
         from workers.errors import ParameterError
@@ -629,6 +638,8 @@ class MCRFConfig(_Section):
             slab_cells=tuple(float(c) for c in self.slab_cells),
             slab_heights=tuple(float(c) for c in self.slab_heights),
             spin_scales=tuple(self.spin_scales),
+            local_term=self.local_term,
+            m_inference=self.m_inference,
             crf=CRFParams(
                 prior_sigma=self.prior_sigma,
                 training=self.training,

@@ -12,6 +12,8 @@ regression (eq 5-9), and edge potentials psi = exp(lambda_(c_i, c_j) . f_ij)
 f_ij = [1, |x_i - x_j|] is the edge's feature-difference vector. The combined
 model is P(c | x, s) = P_l(c | x) P_r(c | s) (eq 5-6); a point in several
 super-voxels takes argmax_c prod_v P_v(c) (eq 5-12, :func:`point_labels`).
+A super-voxel's P_l is its mid-point's local marginal or, beyond the thesis,
+the geometric mean over all its local nodes (:func:`local_term`).
 
 Training (eq 5-10) maximises the log-likelihood with a Gaussian prior on the
 weights, sum log P - ||w||^2 / (2 sigma^2), with L-BFGS (the thesis used
@@ -48,6 +50,7 @@ __all__ = [
     "fit_bounds",
     "fit_crf",
     "knn_edges",
+    "local_term",
     "loopy_bp",
     "point_labels",
 ]
@@ -568,6 +571,7 @@ def point_labels(
 
 # ------------------------------------------------------------- multi-scale
 MODELS = ("mcrf", "local", "regional", "lr", "point")
+LOCAL_TERMS = ("mid", "mean")
 
 
 @dataclass(frozen=True)
@@ -606,6 +610,15 @@ class MCRFParams:
         k of the spin-image features (thesis ch. 5's feature list; the folded
         spin image of a node's k-NN region, :func:`workers.features.context_features`);
         () = none.
+    local_term : {"mid", "mean"}, default "mid"
+        How the local CRF gives a super-voxel's P_l (:func:`local_term`): the
+        mid-point's marginal (the thesis) or the geometric mean over its m + 1
+        local nodes.
+    m_inference : int, 0..64, default 0
+        Points drawn per super-voxel for the local CRF at inference; 0 = ``m``.
+        The local edge potentials do not depend on how many points hang off a
+        mid-point, so more drawn points give ``local_term = "mean"`` more votes
+        without changing training.
     """
 
     model: str = "mcrf"
@@ -618,11 +631,15 @@ class MCRFParams:
     slab_cells: tuple[float, ...] = ()
     slab_heights: tuple[float, ...] = (1.0,)
     spin_scales: tuple[int, ...] = ()
+    local_term: str = "mid"
+    m_inference: int = 0
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ParameterError(f"model={self.model!r}; valid: {list(MODELS)}")
-        for name, hi in (("neighbours", 32), ("m", 64), ("bins", 64)):
+        if self.local_term not in LOCAL_TERMS:
+            raise ParameterError(f"local_term={self.local_term!r}; valid: {list(LOCAL_TERMS)}")
+        for name, hi in (("neighbours", 32), ("m", 64), ("bins", 64), ("m_inference", 64)):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or not 0 <= v <= hi:
                 raise ParameterError(f"{name}={v!r} must be an integer in 0..{hi}")
@@ -798,6 +815,62 @@ def fit_standardiser(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     mean = X.mean(axis=0) if X.shape[0] else np.zeros(X.shape[1])
     std = X.std(axis=0) if X.shape[0] else np.ones(X.shape[1])
     return mean, np.where(std > 1e-12, std, 1.0)
+
+
+def local_term(
+    node_marginals: np.ndarray,
+    supervoxel: np.ndarray,
+    mid: np.ndarray,
+    n_supervoxels: int,
+    how: str = "mid",
+) -> np.ndarray:
+    """P_l(c | x) of each super-voxel (eq 5-6) from the local CRF's node marginals.
+
+    Parameters
+    ----------
+    node_marginals : (q, C) float array
+        Marginals of the local graph's nodes (each super-voxel's mid-point and
+        its m drawn points, :func:`local_graph`).
+    supervoxel : (q,) int array
+        The super-voxel of each node, in 0..n_supervoxels - 1.
+    mid : (n_supervoxels,) int array
+        The node of each super-voxel's mid-point.
+    n_supervoxels : int
+    how : {"mid", "mean"}, default "mid"
+        ``"mid"``: the mid-point's marginal (its messages carry the m points'
+        evidence); ``"mean"``: the normalised geometric mean of the marginals
+        of all the super-voxel's local nodes, i.e. the m + 1 nodes vote with
+        equal weight, so one mid-point on a class border does not decide the
+        super-voxel (beyond the thesis; ``benchmarks/README.md``).
+
+    Returns
+    -------
+    (n_supervoxels, C) float64, rows sum to 1.
+    """
+    P = np.asarray(node_marginals, dtype=np.float64)
+    sv = np.asarray(supervoxel, dtype=np.int64)
+    md = np.asarray(mid, dtype=np.int64)
+    if how not in LOCAL_TERMS:
+        raise ParameterError(f"local term {how!r}; valid: {list(LOCAL_TERMS)}")
+    if P.ndim != 2 or sv.shape != (P.shape[0],) or md.shape != (n_supervoxels,):
+        raise ShapeError(
+            f"node marginals {P.shape}, supervoxel {sv.shape} and mid {md.shape} do not fit "
+            f"{n_supervoxels} super-voxels"
+        )
+    if how == "mid":
+        return P[md]
+    if sv.size and (sv.min() < 0 or sv.max() >= n_supervoxels):
+        raise ShapeError(f"supervoxel indices must lie in 0..{n_supervoxels - 1}")
+    L = np.log(np.clip(P, 1e-300, None))
+    acc = np.zeros((n_supervoxels, P.shape[1]))
+    np.add.at(acc, sv, L)
+    cnt = np.bincount(sv, minlength=n_supervoxels)
+    if n_supervoxels and cnt.min() == 0:
+        raise ShapeError(f"super-voxel {int(np.argmin(cnt))} has no local node")
+    acc /= cnt[:, None]
+    acc -= acc.max(axis=1, keepdims=True)
+    out = np.exp(acc)
+    return out / out.sum(axis=1, keepdims=True)
 
 
 def combine(p_local: np.ndarray | None, p_regional: np.ndarray | None) -> np.ndarray:

@@ -139,9 +139,27 @@ def test_dtm_and_dsm_rasters(run, city):
     assert g["rasters/dtm"].attrs["cell"] == 0.5
     both = np.isfinite(dtm) & np.isfinite(dsm)
     assert both.mean() > 0.3
-    # the surface is not below the terrain (exactly so in cells with data; holes are
-    # filled from different neighbours in the two rasters)
-    assert np.mean(dsm[both] >= dtm[both] - 1e-6) > 0.995
+    # the surface is not below the terrain: exactly so in the cells where both rasters
+    # have points of their own (the rasters before their holes are filled, from the
+    # classes written to points.laz) ...
+    from workers.surface_models import surface_rasters
+
+    las = laspy.read(out / "points.laz")
+    st = TileStore.open(out / "tiles.zarr")
+    b = st.attrs["bounds"]
+    own_dtm, own_dsm = surface_rasters(
+        np.c_[las.x, las.y, las.z], np.asarray(las.classification), cell=0.5,
+        ground_codes=(2, 11), surface_codes=(6, 2, 11),
+        bounds=(b["mins"][0], b["mins"][1], b["maxs"][0], b["maxs"][1]),
+    )  # fmt: skip
+    assert own_dtm.z.shape == dtm.shape
+    own = np.isfinite(own_dtm.z) & np.isfinite(own_dsm.z)
+    assert own.sum() > 1000
+    assert np.all(own_dsm.z[own] >= own_dtm.z[own] - 1e-6)
+    np.testing.assert_array_equal(dtm[np.isfinite(own_dtm.z)], own_dtm.z[np.isfinite(own_dtm.z)])
+    # ... and nearly so after: a filled DTM cell (no ground point, e.g. under a wall
+    # base) is interpolated from its neighbours and can sit a little above the DSM
+    assert np.mean(dsm[both] >= dtm[both] - 1e-6) > 0.99
     # the ground of the synthetic block is near z = 0; roofs stand above it
     assert np.nanmedian(dtm) == pytest.approx(
         np.median(scan.xyz[scan.classification == 2, 2]), abs=0.3

@@ -308,3 +308,60 @@ def test_standardise_clips_to_the_training_range():
     assert np.isneginf(lo0).all() and np.isposinf(hi0).all()
     with pytest.raises(ShapeError):
         M.fit_bounds(np.zeros(3))
+
+
+def test_local_term_mid_and_geometric_mean():
+    """P_l of a super-voxel: the mid-point's marginal, or the normalised geometric mean
+    of its local nodes' marginals (each node one equal vote)."""
+    P = np.array(
+        [
+            [0.6, 0.4],  # sv 0, mid
+            [0.9, 0.1],  # sv 1, mid
+            [0.2, 0.8],  # sv 0
+            [0.3, 0.7],  # sv 0
+            [0.5, 0.5],  # sv 1
+        ]
+    )
+    sv = np.array([0, 1, 0, 0, 1])
+    mid = np.array([0, 1])
+    np.testing.assert_array_equal(M.local_term(P, sv, mid, 2, "mid"), P[:2])
+    got = M.local_term(P, sv, mid, 2, "mean")
+    g0 = np.array([0.6 * 0.2 * 0.3, 0.4 * 0.8 * 0.7]) ** (1 / 3)
+    g1 = np.array([0.9 * 0.5, 0.1 * 0.5]) ** (1 / 2)
+    np.testing.assert_allclose(got, [g0 / g0.sum(), g1 / g1.sum()], rtol=1e-12)
+    # the mid-point alone says class 0, its two drawn points outvote it
+    assert got[0].argmax() == 1 and P[0].argmax() == 0
+    # exact zeros stay finite
+    Z = np.array([[1.0, 0.0], [0.0, 1.0]])
+    out = M.local_term(Z, np.array([0, 0]), np.array([0]), 1, "mean")
+    assert np.isfinite(out).all() and np.isclose(out.sum(), 1.0)
+    with pytest.raises(ParameterError, match="valid"):
+        M.local_term(P, sv, mid, 2, "median")
+    with pytest.raises(ShapeError, match="has no local node"):
+        M.local_term(P, sv, np.array([0, 1, 2]), 3, "mean")
+    with pytest.raises(ShapeError, match="do not fit"):
+        M.local_term(P, sv[:3], mid, 2, "mean")
+    with pytest.raises(ParameterError, match="local_term"):
+        M.MCRFParams(local_term="max")
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 6), st.integers(2, 5), st.integers(0, 2**31))
+def test_local_term_mean_is_a_distribution_and_unanimity_wins(n_sv, m, C, seed):
+    rng = np.random.default_rng(seed)
+    g = M.local_graph(
+        np.arange(n_sv) * (m + 1),
+        np.arange(0, (n_sv + 1) * (m + 1), m + 1),
+        np.arange(n_sv * (m + 1)),
+        m,
+        rng,
+    )
+    P = rng.dirichlet(np.ones(C), size=g.points.size)
+    out = M.local_term(P, g.supervoxel, g.mid, n_sv, "mean")
+    assert out.shape == (n_sv, C)
+    np.testing.assert_allclose(out.sum(axis=1), 1.0, rtol=1e-12)
+    # when every node of a super-voxel puts the most mass on one class, so does the mean
+    c = rng.integers(0, C, n_sv)
+    Q = np.full((g.points.size, C), 0.1 / C)
+    Q[np.arange(g.points.size), c[g.supervoxel]] += 0.9
+    np.testing.assert_array_equal(M.local_term(Q, g.supervoxel, g.mid, n_sv, "mean").argmax(1), c)
