@@ -14,7 +14,9 @@ points), for ``--seeds`` scene pairs:
 * **super-voxel CRF**: super-voxels (``SupervoxelParams(sigma=0.01, d1=4,
   d2=1)``), their region features, regional edges to the 4 nearest
   super-voxels, CRF trained by ``training`` (pl / bp), points by eq 5-12;
-* **mCRF**: that times the local CRF (mid-point and 4 drawn points, eq 5-6);
+* **mCRF**: that times the local CRF (eq 5-6; trained on mid-points and 4 drawn
+  points; at inference, as the pipeline's default, 8 drawn points and P_l the
+  geometric mean of the 8 + 1 marginals, ``workers.mcrf.local_term``);
 * **point CRF**: every point a node with its 10-NN region features, edges to
   its 4 nearest points;
 * **logistic regression**: the point features, node potentials only.
@@ -121,9 +123,12 @@ def run_pair(seed: int, prm: M.CRFParams) -> dict[str, tuple[float, float]]:
     lz = M.standardise(ftr[g.points], mu2, sd2)
     wl = fit(lz, ytr[g.points], g.edges, prm)
     t_l = time.perf_counter() - t
-    gt = M.local_graph(svte.seeds, svte.indptr, svte.members, 4, np.random.default_rng(seed))
+    # inference as the pipeline's default: 8 points drawn, P_l the mean over the 8 + 1
+    gt = M.local_graph(svte.seeds, svte.indptr, svte.members, 8, np.random.default_rng(seed))
     lt = M.standardise(fte[gt.points], mu2, sd2)
-    pl = marg(wl, lt, gt.edges, prm)[gt.mid]
+    pl = M.local_term(
+        marg(wl, lt, gt.edges, prm), gt.supervoxel, gt.mid, svte.n_supervoxels, "mean"
+    )
     lab2, _ = M.point_labels(M.combine(pl, pr), svte.indptr, svte.members, xte.shape[0])
     out["mCRF (local x regional)"] = (float((lab2 == yte).mean()), t_sv + t_l)
     # the best a labelling of these super-voxels can do
