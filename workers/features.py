@@ -478,11 +478,16 @@ def context_features(
     else:
         near = np.zeros((q.size, 0), np.int64)
 
-    def region(k: int) -> Neighbourhoods:  # the k-NN prefix of ``near`` as CSR
+    regions: dict[int, Neighbourhoods] = {}
+
+    def region(k: int) -> Neighbourhoods:  # the k-NN prefix of ``near`` as CSR (once per k)
         kk = min(int(k), kmax)
-        idx = np.ascontiguousarray(near[:, :kk]).reshape(-1)
-        r = np.linalg.norm(p[near[:, kk - 1]] - pq, axis=1)
-        return Neighbourhoods(np.arange(0, (q.size + 1) * kk, kk, dtype=np.int64), idx, r)
+        if kk not in regions:
+            idx = np.ascontiguousarray(near[:, :kk]).reshape(-1)
+            r = np.linalg.norm(p[near[:, kk - 1]] - pq, axis=1)
+            ip = np.arange(0, (q.size + 1) * kk, kk, dtype=np.int64)
+            regions[kk] = Neighbourhoods(ip, idx, r)
+        return regions[kk]
 
     normals: dict[int, np.ndarray] = {}
     for k in scales:

@@ -535,6 +535,23 @@ def fit_crf(
 
 
 # ----------------------------------------------------------------- points
+def _group_product(
+    logp: np.ndarray, rows: np.ndarray, groups: np.ndarray, n_groups: int
+) -> np.ndarray:
+    """Per group g: prod over the entries e with groups[e] == g of P[rows[e]], normalised
+    over the classes; ``logp`` = log P (r, C). Uniform for a group with no entry.
+
+    One ``bincount`` per class (``np.add.at`` on 2-D rows is many times slower).
+    """
+    acc = np.empty((n_groups, logp.shape[1]))
+    for c in range(logp.shape[1]):
+        acc[:, c] = np.bincount(groups, weights=logp[rows, c], minlength=n_groups)
+    acc -= acc.max(axis=1, keepdims=True)
+    prob = np.exp(acc)
+    prob /= prob.sum(axis=1, keepdims=True)
+    return prob
+
+
 def point_labels(
     marginals: np.ndarray, indptr: np.ndarray, members: np.ndarray, n_points: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -555,15 +572,11 @@ def point_labels(
         The normalised product at the chosen class (0 for points in none).
     """
     P = np.asarray(marginals, dtype=np.float64)
-    m, C = P.shape
+    m = P.shape[0]
+    mb = np.asarray(members, dtype=np.int64)
     owner = np.repeat(np.arange(m), np.diff(indptr))
-    logp = np.log(np.clip(P, 1e-300, None))
-    acc = np.zeros((n_points, C))
-    np.add.at(acc, np.asarray(members, dtype=np.int64), logp[owner])
-    has = np.bincount(np.asarray(members, dtype=np.int64), minlength=n_points) > 0
-    acc -= acc.max(axis=1, keepdims=True)
-    prob = np.exp(acc)
-    prob /= prob.sum(axis=1, keepdims=True)
+    has = np.bincount(mb, minlength=n_points) > 0
+    prob = _group_product(np.log(np.clip(P, 1e-300, None)), owner, mb, n_points)
     label = np.where(has, prob.argmax(axis=1), -1).astype(np.int64)
     conf = np.where(has, prob.max(axis=1), 0.0).astype(np.float32)
     return label, conf
@@ -861,16 +874,11 @@ def local_term(
         return P[md]
     if sv.size and (sv.min() < 0 or sv.max() >= n_supervoxels):
         raise ShapeError(f"supervoxel indices must lie in 0..{n_supervoxels - 1}")
-    L = np.log(np.clip(P, 1e-300, None))
-    acc = np.zeros((n_supervoxels, P.shape[1]))
-    np.add.at(acc, sv, L)
     cnt = np.bincount(sv, minlength=n_supervoxels)
     if n_supervoxels and cnt.min() == 0:
         raise ShapeError(f"super-voxel {int(np.argmin(cnt))} has no local node")
-    acc /= cnt[:, None]
-    acc -= acc.max(axis=1, keepdims=True)
-    out = np.exp(acc)
-    return out / out.sum(axis=1, keepdims=True)
+    L = np.log(np.clip(P, 1e-300, None)) / np.maximum(cnt, 1)[sv, None]  # 1/count powers
+    return _group_product(L, np.arange(sv.size), sv, n_supervoxels)
 
 
 def combine(p_local: np.ndarray | None, p_regional: np.ndarray | None) -> np.ndarray:
