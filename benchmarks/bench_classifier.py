@@ -45,7 +45,7 @@ MODELS = ("mcrf", "local", "regional", "lr", "point")
 
 
 def _scene(n: int, seed: int, folder: Path) -> list[Path]:
-    from pipeline.simulate import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
 
     if folder.exists() and any(folder.glob("*.las")):
         return sorted(folder.glob("*.las"))
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     from distributed import Client, LocalCluster
 
     from pipeline.config import JobConfig
-    from pipeline.graph import PACKAGED_MODEL
+    from pipeline.engine.graph import PACKAGED_MODEL
     from pipeline.job import run_job, worker_environ
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_classifier_"))
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         model = args.model or PACKAGED_MODEL
         if args.train:
-            from pipeline.train import train
+            from pipeline.model.train import train
 
             cfg = JobConfig().replace(**{**quiet, "mcrf.colour": True})
             t = time.perf_counter()

@@ -103,7 +103,7 @@ WHAT = {
 
 # ------------------------------------------------------------------ scene
 def make_cloud(n_points: int) -> np.ndarray:
-    from pipeline.simulate import SceneConfig, simulate_city_block
+    from pipeline.sim.simulate import SceneConfig, simulate_city_block
 
     scan = simulate_city_block(SceneConfig(n_points=n_points))
     return np.ascontiguousarray(scan.xyz, dtype=np.float64)
@@ -130,7 +130,7 @@ def morton_order(xyz: np.ndarray) -> np.ndarray:
 
 
 def division_order(xyz: np.ndarray, divisions: int, block: int) -> np.ndarray:
-    from pipeline.tiling import make_grid
+    from pipeline.engine.tiling import make_grid
 
     x, y = xyz[:, 0], xyz[:, 1]
     grid = make_grid(

@@ -4,7 +4,7 @@
 
 A LAS and a LAZ file of ``--points`` uniformly scattered points (point format 7)
 are written once. For each, ``--repeat`` times, alternating: the fingerprint of
-the file (``pipeline.ingest.sources_fingerprint``: SHA-256 of the first 64 KiB
+the file (``pipeline.engine.ingest.sources_fingerprint``: SHA-256 of the first 64 KiB
 and CRC-32 of every byte) and a full ingest into a fresh store (which computes
 the fingerprint itself). Medians and the ratio fingerprint / ingest are
 printed; both come from this run (the machine is noisy). Goal: the ratio stays
@@ -24,7 +24,7 @@ import laspy
 import numpy as np
 
 from pipeline.config import JobConfig
-from pipeline.ingest import ingest, open_sources, sources_fingerprint
+from pipeline.engine.ingest import ingest, open_sources, sources_fingerprint
 
 
 def _write(path: Path, n: int) -> Path:

@@ -9,7 +9,7 @@ file, in a fresh subprocess per measurement so the peak RSS is that run's own,
 ``--repeat`` times, alternating:
 
 * floor:  ``laspy.read(path)`` and materialising x, y, z as float64 arrays;
-* ingest: ``pipeline.ingest.ingest([path], store, JobConfig(grid.divisions=400))``
+* ingest: ``pipeline.engine.ingest.ingest([path], store, JobConfig(grid.divisions=400))``
   with the default chunk sizes, into a fresh store.
 
 Medians of the times are reported with their ratio (ingest / floor, both measured
@@ -109,7 +109,7 @@ def _child_floor(path: str) -> dict[str, Any]:
 def _child_ingest(path: str, store: str, profile: str | None = None) -> dict[str, Any]:
     sys.path.insert(0, str(ROOT))
     from pipeline.config import JobConfig
-    from pipeline.ingest import ingest
+    from pipeline.engine.ingest import ingest
 
     cfg = JobConfig().replace(**{"grid.divisions": 400})
     if Path(store).exists():
@@ -160,7 +160,7 @@ def _las_header(origin_xy: tuple[float, float]) -> Any:
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
-    from pipeline.simulate import scan_las_header
+    from pipeline.sim.simulate import scan_las_header
 
     offsets = np.array([math.floor(origin_xy[0]) - 100, math.floor(origin_xy[1]) - 100, -10])
     return scan_las_header(offsets, 0.001)
@@ -172,7 +172,7 @@ def generate(n_points: int, workdir: Path, tile_points: int) -> dict[str, Any]:
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
-    from pipeline.simulate import SceneConfig, simulate_city_block
+    from pipeline.sim.simulate import SceneConfig, simulate_city_block
 
     tag = f"{n_points / 1e6:g}M"
     las_p = workdir / f"scan_{tag}.las"
@@ -274,7 +274,9 @@ def run_demo(workdir: Path) -> dict[str, Any]:
 
 # ------------------------------------------------------------------- report
 def _code_version() -> dict[str, Any]:
-    return code_version(["pipeline/ingest.py", "pipeline/store.py", "pipeline/io/readers.py"])
+    return code_version(
+        ["pipeline/engine/ingest.py", "pipeline/engine/store.py", "pipeline/io/readers.py"]
+    )
 
 
 def _row(kind: str, meta: dict[str, Any], floors: list[dict], ings: list[dict]) -> dict[str, Any]:

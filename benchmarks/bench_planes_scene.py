@@ -41,12 +41,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from pipeline.config import JobConfig, PlanesConfig
-    from pipeline.evaluate import patch_truth, plane_evaluation
+    from pipeline.engine.store import TileStore
     from pipeline.job import run_job
     from pipeline.outputs import read_patches
     from pipeline.planes import cluster_patches
-    from pipeline.simulate import SceneConfig, simulate_city_block, write_scans_las
-    from pipeline.store import TileStore
+    from pipeline.report.evaluate import patch_truth, plane_evaluation
+    from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
 
     scan = simulate_city_block(SceneConfig(n_points=int(args.points), seed=args.seed))
     names = {p.plane_id: p.name for p in scan.planes}

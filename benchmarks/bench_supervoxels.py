@@ -86,7 +86,7 @@ def generate(n_points: int, seed: int, workdir: Path) -> dict[str, Any]:
     """LAS files of the synthetic block of about ``n_points`` points (cached)."""
     import numpy as np
 
-    from pipeline.simulate import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
 
     tag = f"{n_points / 1e6:g}M" if n_points >= 1_000_000 else f"{n_points / 1e3:g}k"
     folder = workdir / f"sv_scan_{tag}_s{seed}"
@@ -139,14 +139,14 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def _ingest(files: list[str], store_path: Path, cfg: Any) -> tuple[Any, dict[str, Any]]:
-    from pipeline.ingest import ingest
+    from pipeline.engine.ingest import ingest
 
     res = ingest(files, store_path, cfg)
     return res.store, {"seconds": res.seconds, "reused": bool(res.reused), "points": res.points}
 
 
 def _graph_run(store: Any, cfg: Any, client: Any) -> tuple[float, Any]:
-    from pipeline.graph import run_graph
+    from pipeline.engine.graph import run_graph
 
     store.clear_blocks()
     t0 = time.perf_counter()
@@ -304,9 +304,9 @@ def _blocks(res: Any, worker_of: dict[int, str], start: dict, peak: dict) -> dic
 def _probe_child(store_path: str, block: int, cfg_json: str) -> dict[str, Any]:
     """One block alone in this fresh process: its peak RSS over the process after imports."""
     from pipeline.config import JobConfig
-    from pipeline.graph import chain_fingerprint, run_block, stage_params
-    from pipeline.stages import check_chain
-    from pipeline.store import TileStore
+    from pipeline.engine.graph import chain_fingerprint, run_block, stage_params
+    from pipeline.engine.stages import check_chain
+    from pipeline.engine.store import TileStore
 
     cfg = JobConfig.from_dict(json.loads(cfg_json))
     store = TileStore.open(store_path, mode="r+")
@@ -363,9 +363,9 @@ def _probe(store: Any, cfg: Any, res: Any, n_big: int) -> list[dict[str, Any]]:
 
 
 def _summary(store: Any) -> dict[str, Any]:
-    from pipeline.graph import plan_blocks
+    from pipeline.engine.graph import plan_blocks
+    from pipeline.engine.stages import check_chain
     from pipeline.outputs import merge_tables, supervoxel_summary
-    from pipeline.stages import check_chain
 
     stages, _ = check_chain(["supervoxels"], store.fields)
     blocks = plan_blocks(store)
@@ -382,7 +382,7 @@ def bench_size(
 ) -> dict[str, Any]:
     from distributed import get_task_stream
 
-    from pipeline.graph import run_graph
+    from pipeline.engine.graph import run_graph
 
     meta = _run_child(["generate", str(n), str(SEED), str(args.workdir)])
     print(
@@ -478,7 +478,12 @@ def bench_size(
 # ------------------------------------------------------------------- report
 def _code_version() -> dict[str, Any]:
     return code_version(
-        ["workers/supervoxels.py", "workers/scale.py", "pipeline/stages.py", "pipeline/graph.py"]
+        [
+            "workers/supervoxels.py",
+            "workers/scale.py",
+            "pipeline/engine/stages.py",
+            "pipeline/engine/graph.py",
+        ]
     )
 
 

@@ -5,7 +5,7 @@
 
 For two labelled point clouds
 
-* the synthetic city block (:func:`pipeline.simulate.simulate_city_block`,
+* the synthetic city block (:func:`pipeline.sim.simulate.simulate_city_block`,
   ``--points`` points, ``--seed``), thesis classes vegetation, trunk, man-made,
   pathway, terrain;
 * the Oakland 3-D validation block ``oakland_part3_am`` (all ~100 k points),
@@ -33,7 +33,7 @@ the 5 x 5 spin images unless ``--no-spin``) and writes a markdown report with
 
 Height above the local ground is z minus the 2 % quantile of z in the point's
 square grid cell (:func:`workers.features.local_ground` over
-:meth:`pipeline.tiling.Grid.division_ordinal`): 0.5 m cells on the synthetic
+:meth:`pipeline.engine.tiling.Grid.division_ordinal`): 0.5 m cells on the synthetic
 block (dense, even TLS sampling), 2 m cells on Oakland (mobile scanning, sparse
 away from the vehicle: many 0.5 m cells hold only facade or crown points and
 so no ground). A table of the height AUCs for several cell sizes is included.
@@ -57,10 +57,10 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline.classmaps import OAKLAND5  # noqa: E402
+from pipeline.engine.tiling import make_grid  # noqa: E402
 from pipeline.io.readers import open_source  # noqa: E402
-from pipeline.simulate import SceneConfig, simulate_city_block  # noqa: E402
-from pipeline.tiling import make_grid  # noqa: E402
+from pipeline.model.classmaps import OAKLAND5  # noqa: E402
+from pipeline.sim.simulate import SceneConfig, simulate_city_block  # noqa: E402
 from workers.colour import normalised_rgb  # noqa: E402
 from workers.features import (  # noqa: E402
     PointFeatureParams,
@@ -82,7 +82,7 @@ QUANTILES = (0.1, 0.5, 0.9)
 KEY = ("facade", "ground", "vegetation")
 KEY_PAIRS = (("facade", "ground"), ("facade", "vegetation"), ("ground", "vegetation"))
 
-# Oakland fine codes -> CVPR 2009 benchmark classes (SOURCE.md): pipeline.classmaps.OAKLAND5
+# Oakland fine codes -> CVPR 2009 benchmark classes (SOURCE.md): pipeline.model.classmaps.OAKLAND5
 OAKLAND_CLASSES: dict[str, tuple[int, ...]] = {
     c: OAKLAND5.inputs_of(i) for i, c in enumerate(OAKLAND5.classes)
 }

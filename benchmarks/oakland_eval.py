@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/oakland_eval.py [--data ../shared/data/oakland3d]
         [--models mcrf local regional lr point] [--config FILE] [--workdir DIR] [--json OUT]
 
-Trains one model with ``urbanmodel train`` semantics (``pipeline.train.train``,
+Trains one model with ``urbanmodel train`` semantics (``pipeline.model.train.train``,
 class map ``oakland5``: vegetation, wire, pole/trunk, ground, facade from the
 fine codes as SOURCE.md gives them; no colour: Oakland has none) on
 ``oakland_part3_an``, then runs the job (``pipeline.job.run_job``, the default
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from pipeline.config import load_config
     from pipeline.job import run_job, worker_environ
-    from pipeline.train import train
+    from pipeline.model.train import train
     from workers.metrics import classification_report
 
     cfg = load_config(args.config, {"mcrf.class_map": "oakland5", "graph.progress": False})

@@ -57,9 +57,9 @@ from _common import git  # noqa: E402 (benchmarks/ is the script's folder)
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline.classmaps import OAKLAND5  # noqa: E402
 from pipeline.io.readers import open_source  # noqa: E402
-from pipeline.simulate import SceneConfig, simulate_city_block  # noqa: E402
+from pipeline.model.classmaps import OAKLAND5  # noqa: E402
+from pipeline.sim.simulate import SceneConfig, simulate_city_block  # noqa: E402
 from workers.scale import calibrate, noise_sigma  # noqa: E402
 from workers.supervoxels import (  # noqa: E402
     SupervoxelParams,
@@ -73,7 +73,7 @@ GOAL_RADIUS_RATIO = 2.0  # mean radius of plane seeds / vegetation seeds
 THESIS_SET_I = SupervoxelParams(sigma=0.05, d1=4.0, d2=1.0)
 THESIS_FIGURES = {"total": 129, "plane": 19, "clutter": 92, "r_plane": 5.32, "r_clutter": 2.45}
 SYNTH_CLASSES = {5: "vegetation", 6: "man-made", 11: "pathway", 2: "terrain", 64: "trunk"}
-# the CVPR 2009 benchmark classes from the fine codes (SOURCE.md): pipeline.classmaps.OAKLAND5
+# the CVPR 2009 benchmark classes from the fine codes (SOURCE.md): pipeline.model.classmaps.OAKLAND5
 OAKLAND_CLASSES: dict[str, tuple[int, ...]] = {
     c: OAKLAND5.inputs_of(i) for i, c in enumerate(OAKLAND5.classes)
 }

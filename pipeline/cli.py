@@ -21,8 +21,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .config import JobConfig, load_config
-from .errors import BlockFailedError, ConfigError, UrbanModelError
+from pipeline.config import JobConfig, load_config
+from pipeline.errors import BlockFailedError, ConfigError, UrbanModelError
 
 __all__ = ["main"]
 
@@ -152,7 +152,7 @@ def _summary(report: dict[str, Any], out: Path) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .job import run_job
+    from pipeline.job import run_job
 
     cfg = _config(args)
     report = run_job(args.inputs, args.out, cfg, log=_say)
@@ -161,8 +161,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .job import run_job
-    from .simulate import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.job import run_job
+    from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
 
     cfg = _config(args)
     scene = SceneConfig(n_points=args.points, pedestrians=args.pedestrians, seed=cfg.seed)
@@ -175,7 +175,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import train
+    from pipeline.model.train import train
 
     over: dict[str, Any] = {
         "grid.divisions": args.grid,
@@ -193,7 +193,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from .calibrate import calibrate_scans, calibration_dict
+    from pipeline.model.calibrate import calibrate_scans, calibration_dict
 
     base = load_config(args.config, {"seed": args.seed})
     if args.samples < 2 or args.min_points < 3:
@@ -223,7 +223,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from .io.readers import open_source
+    from pipeline.io.readers import open_source
 
     rows = []
     for p in args.inputs:

@@ -16,11 +16,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Self
 
+from pipeline.errors import ConfigError
 from workers.errors import ParameterError
 from workers.ransac_planes import RansacParams
 from workers.supervoxels import SupervoxelParams
-
-from .errors import ConfigError
 
 _SV = SupervoxelParams()  # the super-voxel defaults, defined once
 _RP = RansacParams()  # the RANSAC defaults
@@ -169,7 +168,7 @@ class IngestConfig(_Section):
         _check_int(self.SECTION, "zarr_chunk", self.zarr_chunk, 4096, 16_777_216)
         _check_float(self.SECTION, "ascii_scale", self.ascii_scale, 1e-6, 1.0)
         if self.ascii_columns is not None:
-            from .io.readers import ASCII_FIELDS
+            from pipeline.io.readers import ASCII_FIELDS
 
             cols = tuple(str(c).lower() for c in self.ascii_columns)
             bad = [c for c in cols if c not in ASCII_FIELDS]
@@ -198,7 +197,7 @@ class GraphConfig(_Section):
     retries : int, 0..10, default 1
         Times a failed block task is retried before it is recorded as failed.
     stages : tuple of str
-        Stage chain run on every block, in order (see ``pipeline.stages``).
+        Stage chain run on every block, in order (see ``pipeline.engine.stages``).
     progress : bool, default True
         Print a progress bar on the terminal.
     connect_timeout : float, seconds, 1..600, default 20
@@ -238,7 +237,7 @@ class GraphConfig(_Section):
     tls_key: str | None = None
 
     def __post_init__(self) -> None:
-        from .cluster import check_tls_files
+        from pipeline.engine.cluster import check_tls_files
 
         _check_float(self.SECTION, "connect_timeout", self.connect_timeout, 1.0, 600.0)
         _check_int(self.SECTION, "min_workers", self.min_workers, 1, 10_000)
@@ -280,7 +279,7 @@ class GraphConfig(_Section):
                 ) from exc
         if not isinstance(self.progress, bool):
             raise ConfigError(f"[graph] progress = {self.progress!r} must be true or false")
-        from .stages import STAGES
+        from pipeline.engine.stages import STAGES
 
         stages = tuple(self.stages)
         unknown = [s for s in stages if s not in STAGES]

@@ -22,15 +22,17 @@ from typing import Any
 
 import numpy as np
 
-from .cluster import WORKER_MALLOC, dask_client, worker_environ
-from .config import JobConfig
-from .errors import JobError
-from .faults import checkpoint
-from .graph import GraphResult, plan_blocks, raise_for_failures, run_graph
-from .ingest import ingest, open_sources
-from .io.atomic import write_bytes
-from .outdir import OUTPUT_NAMES, OutputLock, check_out_dir
-from .outputs import (
+from pipeline.config import JobConfig
+from pipeline.engine.cluster import WORKER_MALLOC, dask_client, worker_environ
+from pipeline.engine.faults import checkpoint
+from pipeline.engine.graph import GraphResult, plan_blocks, raise_for_failures, run_graph
+from pipeline.engine.ingest import ingest, open_sources
+from pipeline.engine.outdir import OUTPUT_NAMES, OutputLock, check_out_dir
+from pipeline.engine.stages import check_chain
+from pipeline.engine.store import TileStore
+from pipeline.errors import JobError
+from pipeline.io.atomic import write_bytes
+from pipeline.outputs import (
     merge_divisions,
     merge_tables,
     patches_summary,
@@ -40,8 +42,6 @@ from .outputs import (
     write_points,
     write_surface_models,
 )
-from .stages import check_chain
-from .store import TileStore
 
 # dask_client, worker_environ and WORKER_MALLOC live in .cluster; importable from here too
 __all__ = ["WORKER_MALLOC", "dask_client", "run_job", "worker_environ"]
@@ -100,7 +100,7 @@ def run_job(
     file in ``out_dir`` is touched (PDAL's stages check their inputs first):
     the inputs, the stage chain with its class map and model file, the output
     folder (it must not hold an input where the job writes) and the cluster.
-    The job then holds the output folder's lock (:class:`~pipeline.outdir.OutputLock`)
+    The job then holds the output folder's lock (:class:`~pipeline.engine.outdir.OutputLock`)
     until it returns or fails.
     """
     say = log or (lambda m: print(m, file=sys.stderr))
@@ -139,11 +139,11 @@ def preflight(config: JobConfig, sources: Sequence[Any]) -> list[Path]:
     fails before the ingest. Returns the files the job reads besides its inputs
     (the model file), which it must never touch either.
     """
-    from .errors import InputError
-    from .graph import model_path, stage_params
-    from .ingest import store_fields
-    from .stages import dry_run
-    from .tiling import make_grid
+    from pipeline.engine.graph import model_path, stage_params
+    from pipeline.engine.ingest import store_fields
+    from pipeline.engine.stages import dry_run
+    from pipeline.engine.tiling import make_grid
+    from pipeline.errors import InputError
 
     if all(s.info.mins is not None and s.info.maxs is not None for s in sources):
         # the grid the ingest will start from (LAS headers' bounds): a division_size too
@@ -157,7 +157,7 @@ def preflight(config: JobConfig, sources: Sequence[Any]) -> list[Path]:
     stages, _ = check_chain(config.graph.stages, fields)
     if not any(s.name in ("mcrf", "mcrf_train") for s in stages):
         return []
-    from .classifier import load_model
+    from pipeline.model.classifier import load_model
 
     mp = model_path(config, fields)
     model = load_model(mp)  # every array's shape and dtype against its metadata, naming the file
@@ -232,7 +232,7 @@ def _run_locked(
     if old_planes.exists():  # planes of an earlier run must not look current
         shutil.rmtree(old_planes)
     if config.planes.enabled and "ransac" in gres.stages:
-        from .planes import planes_task
+        from pipeline.planes import planes_task
 
         checkpoint("planes")
         t = time.perf_counter()
@@ -253,7 +253,7 @@ def _run_locked(
     name = "points.laz" if config.output.laz else "points.las"
     plane_lut = None
     if planes_info is not None:
-        from .planes import read_planes
+        from pipeline.planes import read_planes
 
         pl = read_planes(store)
         if pl is not None:
@@ -297,7 +297,7 @@ def _run_locked(
             report["patches"] = patches_summary(patches, None)
         timings["patches"] = time.perf_counter() - t
     if planes_info is not None:
-        from .planes import planes_summary, read_planes, write_planes
+        from pipeline.planes import planes_summary, read_planes, write_planes
 
         t = time.perf_counter()
         pl = read_planes(store)
@@ -313,7 +313,7 @@ def _run_locked(
     if config.recording.enabled:
         checkpoint("recording")
         t = time.perf_counter()
-        from .observe import write_job_recording
+        from pipeline.report.observe import write_job_recording
 
         report_rec = write_job_recording(out / "recording.rrd", store, config, gres)
         timings["recording"] = time.perf_counter() - t
@@ -358,8 +358,8 @@ def evaluation_class_map(config: JobConfig, model: Any) -> Any:
         ``[mcrf] class_map`` has other classes than the model (checked by the
         preflight, before any work, and again at the evaluation).
     """
-    from .classmaps import load_class_map
-    from .errors import ConfigError
+    from pipeline.errors import ConfigError
+    from pipeline.model.classmaps import load_class_map
 
     if not config.mcrf.class_map:
         return model.class_map
@@ -376,9 +376,9 @@ def evaluation_class_map(config: JobConfig, model: Any) -> Any:
 
 def evaluate_job(store: TileStore, config: JobConfig, out: Path) -> dict[str, Any]:
     """Scores against the inputs' labels (the model's class map) and ``confusion.png``."""
-    from .classifier import load_model
-    from .evaluate import StreamingEvaluation, write_confusion_png
-    from .graph import model_path
+    from pipeline.engine.graph import model_path
+    from pipeline.model.classifier import load_model
+    from pipeline.report.evaluate import StreamingEvaluation, write_confusion_png
 
     model = load_model(model_path(config, store.fields))
     cmap = evaluation_class_map(config, model)

@@ -27,12 +27,12 @@ from typing import Any
 
 import numpy as np
 
-from .classes import UNCLASSIFIED, code_colours
-from .errors import InputError, StoreError
-from .io.atomic import atomic_write, fsync_dir, fsync_file, write_bytes
-from .io.readers import Source
-from .stages import Stage
-from .store import TileStore, block_key
+from pipeline.classes import UNCLASSIFIED, code_colours
+from pipeline.engine.stages import Stage
+from pipeline.engine.store import TileStore, block_key
+from pipeline.errors import InputError, StoreError
+from pipeline.io.atomic import atomic_write, fsync_dir, fsync_file, write_bytes
+from pipeline.io.readers import Source
 
 __all__ = ["LazDim", "merge_divisions", "write_points"]
 

@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import PlanesConfig
-from .errors import JobError
-from .io.atomic import write_bytes
+from pipeline.config import PlanesConfig
+from pipeline.errors import JobError
+from pipeline.io.atomic import write_bytes
 
 __all__ = [
     "cluster_patches",
@@ -165,8 +165,8 @@ def planes_task(store_path: str, cfg_dict: dict[str, Any], seed: int) -> dict[st
     """The Dask task: read ``patches/``, cluster, write ``planes/``; returns the summary."""
     import zarr
 
-    from .outputs import read_patches
-    from .store import TileStore
+    from pipeline.engine.store import TileStore
+    from pipeline.outputs import read_patches
 
     store = TileStore.open(store_path, mode="r")
     patches = read_patches(store)
@@ -198,7 +198,7 @@ def planes_task(store_path: str, cfg_dict: dict[str, Any], seed: int) -> dict[st
 
 def read_planes(store: Any) -> dict[str, np.ndarray] | None:
     """The job's planes (the ``planes/`` arrays of the store), or None."""
-    from .outputs import read_group
+    from pipeline.outputs import read_group
 
     return read_group(store, "planes")
 
@@ -222,7 +222,7 @@ def write_planes(
     """``planes.json`` (one record per plane), ``planes.ply`` (each plane's outline
     as a triangle fan, coloured by plane) and, for the IGMM, ``planes_convergence.png``
     (log-likelihood and clusters per sweep) in ``out_dir``."""
-    from .classes import CLASSES
+    from pipeline.classes import CLASSES
 
     K = int(planes["id"].size)
     hptr = np.r_[0, np.cumsum(planes["hull_count"])].astype(np.int64)
@@ -288,7 +288,7 @@ def write_convergence_png(
     (two panels; the burn-in shaded, the maximum a-posteriori sweep marked)."""
     import cv2
 
-    from .evaluate import _put
+    from pipeline.report.evaluate import _put
 
     W, H, L, R, T, G = 900, 560, 90, 20, 40, 50  # size, margins, gap between the panels
     img = np.full((H, W, 3), 255, np.uint8)
@@ -335,8 +335,8 @@ def write_convergence_png(
 
 def _write_ply(path: Path, hull: np.ndarray, hull_count: np.ndarray) -> None:
     """Each outline a triangle fan from its first vertex, one colour per plane."""
-    from .observe import id_colours
-    from .outputs import write_mesh_ply
+    from pipeline.outputs import write_mesh_ply
+    from pipeline.report.observe import id_colours
 
     K = int(hull_count.size)
     hptr = np.r_[0, np.cumsum(hull_count)].astype(np.int64)

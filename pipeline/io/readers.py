@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, InputError
+from pipeline.errors import ConfigError, InputError
 
 __all__ = [
     "ASCII_FIELDS",

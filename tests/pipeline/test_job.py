@@ -9,11 +9,11 @@ import pytest
 from conftest import AERIAL, OAKLAND, local_client, need, write_las
 
 from pipeline.config import JobConfig
+from pipeline.engine.graph import FAIL_ENV
+from pipeline.engine.store import TileStore
 from pipeline.errors import BlockFailedError, InputError
-from pipeline.graph import FAIL_ENV
 from pipeline.job import run_job
-from pipeline.recording import read_points, read_recording
-from pipeline.store import TileStore
+from pipeline.report.recording import read_points, read_recording
 from workers.colour import normalised_rgb
 
 
@@ -187,8 +187,8 @@ def test_recording_holds_points_and_grid(tmp_path, dask_client, rng):
 
 
 def test_two_stores_never_share_task_keys_and_stale_tables_go(tmp_path, dask_client, rng):
-    from pipeline.graph import chain_fingerprint, task_key
-    from pipeline.stages import check_chain
+    from pipeline.engine.graph import chain_fingerprint, task_key
+    from pipeline.engine.stages import check_chain
 
     xyz = np.round(rng.uniform(0, 30, (3000, 3)), 3)
     src = write_las(tmp_path / "scan.las", xyz)
@@ -285,7 +285,7 @@ def test_feature_dimensions_in_points_laz(tmp_path, dask_client, rng):
 
 # ---------------------------------------------------------------- issue 16
 def _damaged(tmp_path):
-    from pipeline.graph import PACKAGED_MODEL_GEOMETRY
+    from pipeline.engine.graph import PACKAGED_MODEL_GEOMETRY
 
     with np.load(PACKAGED_MODEL_GEOMETRY, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
@@ -310,7 +310,7 @@ def test_model_class_map_and_scheduler_are_checked_before_any_work(tmp_path, wha
     elif what == "class_map":
         kw, err, match = {"mcrf.class_map": str(tmp_path / "none.toml")}, Exception, "none.toml"
     elif what == "colour":  # a colour model for inputs without RGB
-        from pipeline.graph import PACKAGED_MODEL
+        from pipeline.engine.graph import PACKAGED_MODEL
 
         kw, err, match = {"mcrf.model_file": str(PACKAGED_MODEL)}, InputError, "no RGB"
     else:

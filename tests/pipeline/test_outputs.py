@@ -6,10 +6,10 @@ import pytest
 from conftest import write_las
 
 from pipeline.config import JobConfig
-from pipeline.ingest import ingest, open_sources
+from pipeline.engine.ingest import ingest, open_sources
+from pipeline.engine.stages import Stage
 from pipeline.job import run_job
 from pipeline.outputs import write_points
-from pipeline.stages import Stage
 
 
 def test_results_follow_their_points_across_windows_and_sources(tmp_path, rng):
@@ -200,11 +200,11 @@ def fake_store(tmp_path_factory):
 
 
 def test_streamed_outputs_equal_the_whole_array_computation(fake_store):
-    from pipeline.classmaps import load_class_map
-    from pipeline.evaluate import StreamingEvaluation, evaluation
     from pipeline.job import evaluate_job
-    from pipeline.observe import sample_store
+    from pipeline.model.classmaps import load_class_map
     from pipeline.outputs import read_raster, supervoxel_summary, write_surface_models
+    from pipeline.report.evaluate import StreamingEvaluation, evaluation
+    from pipeline.report.observe import sample_store
     from workers.surface_models import fill_holes, surface_rasters
 
     store, whole, tmp = fake_store
@@ -257,7 +257,7 @@ def test_streamed_outputs_equal_the_whole_array_computation(fake_store):
 
 def test_the_sample_is_uniform_over_blocks(fake_store):
     """Each point's chance of being drawn is budget / n, whatever its block."""
-    from pipeline.observe import sample_store
+    from pipeline.report.observe import sample_store
 
     store, _, _ = fake_store
     n, budget, runs = store.n_points, 12_000, 10
@@ -278,10 +278,10 @@ def test_output_phase_memory_is_bounded_by_a_block_not_the_scan(fake_store):
     scan's coordinates alone (N x 24 bytes, 5.8 MB) would break the bound."""
     import tracemalloc
 
-    from pipeline.graph import GraphResult
+    from pipeline.engine.graph import GraphResult
     from pipeline.job import evaluate_job
-    from pipeline.observe import write_job_recording
     from pipeline.outputs import supervoxel_summary, write_surface_models
+    from pipeline.report.observe import write_job_recording
 
     store, _, tmp = fake_store
     out = tmp / "out_memory"
@@ -322,11 +322,11 @@ def test_a_job_reads_no_whole_scan_array_after_its_graph(tmp_path, dask_client, 
     ``point_results`` (every block's output concatenated) is never called; the
     report's metrics and rasters are those of the whole arrays."""
     import pipeline.job as job_mod
-    from pipeline.classifier import load_model
-    from pipeline.evaluate import evaluation
-    from pipeline.graph import model_path
+    from pipeline.engine.graph import model_path
+    from pipeline.engine.store import TileStore
+    from pipeline.model.classifier import load_model
     from pipeline.outputs import read_raster
-    from pipeline.store import TileStore
+    from pipeline.report.evaluate import evaluation
     from workers.surface_models import fill_holes, surface_rasters
 
     n = 6000

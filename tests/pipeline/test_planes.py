@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 
 from pipeline.config import JobConfig, PlanesConfig
+from pipeline.engine.store import TileStore
 from pipeline.errors import ConfigError, JobError
-from pipeline.evaluate import patch_truth, plane_evaluation
 from pipeline.job import run_job
 from pipeline.outputs import read_patches
 from pipeline.planes import cluster_patches, patch_scatter, read_planes
-from pipeline.simulate import SceneConfig, simulate_city_block, write_scans_las
-from pipeline.store import TileStore
+from pipeline.report.evaluate import patch_truth, plane_evaluation
+from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
 
 
 def _cfg(**kw):
@@ -183,7 +183,7 @@ def test_no_patches_no_planes() -> None:
 
 @pytest.mark.slow
 def test_recording_shows_the_planes_and_the_convergence(run) -> None:
-    from pipeline.recording import read_recording
+    from pipeline.report.recording import read_recording
 
     rep, out = run
     ents = read_recording(out / "recording.rrd")

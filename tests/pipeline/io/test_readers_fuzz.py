@@ -8,7 +8,7 @@ ASCII against the values rendered into the text (structured files) or a small
 reference parser written from the format's documentation (random text).
 
 LAS sources are read completely twice, through ``open_source(p).chunks(k)`` and
-``LasSource.read_into`` (the path of ``pipeline.ingest._load_all``).
+``LasSource.read_into`` (the path of ``pipeline.engine.ingest._load_all``).
 
 ``FUZZ_SCALE=10`` multiplies the number of examples for a longer local run; the
 counts of cases run and of their outcomes are written to the terminal when the

@@ -1,0 +1,550 @@
+"""The stage registry: what each per-block stage needs and provides.
+
+A stage is a thin adapter from a :class:`BlockContext` (the block's points plus
+its halo, as numpy arrays) to a ``workers`` function. It declares the context
+fields it ``needs`` and those it ``provides``; the graph builder checks a chain
+against the fields the store has and dry-runs it on an empty block before any
+task is submitted. Per-point outputs are computed for core and halo points and
+kept for the core points only; per-division outputs cover the block's divisions.
+
+Stages: ``division_stats`` (count, bounds, density per division, 5.5),
+``normalised_rgb`` (eq 2-3), ``supervoxels`` (Algorithm 4-1, eqs 4-1 .. 4-4)
+and ``features`` (TLS normals eq 3-3, normalised saliency eq 3-2, over each
+super-voxel when the chain has them, else over adaptive k-NN regions), ``mcrf``
+(the classifier, ch. 5) and ``ransac`` (plane patches per division, 5.4).
+
+Super-voxels across block borders: a block grows super-voxels from seeds in
+its own (core) area only, over its points and its halo, until every core
+point is covered. Members may be halo points, but each super-voxel belongs to
+the one block that owns its seed, so none is lost or counted twice. Its id is
+the store index of its seed point (unique across the job, stable for a seed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pipeline.classes import UNCLASSIFIED
+from pipeline.engine.tiling import Grid
+from pipeline.errors import ConfigError, InputError, StageError
+from workers.colour import normalised_rgb
+from workers.covariance import region_covariance
+from workers.divisions import division_statistics
+from workers.features import EigenFeatures, PointFeatureParams, point_features
+from workers.neighbours import Neighbourhoods, knn
+from workers.normals import orient_mst, orient_up
+from workers.saliency import normalised_saliency
+from workers.supervoxels import SupervoxelParams, Supervoxels, supervoxels
+
+__all__ = ["STAGES", "BlockContext", "Stage", "check_chain", "empty_context", "run_chain"]
+
+
+@dataclass
+class BlockContext:
+    """A block's points (core first, then halo) and what stages added.
+
+    ``fields`` always holds ``xyz`` (n, 3), ``core`` (n,) bool,
+    ``division`` (n,) int64 (block-major ordinal; halo points carry their own
+    division's ordinal) and ``pid`` (n,) int64 (each point's index in the
+    store), plus whichever of ``rgb``, ``intensity``, ``label`` the store
+    has. ``extras`` carries results that are not per point (the super-voxels)
+    from one stage to the next.
+    """
+
+    block: int
+    grid: Grid
+    n_core: int
+    fields: dict[str, np.ndarray]
+    rng: np.random.Generator
+    params: dict[str, Any] = field(default_factory=dict)
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def divisions(self) -> tuple[int, int]:
+        return self.grid.block_divisions(self.block)
+
+
+StageFn = Callable[[BlockContext], dict[str, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A per-block stage.
+
+    Attributes
+    ----------
+    name : str
+    needs : tuple of str
+        Context fields read.
+    provides : tuple of str
+        Context fields added (per point, length n) for later stages.
+    point_outputs : tuple of str
+        Provided per-point fields stored (core points only) in the block group.
+    division_outputs : tuple of str
+        Per-division arrays (length = the block's divisions) stored.
+    laz_dims : tuple of (name, dtype)
+        Point outputs written as extra dimensions of ``points.laz``.
+    table_outputs : tuple of str
+        Arrays of any length (one row per item the block owns, e.g. its
+        super-voxels) stored in the block group and gathered into a job-wide
+        table after the graph (``pipeline.outputs.merge_tables``).
+    run : callable
+        ``run(ctx) -> dict`` of the provided, division and table outputs.
+    """
+
+    name: str
+    needs: tuple[str, ...]
+    provides: tuple[str, ...]
+    run: StageFn
+    point_outputs: tuple[str, ...] = ()
+    division_outputs: tuple[str, ...] = ()
+    laz_dims: tuple[tuple[str, str], ...] = ()
+    table_outputs: tuple[str, ...] = ()
+
+
+# ------------------------------------------------------------------ stages
+def _division_stats(ctx: BlockContext) -> dict[str, np.ndarray]:
+    first, last = ctx.divisions
+    core = ctx.fields["core"]
+    st = division_statistics(
+        ctx.fields["xyz"][core],
+        ctx.fields["division"][core] - first,
+        n_divisions=last - first,
+        area=ctx.grid.dx * ctx.grid.dy,
+    )
+    return {
+        "division_count": st.count,
+        "division_mins": st.mins,
+        "division_maxs": st.maxs,
+        "division_density": st.density,
+    }
+
+
+def _normalised_rgb(ctx: BlockContext) -> dict[str, np.ndarray]:
+    return {"nrgb": normalised_rgb(ctx.fields["rgb"])}
+
+
+SUPERVOXEL_TABLE = (
+    "sv_id",
+    "sv_seed",
+    "sv_radius",
+    "sv_count",
+    "sv_division",
+    "sv_iterations",
+)
+SV_FEATURE_TABLE = ("sv_normal", "sv_saliency", "sv_eigenvalues")
+
+
+def _supervoxels(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """Algorithm 4-1 over the block and its halo, seeded from core points only."""
+    prm = SupervoxelParams.from_dict(dict(ctx.params.get("supervoxels", {})))
+    f = ctx.fields
+    sv = supervoxels(f["xyz"], f.get("rgb"), params=prm, eligible=f["core"], rng=ctx.rng)
+    ctx.extras["supervoxels"] = sv
+    ids = f["pid"][sv.seeds]
+    primary = np.full(sv.primary.shape[0], -1, dtype=np.int64)
+    has = sv.primary >= 0
+    primary[has] = ids[sv.primary[has]]
+    return {
+        "supervoxel": primary,
+        "sv_id": ids,
+        "sv_seed": f["xyz"][sv.seeds],
+        "sv_radius": sv.radius,
+        "sv_count": sv.counts.astype(np.int64),
+        "sv_division": f["division"][sv.seeds],
+        "sv_iterations": sv.iterations,
+    }
+
+
+FEATURE_DIMS = ("normal_x", "normal_y", "normal_z", "clutterness", "surfaceness", "curveness")
+
+
+def supervoxel_features(
+    xyz: np.ndarray, sv: Supervoxels, params: PointFeatureParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues, oriented TLS normals and normalised saliency of each super-voxel.
+
+    The super-voxel is the support region (thesis 3.2 with the adaptive size
+    of ch. 4): its members' covariance, centred on its seed, and r its radius.
+    """
+    nb = Neighbourhoods(sv.indptr, sv.members, sv.radius)
+    seeds = xyz[sv.seeds]
+    rc = region_covariance(xyz, neighbourhoods=nb, centres=seeds)
+    w = rc.eigenvalues
+    nrm = rc.normals
+    if params.orientation == "mst" and sv.n_supervoxels > 1:
+        nrm = orient_mst(seeds, nrm, neighbourhoods=knn(seeds, k=min(8, sv.n_supervoxels)))
+    else:
+        nrm = orient_up(nrm)
+    return w, nrm, normalised_saliency(w, sv.radius)
+
+
+def _features(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """TLS normals (eq 3-3) and normalised saliency (eq 3-2) of every point.
+
+    With super-voxels (an earlier ``supervoxels`` stage) each super-voxel is a
+    support region and each point takes the features of its primary
+    super-voxel; halo points no super-voxel of the block covers get NaN (they
+    are never stored). Without them the regions are adaptive k-NN ones
+    spanning core and halo points. Either way features near block borders see
+    across them.
+    """
+    params = PointFeatureParams.from_dict(dict(ctx.params.get("features", {})))
+    sv: Supervoxels | None = ctx.extras.get("supervoxels")
+    out: dict[str, np.ndarray] = {}
+    if sv is not None:
+        w, nrm_sv, sal_sv = supervoxel_features(ctx.fields["xyz"], sv, params)
+        ctx.extras["supervoxel_eigen"] = EigenFeatures(w, nrm_sv, sv.radius, sal_sv)
+        out["sv_normal"] = nrm_sv.astype(np.float32)
+        out["sv_saliency"] = sal_sv.astype(np.float32)
+        out["sv_eigenvalues"] = w
+        has = sv.primary >= 0
+        normals = np.full((sv.primary.shape[0], 3), np.nan)
+        sal = np.full((sv.primary.shape[0], 3), np.nan)
+        normals[has] = nrm_sv[sv.primary[has]]
+        sal[has] = sal_sv[sv.primary[has]]
+    else:
+        ef = point_features(ctx.fields["xyz"], params=params)
+        normals, sal = ef.normals, ef.saliency
+        z = np.zeros((0, 3), dtype=np.float32)
+        out.update(sv_normal=z, sv_saliency=z, sv_eigenvalues=np.zeros((0, 3)))
+    out["normal"] = normals
+    for j, d in enumerate(FEATURE_DIMS[:3]):
+        out[d] = normals[:, j].astype(np.float32)
+    for j, d in enumerate(FEATURE_DIMS[3:]):
+        out[d] = sal[:, j].astype(np.float32)
+    return out
+
+
+MCRF_DIMS = (("label", "int16"), ("confidence", "float32"), ("classification", "uint8"))
+CRF_TABLES = (
+    "crf_region_x",
+    "crf_region_y",
+    "crf_region_edges",
+    "crf_point_x",
+    "crf_point_y",
+    "crf_point_edges",
+    "crf_pt_x",
+    "crf_pt_y",
+    "crf_pt_edges",
+)
+
+
+def _nrgb(ctx: BlockContext) -> np.ndarray | None:
+    f = ctx.fields
+    if "nrgb" in f:
+        return f["nrgb"]
+    return normalised_rgb(f["rgb"]) if "rgb" in f else None
+
+
+def _mcrf(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """The mCRF (ch. 5): class index, confidence and LAS code of every point."""
+    from pipeline.model.classifier import classify_block, load_model
+
+    prm = ctx.params["mcrf"]
+    model = load_model(prm["model_path"])
+    if prm.get("model"):
+        model = model.with_model(prm["model"])
+    sv: Supervoxels = ctx.extras["supervoxels"]
+    lab, conf, P = classify_block(
+        model, ctx.fields["xyz"], sv, nrgb=_nrgb(ctx), rng=ctx.rng, where=f"block {ctx.block}",
+        eigen=ctx.extras.get("supervoxel_eigen"),
+    )  # fmt: skip
+    codes = np.asarray(model.class_map.codes, dtype=np.uint8)
+    cls = np.where(lab >= 0, codes[np.maximum(lab, 0)], UNCLASSIFIED).astype(np.uint8)
+    return {
+        "label": lab.astype(np.int16),  # stored as the laz dim; not a context field
+        "mcrf_label": lab.astype(np.int16),  # (the context's "label" is the ground truth)
+        "confidence": conf,
+        "classification": cls,
+        # per super-voxel marginals (none for the point-level CRF, whose P is per point)
+        "sv_probability": (
+            np.zeros((0, P.shape[1]), np.float32)
+            if model.params.model == "point"
+            else P.astype(np.float32)
+        ),
+    }
+
+
+def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """The classifier's training data of a block (super-voxel and local graphs)."""
+    from pipeline.model.classifier import block_inputs, point_training_arrays, training_arrays
+    from pipeline.model.classmaps import ClassMap
+    from workers.mcrf import MCRFParams
+
+    prm = ctx.params["mcrf"]
+    cmap = ClassMap.from_dict(prm["class_map_dict"])
+    params = MCRFParams.from_dict(prm["params"])
+    sv: Supervoxels = ctx.extras["supervoxels"]
+    nrgb = _nrgb(ctx) if prm["colour"] else None
+    bi = block_inputs(
+        ctx.fields["xyz"], sv, nrgb=nrgb, params=params, rng=ctx.rng,
+        eigen=ctx.extras.get("supervoxel_eigen"),
+    )  # fmt: skip
+    y = cmap.index_of(ctx.fields["label"])
+    out = training_arrays(bi, sv, y, cmap.n_classes)
+    out.update(point_training_arrays(ctx.fields["xyz"], sv, y, nrgb=nrgb, params=params))
+    return out
+
+
+PATCH_TABLE = (
+    "patch_id",
+    "patch_division",
+    "patch_class",
+    "patch_normal",
+    "patch_offset",
+    "patch_count",
+    "patch_centroid",
+    "patch_rms",
+    "patch_hypotheses",
+    "patch_rectangle",
+    "patch_area",
+    "patch_hull_count",
+    "patch_hull",
+)
+PATCH_ID_STRIDE = 1000  # patch id = division ordinal x this + rank in the division (< 1000)
+
+
+def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
+    """Algorithm 5-1 in every division of the block's core, on its planar points.
+
+    The classes come from the mCRF (its LAS codes) when the chain ran it, else
+    from the inputs' classification. Halo points take no part: a division's
+    patches belong to the block that owns it, so none is found twice. A patch's
+    id is its division's ordinal x 1000 + its rank there: unique across the job
+    and stable for a division. ``[ransac] method = "hansen"`` runs the thesis's
+    comparison instead (one plane per voxel over every core point, whatever its
+    class; ids are the store index of the patch's first point).
+    """
+    from workers.ransac_planes import RansacParams, patch_outlines, ransac_planes
+
+    prm = ctx.params["ransac"]
+    f = ctx.fields
+    if "classification" in f:
+        codes = f["classification"]
+    elif "label" in f:
+        codes = f["label"]
+    else:
+        raise StageError(
+            "stage 'ransac' needs point classes: put 'mcrf' before it in [graph] stages, "
+            "or give inputs with a classification"
+        )
+    if prm.get("method", "thesis") == "hansen":  # the comparison: all core points, voxels
+        from workers.hansen_planes import HansenParams, hansen_planes
+
+        hp = hansen_planes(
+            f["xyz"], HansenParams.from_dict(dict(prm["hansen"])), eligible=f["core"],
+            rng=ctx.rng,
+        )  # fmt: skip
+        pp = hp.patches
+        # a patch's id and division: those of its first point (its store index is unique)
+        first_pt = np.full(pp.n_patches, f["xyz"].shape[0], dtype=np.int64)
+        has = pp.point_patch >= 0
+        np.minimum.at(first_pt, pp.point_patch[has], np.flatnonzero(has))
+        ids = f["pid"][first_pt] if pp.n_patches else np.zeros(0, np.int64)
+        division = f["division"][first_pt] if pp.n_patches else np.zeros(0, np.int64)
+    else:
+        planar = np.isin(codes, np.asarray(prm["planar_codes"])) & f["core"]
+        group = np.where(planar, f["division"], -1).astype(np.int64)
+        pp = ransac_planes(
+            f["xyz"], group, RansacParams.from_dict(dict(prm["params"])), rng=ctx.rng
+        )
+        division = pp.group
+        first = (
+            np.r_[0, np.flatnonzero(np.diff(pp.group)) + 1] if pp.n_patches else np.zeros(0, int)
+        )
+        rank = np.arange(pp.n_patches) - np.repeat(first, np.diff(np.r_[first, pp.n_patches]))
+        ids = pp.group * PATCH_ID_STRIDE + rank
+    ol = patch_outlines(f["xyz"], pp)
+    pid = np.full(pp.point_patch.shape[0], -1, dtype=np.int64)
+    pid[pp.point_patch >= 0] = ids[pp.point_patch[pp.point_patch >= 0]]
+    # each patch's class: the majority code of its points
+    cls = np.zeros(pp.n_patches, dtype=np.uint8)
+    if pp.n_patches:
+        has = pp.point_patch >= 0
+        key = pp.point_patch[has] * 256 + np.asarray(codes)[has].astype(np.int64)
+        votes = np.bincount(key, minlength=pp.n_patches * 256).reshape(pp.n_patches, 256)
+        cls = votes.argmax(axis=1).astype(np.uint8)
+    return {
+        "patch": pid,
+        "patch_id": ids.astype(np.int64),
+        "patch_division": division,
+        "patch_class": cls,
+        "patch_normal": pp.normal,
+        "patch_offset": pp.offset,
+        "patch_count": pp.count,
+        "patch_centroid": pp.centroid,
+        "patch_rms": pp.rms,
+        "patch_hypotheses": pp.hypotheses,
+        "patch_rectangle": ol.rectangle,
+        "patch_area": ol.area,
+        "patch_hull_count": np.diff(ol.hull_indptr),
+        "patch_hull": ol.hull,
+    }
+
+
+STAGES: dict[str, Stage] = {
+    "division_stats": Stage(
+        name="division_stats",
+        needs=("xyz", "division", "core"),
+        provides=(),
+        run=_division_stats,
+        division_outputs=("division_count", "division_mins", "division_maxs", "division_density"),
+    ),
+    "normalised_rgb": Stage(
+        name="normalised_rgb",
+        needs=("rgb",),
+        provides=("nrgb",),
+        run=_normalised_rgb,
+        point_outputs=("nrgb",),
+    ),
+    "supervoxels": Stage(
+        name="supervoxels",
+        needs=("xyz", "core", "pid", "division"),
+        provides=("supervoxel",),
+        run=_supervoxels,
+        point_outputs=("supervoxel",),
+        laz_dims=(("supervoxel", "int64"),),
+        table_outputs=SUPERVOXEL_TABLE,
+    ),
+    "features": Stage(
+        name="features",
+        needs=("xyz",),
+        provides=("normal", *FEATURE_DIMS),
+        run=_features,
+        point_outputs=FEATURE_DIMS,
+        laz_dims=tuple((d, "float32") for d in FEATURE_DIMS),
+        table_outputs=SV_FEATURE_TABLE,
+    ),
+    "mcrf": Stage(
+        name="mcrf",
+        needs=("xyz", "supervoxel"),
+        provides=("mcrf_label", "confidence", "classification"),
+        run=_mcrf,
+        point_outputs=("label", "confidence", "classification"),
+        laz_dims=MCRF_DIMS,
+        table_outputs=("sv_probability",),
+    ),
+    "ransac": Stage(
+        name="ransac",
+        needs=("xyz", "core", "division"),
+        provides=("patch",),
+        run=_ransac,
+        point_outputs=("patch",),
+        laz_dims=(("patch", "int64"),),
+        table_outputs=PATCH_TABLE,
+    ),
+    "mcrf_train": Stage(
+        name="mcrf_train",
+        needs=("xyz", "supervoxel", "label"),
+        provides=(),
+        run=_mcrf_train,
+        table_outputs=CRF_TABLES,
+    ),
+}
+
+BASE_FIELDS = ("xyz", "core", "division", "pid")
+
+
+def check_chain(
+    names: Sequence[str], store_fields: Sequence[str]
+) -> tuple[list[Stage], dict[str, str]]:
+    """Resolve a chain; stages whose input fields are absent are skipped.
+
+    Returns the stages to run and ``{stage: reason}`` for the skipped ones. A
+    need that is neither an input field nor provided by an earlier stage of
+    the chain is a configuration error.
+    """
+    have = set(BASE_FIELDS) | (set(store_fields) & {"rgb", "intensity", "label"})
+    input_fields = {"rgb", "intensity", "label"}
+    run: list[Stage] = []
+    skipped: dict[str, str] = {}
+    for n in names:
+        if n not in STAGES:
+            raise StageError(f"unknown stage {n!r}; valid: {sorted(STAGES)}")
+        st = STAGES[n]
+        missing = [f for f in st.needs if f not in have]
+        if missing:
+            absent_inputs = [f for f in missing if f in input_fields]
+            if absent_inputs and len(absent_inputs) == len(missing):
+                skipped[n] = f"the inputs have no {', '.join(absent_inputs)}"
+                continue
+            raise StageError(
+                f"stage {n!r} needs {missing}, which no earlier stage of {list(names)} provides"
+            )
+        have |= set(st.provides)
+        run.append(st)
+    return run, skipped
+
+
+def run_chain(stages: Sequence[Stage], ctx: BlockContext) -> dict[str, np.ndarray]:
+    """Run the stages on one block; returns the arrays to store for it."""
+    out: dict[str, np.ndarray] = {}
+    n = ctx.fields["xyz"].shape[0]
+    for st in stages:
+        res = st.run(ctx)
+        for k in st.provides:
+            if k not in res:
+                raise StageError(f"stage {st.name!r} did not return its output {k!r}")
+            if res[k].shape[0] != n:
+                raise StageError(
+                    f"stage {st.name!r} returned {k!r} with {res[k].shape[0]} rows for {n} points"
+                )
+            ctx.fields[k] = res[k]
+        for k in st.point_outputs:
+            out[k] = np.ascontiguousarray(res[k][: ctx.n_core])
+        for k in st.division_outputs:
+            out[k] = res[k]
+        for k in st.table_outputs:
+            if k not in res:
+                raise StageError(f"stage {st.name!r} did not return its table {k!r}")
+            out[k] = np.ascontiguousarray(res[k])
+    return out
+
+
+def empty_context(
+    grid: Grid,
+    store_fields: Sequence[str],
+    block: int = 0,
+    params: dict[str, Any] | None = None,
+) -> BlockContext:
+    """A context with zero points (and a job's stage parameters), for the dry run of a chain."""
+    f: dict[str, np.ndarray] = {
+        "xyz": np.zeros((0, 3)),
+        "core": np.zeros(0, dtype=bool),
+        "division": np.zeros(0, dtype=np.int64),
+        "pid": np.zeros(0, dtype=np.int64),
+    }
+    if "rgb" in store_fields:
+        f["rgb"] = np.zeros((0, 3), dtype=np.uint16)
+    if "intensity" in store_fields:
+        f["intensity"] = np.zeros(0, dtype=np.uint16)
+    if "label" in store_fields:
+        f["label"] = np.zeros(0, dtype=np.int32)
+    return BlockContext(block, grid, 0, f, np.random.default_rng(0), dict(params or {}))
+
+
+def dry_run(
+    stages: Sequence[Stage],
+    grid: Grid,
+    store_fields: Sequence[str],
+    params: dict[str, Any] | None = None,
+) -> None:
+    """Run a chain on an empty block before any real work.
+
+    A chain that fails on an empty block is a bug: a :class:`StageError`. Bad
+    inputs or config values (a model that needs RGB, an unknown class map) are
+    the user's errors and keep their own type and message.
+    """
+    try:
+        run_chain(stages, empty_context(grid, store_fields, params=params))
+    except (InputError, ConfigError):
+        raise
+    except Exception as exc:
+        raise StageError(
+            f"stage chain {[s.name for s in stages]} fails on an empty block: {exc}"
+        ) from exc

@@ -1,0 +1,366 @@
+"""Feeds the job's rerun recording from the stages' results (a side channel).
+
+What a job recording holds (entity paths):
+
+``world/points``        the input points, decimated to ``[recording] point_budget``
+                        (uniform random with the job seed, drawn block by block:
+                        :func:`sample_store`), coloured from the scan (RGB) or,
+                        without RGB, by height
+``world/truth``         the same points coloured by their ground-truth class, when
+                        the inputs carry thesis class codes
+``world/predicted``     the same points coloured by the classifier's class (mcrf)
+``world/errors``        the same points, green where the class is the ground truth's
+                        (through the model's class map), red where it is not, grey
+                        where the truth has no class (with labels)
+``world/grid``          the division grid at the scan's lowest z; ``world/grid/blocks``
+                        the block borders
+``world/supervoxels``   the super-voxels of a region (``[recording] supervoxel_region``,
+                        or about ``supervoxel_budget`` of them around the scan's
+                        centre): ``spheres`` (seed and radius, wireframe) and
+                        ``members`` (the region's points coloured by primary
+                        super-voxel, the same colour as its sphere)
+``blocks/...``          per-block seconds and points/s on the ``block`` and
+                        ``job_time`` timelines; failed blocks as error events
+``report``              the job summary as markdown
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from pipeline.classes import CLASSES, code_to_index
+from pipeline.config import JobConfig
+from pipeline.engine.graph import GraphResult
+from pipeline.engine.store import TileStore
+from pipeline.errors import StoreError
+from pipeline.io.atomic import atomic_path
+from pipeline.report.recording import Recording
+
+__all__ = ["sample_store", "write_job_recording"]
+
+
+def sample_store(
+    store: TileStore,
+    budget: int,
+    rng: np.random.Generator,
+    fields: tuple[str, ...],
+    results: tuple[str, ...] = (),
+) -> dict[str, np.ndarray]:
+    """A uniform random sample of at most ``budget`` stored points, drawn and read
+    block by block.
+
+    How many points each non-empty block gives is one multivariate
+    hypergeometric draw over the block sizes (so every ``budget``-subset of the
+    points is equally likely, as with one ``rng.choice(n, budget,
+    replace=False)``); each block's points are then drawn inside the block. The
+    sample is in store order; memory is the sample plus one block, whatever the
+    scan's size. With ``budget >= n_points`` every point is taken.
+
+    Until issue 16 the sample was one ``rng.choice`` over all the store's points
+    (which, for a budget above 1/50 of the points, permutes an index array of
+    every point); the same seed now draws another, equally uniform, sample when
+    the scan holds more points than the budget (the same points otherwise).
+
+    Parameters
+    ----------
+    store : TileStore
+    budget : int
+        Most points drawn.
+    rng : numpy.random.Generator
+        The draw's generator (e.g. from the job seed: the same seed, the same sample).
+    fields : tuple of str
+        Point fields of the store to read (``xyz``, ``rgb``, ``label``).
+    results : tuple of str
+        Per-point block outputs to read as well (every non-empty block must hold
+        them), returned under ``"result:<name>"``.
+
+    Returns
+    -------
+    dict of str to ndarray
+        The fields, the results and ``_pos``: the sample's store indices (sorted).
+    """
+    blocks = store.point_blocks()
+    sizes = np.array([hi - lo for _, lo, hi in blocks], dtype=np.int64)
+    n = int(sizes.sum())
+    k = min(max(int(budget), 0), n)
+    if 0 < k < n:
+        take = rng.multivariate_hypergeometric(sizes, k, method="marginals")
+    else:
+        take = sizes if k == n else np.zeros_like(sizes)
+    keys = [*fields, *(f"result:{r}" for r in results)]
+    out: dict[str, list[np.ndarray]] = {f: [] for f in [*keys, "_pos"]}
+    for (b, lo, hi), t in zip(blocks, take.tolist(), strict=True):
+        if t == 0:
+            continue
+        m = hi - lo
+        sel = np.arange(m) if t == m else np.sort(rng.choice(m, size=t, replace=False))
+        data = dict(zip(fields, store.read_ranges([(f, lo, hi) for f in fields]), strict=True))
+        if results:
+            got = store.read_block_arrays(b, list(results))
+            data.update({f"result:{r}": a for r, a in zip(results, got, strict=True)})
+        for f in keys:
+            if data[f].shape[0] != m:
+                raise StoreError(f"{store.path}: block {b}'s {f} has {data[f].shape[0]} rows")
+            out[f].append(data[f][sel])
+        out["_pos"].append(lo + sel)
+    res = {
+        f: (np.concatenate(v) if v else np.zeros((0,), dtype=np.float64)) for f, v in out.items()
+    }
+    for f in ["_pos", *keys[len(fields) :]]:  # no point drawn: empty integer arrays
+        if not out[f]:
+            res[f] = np.zeros(0, np.int64)
+    return res
+
+
+def _height_colours(z: np.ndarray) -> np.ndarray:
+    if z.size == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    lo, hi = np.percentile(z, [2, 98])
+    t = np.clip((z - lo) / max(hi - lo, 1e-9), 0, 1)
+    return np.stack([255 * t, 80 + 120 * (1 - np.abs(2 * t - 1)), 255 * (1 - t)], axis=1).astype(
+        np.uint8
+    )
+
+
+def id_colours(ids: np.ndarray) -> np.ndarray:
+    """A stable, well-spread colour per integer id (uint8 RGB)."""
+    h = (np.asarray(ids, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)
+    rgb = np.stack([(h >> np.uint64(s)) & np.uint64(0xFF) for s in (0, 8, 16)], axis=1)
+    return (60 + (rgb.astype(np.int64) * 195) // 255).astype(np.uint8)
+
+
+def supervoxel_region(
+    store: TileStore, region: tuple[float, ...], budget: int
+) -> dict[str, np.ndarray] | None:
+    """The super-voxels shown (seeds in ``region``, at most ``budget``) and their points."""
+    import zarr
+
+    g: Any = zarr.open_group(str(store.path), mode="r")
+    if budget <= 0 or "supervoxels" not in g or "seed" not in g["supervoxels"]:
+        return None
+    t: Any = g["supervoxels"]
+    seed = np.asarray(t["seed"][...]).reshape(-1, 3)
+    if seed.shape[0] == 0:
+        return None
+    ids = np.asarray(t["id"][...])
+    radius = np.asarray(t["radius"][...])
+    if region:
+        x0, y0, x1, y1 = region
+        inside = (seed[:, 0] >= x0) & (seed[:, 0] <= x1) & (seed[:, 1] >= y0) & (seed[:, 1] <= y1)
+        pick = np.flatnonzero(inside)
+        if pick.size > budget:  # nearest the region's centre first
+            c = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+            d = np.abs(seed[pick, :2] - c).max(axis=1)
+            pick = pick[np.argsort(d, kind="stable")[:budget]]
+    else:
+        c = (seed[:, :2].min(axis=0) + seed[:, :2].max(axis=0)) / 2
+        d = np.abs(seed[:, :2] - c).max(axis=1)
+        pick = np.argsort(d, kind="stable")[:budget]
+    if pick.size == 0:
+        return None
+    pick.sort()
+    lo = seed[pick, :2].min(axis=0)
+    hi = seed[pick, :2].max(axis=0)
+    grid = store.grid
+    off = store.offsets()
+    chosen = set(ids[pick].tolist())
+    xyz_l, sv_l = [], []
+    for b in grid.blocks_touching((float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))):
+        b = int(b)
+        st = store.block_state(b)
+        if not st or st.get("state") != "done" or "supervoxel" not in store.block_arrays(b):
+            continue
+        f, last = grid.block_divisions(b)
+        xyz = store.read_range("xyz", int(off[f]), int(off[last]))
+        sv = store.read_block(b, "supervoxel")
+        keep = np.isin(sv, list(chosen))
+        xyz_l.append(xyz[keep])
+        sv_l.append(sv[keep])
+    return {
+        "seed": seed[pick],
+        "radius": radius[pick],
+        "id": ids[pick],
+        "member_xyz": np.concatenate(xyz_l) if xyz_l else np.zeros((0, 3)),
+        "member_sv": np.concatenate(sv_l) if sv_l else np.zeros(0, np.int64),
+    }
+
+
+def _log_patches(rec: Recording, pt: dict[str, np.ndarray], budget: int, seed: int) -> int:
+    """The plane patches' rectangles as one mesh coloured by class (at most ``budget``,
+    a uniform sample with the job seed)."""
+    from pipeline.classes import code_colours
+    from pipeline.outputs import rectangle_triangles
+
+    keep = _patch_sample(int(pt["id"].size), budget, seed)
+    v = pt["rectangle"][keep].reshape(-1, 3)
+    col = np.repeat(code_colours(pt["class"][keep]), 4, axis=0)
+    rec.log_mesh("world/patches", v, rectangle_triangles(keep.size), colours=col)
+    return int(keep.size)
+
+
+def _patch_sample(n: int, budget: int, seed: int) -> np.ndarray:
+    """The patches drawn in the recording: all, or a uniform sample of ``budget``
+    with the job seed (the same sample for the class and the plane colouring)."""
+    if budget and n > budget:
+        return np.sort(np.random.default_rng([seed, 11]).choice(n, budget, replace=False))
+    return np.arange(n)
+
+
+def _log_planes(
+    rec: Recording, pt: dict[str, np.ndarray], pl: dict[str, np.ndarray], budget: int, seed: int
+) -> dict[str, int]:
+    """The patches coloured by their plane (grey: no plane) and the IGMM's convergence
+    (log-likelihood and clusters per sweep)."""
+    from pipeline.outputs import rectangle_triangles
+
+    keep = _patch_sample(int(pt["id"].size), budget, seed)
+    plane = pl["patch_plane"][keep]
+    col = np.where((plane >= 0)[:, None], id_colours(np.maximum(plane, 0) + 1), 110)
+    v = pt["rectangle"][keep].reshape(-1, 3)
+    rec.log_mesh(
+        "world/planes",
+        v,
+        rectangle_triangles(keep.size),
+        colours=np.repeat(col.astype(np.uint8), 4, axis=0),
+    )
+    out = {"planes_patches": int(keep.size)}
+    out["planes_sweeps"] = rec.log_series(
+        "planes/convergence/loglik", pl["trace_loglik"], name="log-likelihood"
+    )
+    rec.log_series("planes/convergence/clusters", pl["trace_clusters"], name="clusters")
+    return out
+
+
+def write_job_recording(
+    path: str | os.PathLike[str], store: TileStore, config: JobConfig, gres: GraphResult
+) -> dict[str, Any]:
+    """Write ``recording.rrd`` for a finished job; returns what was logged."""
+    rc = config.recording
+    grid = store.grid
+    fields = tuple(f for f in ("xyz", "rgb", "label") if f in store.fields)
+    results: tuple[str, ...] = ()
+    if "mcrf" in gres.stages and store.has_point_results("classification"):
+        results = ("classification",)
+        if "label" in fields and store.has_point_results("label"):
+            results = ("classification", "label")
+    sample = sample_store(
+        store, rc.point_budget, np.random.default_rng([config.seed, 7]), fields, results
+    )
+    xyz = sample["xyz"].reshape(-1, 3)
+    mins = np.asarray(store.attrs["bounds"]["mins"], dtype=np.float64)
+    logged: dict[str, Any] = {}
+    # recording.rrd.part, flushed by the sink's close, then fsynced and renamed
+    with (
+        atomic_path(path) as part,
+        Recording(
+            part,
+            recording_id=f"urbanmodel-{store.attrs.get('fingerprint', '')[:16]}-{config.seed}",
+            point_budget=rc.point_budget,
+            seed=config.seed,
+        ) as rec,
+    ):
+        rec.set_origin(np.floor(mins))
+        rec.log_classes(CLASSES)
+        rgb = sample.get("rgb")
+        colours = rgb if rgb is not None and len(rgb) == len(xyz) else _height_colours(xyz[:, 2])
+        logged["points"] = rec.log_points("world/points", xyz, rgb=colours)
+        if "label" in sample:
+            idx = code_to_index(np.clip(sample["label"], 0, 255)).astype(np.int64)
+            idx[(sample["label"] < 0) | (sample["label"] > 255)] = -1
+            if np.any(idx >= 0):
+                logged["truth"] = rec.log_points("world/truth", xyz, class_ids=idx)
+        if "result:classification" in sample:
+            pc = sample["result:classification"]
+            pidx = code_to_index(pc).astype(np.int64)
+            logged["predicted"] = rec.log_points("world/predicted", xyz, class_ids=pidx)
+            if "result:label" in sample:
+                from pipeline.engine.graph import model_path
+                from pipeline.model.classifier import load_model
+
+                cmap = load_model(model_path(config, store.fields)).class_map
+                truth = cmap.index_of(sample["label"]).astype(np.int64)
+                pred = sample["result:label"].astype(np.int64)
+                known = truth >= 0
+                right = known & (truth == pred)
+                col = np.full((len(xyz), 3), 150, dtype=np.uint8)  # grey: no truth class
+                col[known & right] = (60, 170, 60)
+                col[known & ~right] = (230, 40, 40)
+                logged["errors"] = rec.log_points("world/errors", xyz, rgb=col)
+                logged["error_rate"] = float(1.0 - right[known].mean()) if known.any() else None
+        every = rc.grid_every or max(1, int(np.ceil(max(grid.nx, grid.ny) / 100)))
+        rec.log_grid(
+            "world/grid",
+            x0=grid.x0,
+            y0=grid.y0,
+            dx=grid.dx,
+            dy=grid.dy,
+            nx=grid.nx,
+            ny=grid.ny,
+            z=float(mins[2]),
+            every=every,
+            block=(grid.bx, grid.by),
+        )
+        logged["grid_every"] = every
+        reg = supervoxel_region(store, rc.supervoxel_region, rc.supervoxel_budget)
+        if reg is None and (store.path / "supervoxels").exists():
+            logged["supervoxels"] = 0  # none in the region (or a budget of 0)
+        if reg is not None:
+            logged["supervoxels"] = rec.log_spheres(
+                "world/supervoxels/spheres", reg["seed"], reg["radius"],
+                colours=id_colours(reg["id"]),
+            )  # fmt: skip
+            logged["supervoxel_members"] = rec.log_points(
+                "world/supervoxels/members",
+                reg["member_xyz"],
+                rgb=id_colours(reg["member_sv"]),
+            )
+        if "ransac" in gres.stages:
+            from pipeline.outputs import read_patches
+
+            pt = read_patches(store)
+            if pt is not None and pt["id"].size:
+                logged["patches"] = _log_patches(rec, pt, rc.patch_budget, config.seed)
+                from pipeline.planes import read_planes
+
+                pl = read_planes(store)
+                if pl is not None and pl["patch_id"].size == pt["id"].size:
+                    logged.update(_log_planes(rec, pt, pl, rc.patch_budget, config.seed))
+        from pipeline.outputs import read_raster
+        from workers.surface_models import hillshade
+
+        for name in ("dtm", "dsm"):
+            r = read_raster(store, name)
+            if r is not None:
+                logged[name] = list(rec.log_image(f"rasters/{name}", hillshade(r)))
+        states = store.block_states()
+        ids = np.array(sorted(states), dtype=np.int64)
+        if ids.size:
+            t0 = min(float(r.start) for r in gres.done) if gres.done else 0.0
+            start = {r.block: r.start - t0 for r in gres.done}
+            rec.log_block_timings(
+                "blocks",
+                ids,
+                np.array([start.get(int(b), 0.0) for b in ids]),
+                np.array([float(states[int(b)].get("seconds", 0.0)) for b in ids]),
+                np.array([int(states[int(b)].get("points", 0)) for b in ids]),
+                [str(states[int(b)].get("state")) for b in ids],
+            )
+        logged["blocks"] = int(ids.size)
+        rec.log_text(
+            "report",
+            "\n".join(
+                [
+                    "# urbanmodel job",
+                    f"- points: {store.n_points}",
+                    f"- grid: {grid.nx} x {grid.ny} divisions of {grid.dx:.3f} x {grid.dy:.3f} m, "
+                    f"{grid.n_blocks} blocks of {grid.bx} x {grid.by}",
+                    f"- stages: {', '.join(gres.stages)}",
+                    f"- blocks run: {len(gres.done)}, resumed: {len(gres.skipped_blocks)}, "
+                    f"failed: {len(gres.failed)}",
+                ]
+            ),
+        )
+    return logged
