@@ -37,16 +37,17 @@ sphere of radius 0 (duplicate points) holds the points at its seed.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from functools import cached_property
 from itertools import chain
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from .colour import normalised_rgb
 from .errors import ParameterError, ShapeError
+from .params import Params, flag, integer, number, param
 from .scale import scale_step
 
 __all__ = [
@@ -62,86 +63,66 @@ _QUERY_ENTRIES = 1 << 23  # prefix-sum values per batch of seeds (64 MB of float
 
 
 @dataclass(frozen=True)
-class SupervoxelParams:
-    """Parameters of Algorithm 4-1.
+class SupervoxelParams(Params):
+    """Parameters of Algorithm 4-1 (each field's declaration gives its unit and range).
 
-    k0 : int, 2..256, default 15
-        Initial neighbourhood size (thesis: 15).
-    max_iterations : int, 1..100, default 10
-        Radius refinements per seed (thesis: at most 10).
-    k_threshold : int, k0..4096, default 300
-        Stop when k_new exceeds it; the sphere then holds about this many points.
-    sigma : float, metres, (0, 10], default 0.0063
-        Sensor noise constant (eq 4-3); ``urbanmodel calibrate`` estimates it.
-    d1, d2 : float, >= 0, defaults 1.63 and 41.1
-        Constants of eq 4-3 (eq 4-6); ``urbanmodel calibrate`` estimates them.
-        The defaults (and sigma's) are ``urbanmodel calibrate`` on the scans of
-        ``urbanmodel demo`` (the 1 M point synthetic city block, range noise
-        0.01 m, seed 0).
-    eps : float, (0, 1], default 0.1
-        Chebyshev bound (eq 4-5).
-    damp : float, (0, 1], default 0.2
-        Damping of the radius update (eq 4-3).
-    colour : bool, default True
-        Use the colour-variance factor of eq 4-3 when colours are given.
-    r_max : float, metres, >= 0, default 0
-        Cap of the radius; 0 = none (``k_threshold`` bounds it anyway).
-    cell : float, metres, >= 0, default 0
-        Grid cell of the batched seed rounds; 0 = automatic (four times the
-        median radius of the previous round). It changes the seed order only.
+    The defaults of ``sigma``, ``d1`` and ``d2`` are ``urbanmodel calibrate`` on
+    the scans of ``urbanmodel demo`` (the 1 M point synthetic city block, range
+    noise 0.01 m, seed 0).
     """
 
-    k0: int = 15
-    max_iterations: int = 10
-    k_threshold: int = 300
-    sigma: float = 0.0063
-    d1: float = 1.63
-    d2: float = 41.1
-    eps: float = 0.1
-    damp: float = 0.2
-    colour: bool = True
-    r_max: float = 0.0
-    cell: float = 0.0
+    SECTION: ClassVar[str] = "supervoxels"
+    k0: int = param(
+        15, integer(2, 256), unit="points", source="Algorithm 4-1",
+        doc="Initial neighbourhood size (thesis: 15).",
+    )  # fmt: skip
+    max_iterations: int = param(
+        10, integer(1, 100), source="Algorithm 4-1",
+        doc="Radius refinements per seed (thesis: at most 10).",
+    )  # fmt: skip
+    k_threshold: int = param(
+        300, integer("k0", 4096), unit="points", source="eq 4-4",
+        doc="Stop when k_new exceeds it; the sphere then holds about this many points.",
+    )  # fmt: skip
+    sigma: float = param(
+        0.0063, number(0, 10, lo_open=True), unit="metres", source="eq 4-3",
+        doc="Sensor noise constant (`urbanmodel calibrate` estimates it).",
+    )  # fmt: skip
+    d1: float = param(
+        1.63, number(0), source="eqs 4-3, 4-6",
+        doc="Constant of eq 4-3 (`urbanmodel calibrate` fits it by eq 4-6).",
+    )  # fmt: skip
+    d2: float = param(
+        41.1, number(0), source="eqs 4-3, 4-6",
+        doc="Constant of eq 4-3 (`urbanmodel calibrate` fits it by eq 4-6).",
+    )  # fmt: skip
+    eps: float = param(
+        0.1, number(0, 1, lo_open=True), source="eq 4-5", doc="Chebyshev bound."
+    )  # fmt: skip
+    damp: float = param(
+        0.2, number(0, 1, lo_open=True), source="eq 4-3",
+        doc="Damping of the radius update.",
+    )  # fmt: skip
+    colour: bool = param(
+        True, flag(), source="eq 4-3",
+        doc="Use the colour-variance factor when the scan has RGB.",
+    )  # fmt: skip
+    r_max: float = param(
+        0.0, number(0), unit="metres", source="beyond the thesis",
+        doc="Cap of the radius; 0 = none (k_threshold bounds it anyway).",
+    )  # fmt: skip
+    cell: float = param(
+        0.0, number(0), unit="metres", source="beyond the thesis",
+        doc="Grid cell of the batched seed rounds; 0 = automatic (four median radii). "
+        "It changes the seed order only.",
+    )  # fmt: skip
 
-    def __post_init__(self) -> None:
-        def number(v: Any) -> bool:  # a real number, not a bool or a string
-            real = isinstance(v, int | float | np.integer | np.floating)
-            return real and not isinstance(v, bool)
-
-        def integer(name: str, lo: int, hi: int) -> None:
-            v = getattr(self, name)
-            if not (number(v) and np.isfinite(v) and int(v) == v and lo <= v <= hi):
-                raise ParameterError(f"{name}={v!r} must be an integer in {lo}..{hi}")
-            object.__setattr__(self, name, int(v))
-
-        integer("k0", 2, 256)
-        integer("max_iterations", 1, 100)
-        integer("k_threshold", self.k0, 4096)
-        for name, hi in (("sigma", 10.0), ("eps", 1.0), ("damp", 1.0)):
-            v = getattr(self, name)
-            if not (number(v) and np.isfinite(v) and 0 < v <= hi):
-                raise ParameterError(f"{name}={v!r} must be a number in (0, {hi}]")
-            object.__setattr__(self, name, float(v))
-        for name in ("d1", "d2", "r_max", "cell"):
-            v = getattr(self, name)
-            if not (number(v) and np.isfinite(v) and v >= 0):
-                raise ParameterError(f"{name}={v!r} must be a finite number >= 0")
-            object.__setattr__(self, name, float(v))
+    def _check(self) -> None:
         if self.d1 == 0 and self.d2 == 0:
-            raise ParameterError("d1 and d2 cannot both be 0 (every radius would shrink to 0)")
-        if not isinstance(self.colour, bool):
-            raise ParameterError(f"colour={self.colour!r} must be true or false")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> SupervoxelParams:
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ParameterError(f"unknown SupervoxelParams keys {sorted(unknown)}")
-        return cls(**d)
+            raise self.invalid(
+                "d1",
+                "with d2 = 0 is out of range; valid: d1 and d2 not both 0 (radii shrink to 0)",
+            )
 
 
 @dataclass(frozen=True)
