@@ -4,6 +4,7 @@
                    [--halo M] [--scheduler ADDR] [--workers K] [--seed S]
     urbanmodel demo --out DIR [--points N] [...the run options]
     urbanmodel info INPUT...
+    urbanmodel config [--config FILE]
     urbanmodel calibrate LABELLED... --out CONFIG [--config FILE] [--plane-dim NAME]
     urbanmodel train LABELLED... --out MODEL [--class-map NAME|FILE] [--config FILE]
 
@@ -21,8 +22,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import JobConfig, load_config
+import numpy as np
+
+from pipeline.config import JobConfig, default_toml, load_config
 from pipeline.errors import BlockFailedError, ConfigError, UrbanModelError
+from pipeline.io.readers import open_source
 
 __all__ = ["main"]
 
@@ -114,6 +118,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--seed", type=int, help="job seed")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    conf = sub.add_parser(
+        "config",
+        help="print the commented default configuration (configs/default.toml), or with "
+        "--config the effective configuration of a file",
+    )
+    conf.add_argument("--config", type=Path, help="TOML config file to check and print")
     info = sub.add_parser("info", help="points, bounds, fields and CRS of inputs")
     info.add_argument("inputs", nargs="+", type=Path)
     info.add_argument("--json", action="store_true", help="print JSON")
@@ -222,15 +232,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_info(args: argparse.Namespace) -> int:
-    from pipeline.io.readers import open_source
+def cmd_config(args: argparse.Namespace) -> int:
+    if args.config is None:
+        sys.stdout.write(default_toml())
+    else:
+        sys.stdout.write(load_config(args.config).to_toml())
+    return 0
 
+
+def cmd_info(args: argparse.Namespace) -> int:
     rows = []
     for p in args.inputs:
         s = open_source(p)
         if s.info.count is None:  # ASCII: count by streaming
-            import numpy as np
-
             n, mins, maxs = 0, np.full(3, np.inf), np.full(3, -np.inf)
             for ch in s.chunks(1_000_000):
                 n += len(ch)
@@ -310,6 +324,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "run": cmd_run,
             "demo": cmd_demo,
             "info": cmd_info,
+            "config": cmd_config,
             "calibrate": cmd_calibrate,
             "train": cmd_train,
         }

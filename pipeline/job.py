@@ -9,6 +9,7 @@ outputs  ->  points.laz (input order, input frame), report.json, recording.rrd
 from __future__ import annotations
 
 import contextlib
+import importlib.metadata as md
 import json
 import os
 import platform
@@ -25,13 +26,23 @@ import numpy as np
 from pipeline.config import JobConfig
 from pipeline.engine.cluster import WORKER_MALLOC, dask_client, worker_environ
 from pipeline.engine.faults import checkpoint
-from pipeline.engine.graph import GraphResult, plan_blocks, raise_for_failures, run_graph
-from pipeline.engine.ingest import ingest, open_sources
+from pipeline.engine.graph import (
+    GraphResult,
+    model_path,
+    plan_blocks,
+    raise_for_failures,
+    run_graph,
+    stage_params,
+)
+from pipeline.engine.ingest import ingest, open_sources, store_fields
 from pipeline.engine.outdir import OUTPUT_NAMES, OutputLock, check_out_dir
-from pipeline.engine.stages import check_chain
+from pipeline.engine.stages import check_chain, dry_run
 from pipeline.engine.store import TileStore
-from pipeline.errors import JobError
+from pipeline.engine.tiling import make_grid
+from pipeline.errors import ConfigError, InputError, JobError
 from pipeline.io.atomic import write_bytes
+from pipeline.model.classifier import load_model
+from pipeline.model.classmaps import load_class_map
 from pipeline.outputs import (
     merge_divisions,
     merge_tables,
@@ -42,13 +53,15 @@ from pipeline.outputs import (
     write_points,
     write_surface_models,
 )
+from pipeline.planes import planes_summary, planes_task, read_planes, write_planes
+from pipeline.report.evaluate import StreamingEvaluation, write_confusion_png
+from pipeline.report.observe import write_job_recording
 
 # dask_client, worker_environ and WORKER_MALLOC live in .cluster; importable from here too
 __all__ = ["WORKER_MALLOC", "dask_client", "run_job", "worker_environ"]
 
 
 def _versions() -> dict[str, str]:
-    import importlib.metadata as md
 
     out = {"python": platform.python_version()}
     for pkg in (
@@ -139,11 +152,6 @@ def preflight(config: JobConfig, sources: Sequence[Any]) -> list[Path]:
     fails before the ingest. Returns the files the job reads besides its inputs
     (the model file), which it must never touch either.
     """
-    from pipeline.engine.graph import model_path, stage_params
-    from pipeline.engine.ingest import store_fields
-    from pipeline.engine.stages import dry_run
-    from pipeline.engine.tiling import make_grid
-    from pipeline.errors import InputError
 
     if all(s.info.mins is not None and s.info.maxs is not None for s in sources):
         # the grid the ingest will start from (LAS headers' bounds): a division_size too
@@ -157,12 +165,19 @@ def preflight(config: JobConfig, sources: Sequence[Any]) -> list[Path]:
     stages, _ = check_chain(config.graph.stages, fields)
     if not any(s.name in ("mcrf", "mcrf_train") for s in stages):
         return []
-    from pipeline.model.classifier import load_model
 
     mp = model_path(config, fields)
     model = load_model(mp)  # every array's shape and dtype against its metadata, naming the file
     if any(s.name == "mcrf" for s in stages):
         evaluation_class_map(config, model)  # not found only at the end of the job
+        conflicts = config.mcrf.training_conflicts(model.params)
+        if conflicts:
+            raise ConfigError(
+                f"[mcrf] {'; '.join(conflicts)}: training keys, which a run cannot change "
+                f"(the model {mp} was trained with its values; only the inference-time keys "
+                f"{config.mcrf.inference_keys()} apply over them). Remove the keys from the run's "
+                "config or retrain with `urbanmodel train`"
+            )
     if model.colour and "rgb" not in fields:
         no_rgb = [str(s.info.path) for s in sources if not s.info.has_rgb]
         colour = sorted(n for n in model.region_names if n in ("nr", "ng", "nb"))
@@ -232,8 +247,6 @@ def _run_locked(
     if old_planes.exists():  # planes of an earlier run must not look current
         shutil.rmtree(old_planes)
     if config.planes.enabled and "ransac" in gres.stages:
-        from pipeline.planes import planes_task
-
         checkpoint("planes")
         t = time.perf_counter()
         fut = c.submit(
@@ -253,8 +266,6 @@ def _run_locked(
     name = "points.laz" if config.output.laz else "points.las"
     plane_lut = None
     if planes_info is not None:
-        from pipeline.planes import read_planes
-
         pl = read_planes(store)
         if pl is not None:
             plane_lut = (pl["patch_id"], pl["patch_plane"])
@@ -297,14 +308,12 @@ def _run_locked(
             report["patches"] = patches_summary(patches, None)
         timings["patches"] = time.perf_counter() - t
     if planes_info is not None:
-        from pipeline.planes import planes_summary, read_planes, write_planes
-
         t = time.perf_counter()
         pl = read_planes(store)
         if pl is not None:
             patch_outputs.update(
                 write_planes(
-                    pl, out, burn_in=config.planes.burn_in, map_sweep=planes_info["map_sweep"]
+                    pl, out, burn_in=config.planes.igmm.burn_in, map_sweep=planes_info["map_sweep"]
                 )
             )
             report["planes"] = planes_summary(pl, planes_info)
@@ -313,7 +322,6 @@ def _run_locked(
     if config.recording.enabled:
         checkpoint("recording")
         t = time.perf_counter()
-        from pipeline.report.observe import write_job_recording
 
         report_rec = write_job_recording(out / "recording.rrd", store, config, gres)
         timings["recording"] = time.perf_counter() - t
@@ -358,8 +366,6 @@ def evaluation_class_map(config: JobConfig, model: Any) -> Any:
         ``[mcrf] class_map`` has other classes than the model (checked by the
         preflight, before any work, and again at the evaluation).
     """
-    from pipeline.errors import ConfigError
-    from pipeline.model.classmaps import load_class_map
 
     if not config.mcrf.class_map:
         return model.class_map
@@ -376,9 +382,6 @@ def evaluation_class_map(config: JobConfig, model: Any) -> Any:
 
 def evaluate_job(store: TileStore, config: JobConfig, out: Path) -> dict[str, Any]:
     """Scores against the inputs' labels (the model's class map) and ``confusion.png``."""
-    from pipeline.engine.graph import model_path
-    from pipeline.model.classifier import load_model
-    from pipeline.report.evaluate import StreamingEvaluation, write_confusion_png
 
     model = load_model(model_path(config, store.fields))
     cmap = evaluation_class_map(config, model)

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pgeof
 from scipy.spatial import cKDTree
 
 from .errors import ParameterError, ShapeError
@@ -104,8 +105,6 @@ def knn(
             np.zeros(m + 1, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(m)
         )
     if backend == "pgeof":
-        import pgeof
-
         c = pts.mean(axis=0)
         p32 = (pts - c).astype(np.float32)
         q32 = p32 if query is None else (q - c).astype(np.float32)

@@ -34,6 +34,7 @@ __all__ = [
     "Params",
     "Valid",
     "choice",
+    "default_of",
     "flag",
     "integer",
     "list_of",
@@ -281,24 +282,31 @@ class Params:
     """
 
     SECTION: ClassVar[str] = ""
+    #: the error raised (the driver's sections raise its ``ConfigError``)
+    ERROR: ClassVar[type[Exception]] = ParameterError
 
     def __post_init__(self) -> None:
         for f in fields(self):  # type: ignore[arg-type]
             valid = f.metadata.get("valid")
             if valid is not None:
-                v = valid.check(self.SECTION, f.name, getattr(self, f.name), self)
+                try:
+                    v = valid.check(self.SECTION, f.name, getattr(self, f.name), self)
+                except ParameterError as exc:
+                    if self.ERROR is ParameterError:
+                        raise
+                    raise self.ERROR(str(exc)) from None
                 object.__setattr__(self, f.name, v)
         self._check()
 
     def _check(self) -> None:
         """Rules between fields (override); raise :func:`invalid` errors."""
 
-    def invalid(self, name: str, why: str) -> ParameterError:
-        """A :class:`ParameterError` for ``name`` in the shared format."""
+    def invalid(self, name: str, why: str) -> Exception:
+        """The class's error (``ERROR``) for ``name``, in the shared format."""
         v = getattr(self, name)
         shown = list(v) if isinstance(v, tuple) else v
         where = f"[{self.SECTION}] {name}" if self.SECTION else name
-        return ParameterError(f"{where} = {shown!r} {why}")
+        return self.ERROR(f"{where} = {shown!r} {why}")
 
     # ------------------------------------------------------------ dicts
     def to_dict(self) -> dict[str, Any]:
@@ -317,11 +325,11 @@ class Params:
     def from_dict(cls, d: Mapping[str, Any]) -> Self:
         """The inverse of :meth:`to_dict`; unknown keys are an error naming the valid ones."""
         if not isinstance(d, Mapping):
-            raise ParameterError(f"[{cls.SECTION}] must be a table of keys, got {d!r}")
+            raise cls.ERROR(f"[{cls.SECTION}] must be a table of keys, got {d!r}")
         fs = {f.name: f for f in fields(cls)}  # type: ignore[arg-type]
         unknown = set(d) - set(fs)
         if unknown:
-            raise ParameterError(
+            raise cls.ERROR(
                 f"[{cls.SECTION}] unknown key(s) {sorted(unknown)}; valid keys: {sorted(fs)}"
             )
         kw: dict[str, Any] = {}
@@ -333,7 +341,7 @@ class Params:
         try:
             return cls(**kw)
         except TypeError as exc:  # a missing required field of a subclass
-            raise ParameterError(f"[{cls.SECTION}] {exc}") from exc
+            raise cls.ERROR(f"[{cls.SECTION}] {exc}") from exc
 
     @classmethod
     def declarations(cls) -> list[Declaration]:
@@ -345,14 +353,15 @@ class Params:
                 continue
             out.append(
                 Declaration(
-                    cls.SECTION, f.name, _default(f), valid, f.metadata["unit"],
+                    cls.SECTION, f.name, default_of(f), valid, f.metadata["unit"],
                     f.metadata["source"], f.metadata["doc"], f.metadata["inference"],
                 )
             )  # fmt: skip
         return out
 
 
-def _default(f: Field[Any]) -> Any:
+def default_of(f: Field[Any]) -> Any:
+    """A dataclass field's default (its factory's product), or ``MISSING``."""
     if f.default is not MISSING:
         return f.default
     if f.default_factory is not MISSING:
@@ -361,7 +370,7 @@ def _default(f: Field[Any]) -> Any:
 
 
 def _nested_type(f: Field[Any]) -> type[Params] | None:
-    d = _default(f)
+    d = default_of(f)
     if isinstance(d, Params) and is_dataclass(d):
         return type(d)
     return None

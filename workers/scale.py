@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 
 from .errors import ParameterError, ShapeError
 
@@ -208,7 +210,6 @@ def optimal_scales(
     dict with (s,) arrays ``k``, ``r``, ``d``, ``mu``, ``rho``, ``kappa`` at the
     best k of each sample, and ``error`` (1 - |cos| of the angle there).
     """
-    from scipy.spatial import cKDTree
 
     from .covariance import eigh3
 
@@ -284,7 +285,6 @@ def calibrate_d1d2(
     -------
     (d1, d2, rms) where rms is the root-mean-square log residual.
     """
-    from scipy.optimize import least_squares
 
     sigma = _check_positive("sigma", sigma)
     eps = _check_positive("eps", eps, 1.0)
@@ -387,7 +387,6 @@ def calibrate(
     -------
     ScaleCalibration
     """
-    from scipy.spatial import cKDTree
 
     from .divisions import grouped_points
 

@@ -26,7 +26,18 @@ from typing import Any
 import numpy as np
 
 from pipeline.config import JobConfig
-from pipeline.engine.stages import BlockContext, Stage, check_chain, dry_run, run_chain
+from pipeline.engine.stages import (
+    CONTEXT_NAMES,
+    BlockContext,
+    ClassifierRun,
+    ClassifierTraining,
+    RansacRun,
+    Stage,
+    StageParams,
+    check_chain,
+    dry_run,
+    run_chain,
+)
 from pipeline.engine.store import TileStore
 from pipeline.engine.tiling import Grid
 from pipeline.errors import (
@@ -34,6 +45,8 @@ from pipeline.errors import (
     JobError,
     StoreError,
 )
+from pipeline.model.classifier import load_model
+from pipeline.model.classmaps import load_class_map
 
 __all__ = ["BlockResult", "GraphResult", "read_block", "run_block", "run_graph"]
 
@@ -90,49 +103,56 @@ def model_path(config: JobConfig, store_fields: Sequence[str] | None = None) -> 
     return PACKAGED_MODEL
 
 
-def stage_params(config: JobConfig, store_fields: Sequence[str] | None = None) -> dict[str, Any]:
-    """The config sections the stages read (they travel with every task)."""
-    from pipeline.model.classmaps import load_class_map
+def stage_params(config: JobConfig, store_fields: Sequence[str] | None = None) -> StageParams:
+    """The parameters the stages read (they travel with every task), as worker objects.
 
+    Reads the model file (once per job): the ``mcrf`` stage runs its parameters
+    with the run's inference-time keys over them.
+    """
     m = config.mcrf
     mp = model_path(config, store_fields)
-    mcrf = {
-        "model_path": str(mp),
-        # a retrained model at the same path makes the blocks run again
-        "model_sha": hashlib.sha256(mp.read_bytes()).hexdigest()[:16] if mp.is_file() else None,
-        "model": m.model,
-        "colour": m.colour,
-        "params": m.mcrf_params().to_dict(),
-        "class_map_dict": load_class_map(m.class_map or None).to_dict(),
-    }
-    return {
-        "features": config.features.to_dict(),
-        "supervoxels": config.supervoxels.to_dict(),
-        "mcrf": mcrf,
-        "ransac": {
-            "method": config.ransac.method,
-            "params": config.ransac.ransac_params(config.supervoxels.sigma).to_dict(),
-            "hansen": config.ransac.hansen_params(config.supervoxels.sigma).to_dict(),
-            "planar_codes": list(config.ransac.planar_codes),
-        },
-    }
+    run_params = m.inference_params(load_model(mp).params) if mp.is_file() else None
+    return StageParams(
+        supervoxels=config.supervoxels,
+        features=config.features,
+        ransac=RansacRun(
+            method=config.ransac.method,
+            params=config.ransac_params(),
+            hansen=config.hansen_params(),
+            planar_codes=tuple(config.ransac.planar_codes),
+        ),
+        mcrf=ClassifierRun(
+            model_path=str(mp),
+            # a retrained model at the same path makes the blocks run again
+            model_sha=hashlib.sha256(mp.read_bytes()).hexdigest()[:16] if mp.is_file() else None,
+            params=run_params,
+        ),
+        mcrf_train=ClassifierTraining(
+            params=m.params, class_map=load_class_map(m.class_map or None), colour=m.colour
+        ),
+    )
 
 
 def chain_fingerprint(
     store: TileStore,
     config: JobConfig,
     stages: Sequence[Stage],
-    params: dict[str, Any] | None = None,
+    params: StageParams | None = None,
 ) -> str:
-    """What a block's results depend on; ``params`` = ``stage_params`` when already made."""
+    """What a block's results depend on; ``params`` = ``stage_params`` when already made.
+
+    Only the parameters of the chain's own stages count: a training key changed
+    in a run's config does not re-run its blocks.
+    """
     if params is None:
         params = stage_params(config, store.fields)
+    names = [s.name for s in stages]
     key = {
         "store": store.attrs.get("fingerprint"),
-        "stages": [s.name for s in stages],
+        "stages": names,
         "halo": config.grid.halo,
         "seed": config.seed,
-        "params": params,
+        "params": params.fingerprint(names),
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -308,7 +328,7 @@ def run_block(
     halo: float,
     seed: int,
     chain: str,
-    params: dict[str, Any] | None = None,
+    params: StageParams | None = None,
 ) -> BlockResult:
     """The Dask task: read a block with its halo, run the chain, write results."""
     t0 = time.perf_counter()
@@ -320,6 +340,7 @@ def run_block(
     store = TileStore.open(store_path, mode="r+")
     fields = [f for f in store.fields if f in ("xyz", "rgb", "intensity", "label")]
     data, n_core = read_block(store, block, halo=halo, fields=fields)
+    data = {CONTEXT_NAMES.get(k, k): v for k, v in data.items()}
     stages, _ = check_chain(stage_names, store.fields)
     ctx = BlockContext(
         block=block,
@@ -327,7 +348,7 @@ def run_block(
         n_core=n_core,
         fields=data,
         rng=np.random.default_rng([seed, block]),
-        params=dict(params or {}),
+        params=params or StageParams(),
     )
     stage_seconds: dict[str, float] = {}
     out: dict[str, np.ndarray] = {}

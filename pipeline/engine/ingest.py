@@ -27,6 +27,7 @@ import shutil
 import time
 import zlib
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.config import JobConfig
-from pipeline.engine.store import TileStore
+from pipeline.engine.store import POINT_FIELDS, TileStore
 from pipeline.engine.tiling import Grid, make_grid
 from pipeline.errors import InputError, StoreError
 from pipeline.io.readers import AsciiSource, AsciiStats, LasSource, PointChunk, Source, open_source
@@ -127,7 +128,6 @@ def content_hash(path: str | os.PathLike[str]) -> str:
 
 def sources_fingerprint(sources: Sequence[Source]) -> list[dict[str, Any]]:
     """Path, size, mtime and content digest of every input (hashed in parallel)."""
-    from concurrent.futures import ThreadPoolExecutor
 
     paths = [s.info.path for s in sources]
     try:
@@ -286,7 +286,6 @@ def store_fields(sources: Sequence[Source]) -> list[str]:
 
 
 def _spill_dtype(fields: Sequence[str]) -> np.dtype:
-    from pipeline.engine.store import POINT_FIELDS
 
     spec: list[tuple[Any, ...]] = [("pos", "<i8")]
     for name in fields:
@@ -324,7 +323,6 @@ def _sorted_write(
     store: TileStore, loaded: dict[str, np.ndarray], order: np.ndarray, shard: int
 ) -> None:
     """Gather every field into division order and write it; fields in two threads."""
-    from concurrent.futures import ThreadPoolExecutor
 
     def one(name: str) -> None:
         data = loaded.pop(name)
@@ -346,7 +344,6 @@ def _load_all(
     The division ordinals on ``grid`` are computed chunk by chunk while the
     chunk is still in cache; returns (fields, ordinals, mins, maxs).
     """
-    from pipeline.engine.store import POINT_FIELDS
 
     out = {f: np.empty((n_hdr, *POINT_FIELDS[f][1]), dtype=POINT_FIELDS[f][0]) for f in fields}
     ordinal = np.empty(n_hdr, dtype=np.int64)
@@ -608,7 +605,6 @@ class _BucketSpill:
     """
 
     def __init__(self, root: Path, fields: Sequence[str], budget_rows: int) -> None:
-        from pipeline.engine.store import POINT_FIELDS
 
         self.root = root
         self.fields = list(fields)

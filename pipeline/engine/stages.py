@@ -22,8 +22,9 @@ the store index of its seed point (unique across the job, stable for a seed).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -31,16 +32,133 @@ import numpy as np
 from pipeline.classes import UNCLASSIFIED
 from pipeline.engine.tiling import Grid
 from pipeline.errors import ConfigError, InputError, StageError
+from pipeline.model.classifier import (
+    block_inputs,
+    classify_block,
+    load_model,
+    point_training_arrays,
+    training_arrays,
+)
+from pipeline.model.classmaps import ClassMap
 from workers.colour import normalised_rgb
 from workers.covariance import region_covariance
 from workers.divisions import division_statistics
 from workers.features import EigenFeatures, PointFeatureParams, point_features
+from workers.hansen_planes import HansenParams, hansen_planes
+from workers.mcrf import MCRFParams
 from workers.neighbours import Neighbourhoods, knn
 from workers.normals import orient_mst, orient_up
+from workers.ransac_planes import RansacParams, patch_outlines, ransac_planes
 from workers.saliency import normalised_saliency
 from workers.supervoxels import SupervoxelParams, Supervoxels, supervoxels
 
-__all__ = ["STAGES", "BlockContext", "Stage", "check_chain", "empty_context", "run_chain"]
+__all__ = [
+    "STAGES",
+    "BlockContext",
+    "ClassifierRun",
+    "ClassifierTraining",
+    "Extras",
+    "RansacRun",
+    "Stage",
+    "StageParams",
+    "check_chain",
+    "context_fields",
+    "empty_context",
+    "run_chain",
+]
+
+
+@dataclass(frozen=True)
+class ClassifierRun:
+    """The classifier as the ``mcrf`` stage runs it.
+
+    model_path : str
+        The model file (``[mcrf] model_file`` or the packaged one).
+    model_sha : str or None
+        Its content hash (a retrained model at the same path re-runs the blocks).
+    params : MCRFParams or None
+        The model file's parameters with the run's inference-time keys over them
+        (``MCRFConfig.inference_params``); None when the file does not exist yet.
+    """
+
+    model_path: str
+    model_sha: str | None
+    params: MCRFParams | None
+
+
+@dataclass(frozen=True)
+class ClassifierTraining:
+    """What the ``mcrf_train`` stage draws its training graphs with."""
+
+    params: MCRFParams
+    class_map: ClassMap
+    colour: bool
+
+
+@dataclass(frozen=True)
+class RansacRun:
+    """The ``ransac`` stage's settings (``[ransac]``, sigma resolved by the config)."""
+
+    method: str
+    params: RansacParams
+    hansen: HansenParams
+    planar_codes: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class StageParams:
+    """The parameters every block task gets, as the workers' own parameter objects."""
+
+    supervoxels: SupervoxelParams = field(default_factory=SupervoxelParams)
+    features: PointFeatureParams = field(default_factory=PointFeatureParams)
+    ransac: RansacRun = field(
+        default_factory=lambda: RansacRun("thesis", RansacParams(), HansenParams(), (6, 11, 2))
+    )
+    mcrf: ClassifierRun | None = None
+    mcrf_train: ClassifierTraining | None = None
+
+    def fingerprint(self, stages: Sequence[str]) -> dict[str, Any]:
+        """What the results of a chain of ``stages`` depend on (JSON values)."""
+        out: dict[str, Any] = {}
+        if "supervoxels" in stages:
+            out["supervoxels"] = self.supervoxels.to_dict()
+        if "features" in stages:
+            out["features"] = self.features.to_dict()
+        if "ransac" in stages:
+            r = self.ransac
+            out["ransac"] = {
+                "method": r.method,
+                "params": r.params.to_dict(),
+                "hansen": r.hansen.to_dict() if r.method == "hansen" else None,
+                "planar_codes": list(r.planar_codes),
+            }
+        if "mcrf" in stages and self.mcrf is not None:
+            m = self.mcrf
+            p = m.params.to_dict() if m.params is not None else None
+            out["mcrf"] = {"model_path": m.model_path, "model_sha": m.model_sha, "params": p}
+        if "mcrf_train" in stages and self.mcrf_train is not None:
+            t = self.mcrf_train
+            out["mcrf_train"] = {
+                "params": t.params.to_dict(), "class_map": t.class_map.to_dict(),
+                "colour": t.colour,
+            }  # fmt: skip
+        return out
+
+
+@dataclass
+class Extras:
+    """Block results that are not per point, handed from one stage to the next.
+
+    A stage declares the extras it ``needs`` (checked with the chain) and those it
+    ``provides``; ``features`` and ``mcrf`` also use ``supervoxel_eigen`` when an
+    earlier ``features`` stage left it.
+    """
+
+    supervoxels: Supervoxels | None = None
+    supervoxel_eigen: EigenFeatures | None = None
+
+
+EXTRAS = tuple(f.name for f in fields(Extras))
 
 
 @dataclass
@@ -50,9 +168,10 @@ class BlockContext:
     ``fields`` always holds ``xyz`` (n, 3), ``core`` (n,) bool,
     ``division`` (n,) int64 (block-major ordinal; halo points carry their own
     division's ordinal) and ``pid`` (n,) int64 (each point's index in the
-    store), plus whichever of ``rgb``, ``intensity``, ``label`` the store
-    has. ``extras`` carries results that are not per point (the super-voxels)
-    from one stage to the next.
+    store), plus whichever of ``rgb``, ``intensity`` and ``truth`` (the
+    inputs' classification, the store's ``label``) the store has. Stages add
+    their ``provides`` fields (``label`` is the mCRF's predicted class, as in
+    ``points.laz``). ``extras`` carries results that are not per point.
     """
 
     block: int
@@ -60,12 +179,22 @@ class BlockContext:
     n_core: int
     fields: dict[str, np.ndarray]
     rng: np.random.Generator
-    params: dict[str, Any] = field(default_factory=dict)
-    extras: dict[str, Any] = field(default_factory=dict)
+    params: StageParams = field(default_factory=StageParams)
+    extras: Extras = field(default_factory=Extras)
 
     @property
     def divisions(self) -> tuple[int, int]:
         return self.grid.block_divisions(self.block)
+
+
+#: store field -> context field (the inputs' classes are the context's ``truth``)
+CONTEXT_NAMES = {"label": "truth"}
+INPUT_FIELDS = ("rgb", "intensity", "truth")
+
+
+def context_fields(store_fields: Sequence[str]) -> set[str]:
+    """The input fields a block context has for a store with ``store_fields``."""
+    return {CONTEXT_NAMES.get(f, f) for f in store_fields} & set(INPUT_FIELDS)
 
 
 StageFn = Callable[[BlockContext], dict[str, np.ndarray]]
@@ -92,6 +221,8 @@ class Stage:
         Arrays of any length (one row per item the block owns, e.g. its
         super-voxels) stored in the block group and gathered into a job-wide
         table after the graph (``pipeline.outputs.merge_tables``).
+    needs_extras, provides_extras : tuple of str
+        :class:`Extras` read (an earlier stage must provide them) and set.
     run : callable
         ``run(ctx) -> dict`` of the provided, division and table outputs.
     """
@@ -104,6 +235,8 @@ class Stage:
     division_outputs: tuple[str, ...] = ()
     laz_dims: tuple[tuple[str, str], ...] = ()
     table_outputs: tuple[str, ...] = ()
+    needs_extras: tuple[str, ...] = ()
+    provides_extras: tuple[str, ...] = ()
 
 
 # ------------------------------------------------------------------ stages
@@ -141,10 +274,11 @@ SV_FEATURE_TABLE = ("sv_normal", "sv_saliency", "sv_eigenvalues")
 
 def _supervoxels(ctx: BlockContext) -> dict[str, np.ndarray]:
     """Algorithm 4-1 over the block and its halo, seeded from core points only."""
-    prm = SupervoxelParams.from_dict(dict(ctx.params.get("supervoxels", {})))
     f = ctx.fields
-    sv = supervoxels(f["xyz"], f.get("rgb"), params=prm, eligible=f["core"], rng=ctx.rng)
-    ctx.extras["supervoxels"] = sv
+    sv = supervoxels(
+        f["xyz"], f.get("rgb"), params=ctx.params.supervoxels, eligible=f["core"], rng=ctx.rng
+    )
+    ctx.extras.supervoxels = sv
     ids = f["pid"][sv.seeds]
     primary = np.full(sv.primary.shape[0], -1, dtype=np.int64)
     has = sv.primary >= 0
@@ -193,12 +327,12 @@ def _features(ctx: BlockContext) -> dict[str, np.ndarray]:
     spanning core and halo points. Either way features near block borders see
     across them.
     """
-    params = PointFeatureParams.from_dict(dict(ctx.params.get("features", {})))
-    sv: Supervoxels | None = ctx.extras.get("supervoxels")
+    params = ctx.params.features
+    sv = ctx.extras.supervoxels
     out: dict[str, np.ndarray] = {}
     if sv is not None:
         w, nrm_sv, sal_sv = supervoxel_features(ctx.fields["xyz"], sv, params)
-        ctx.extras["supervoxel_eigen"] = EigenFeatures(w, nrm_sv, sv.radius, sal_sv)
+        ctx.extras.supervoxel_eigen = EigenFeatures(w, nrm_sv, sv.radius, sal_sv)
         out["sv_normal"] = nrm_sv.astype(np.float32)
         out["sv_saliency"] = sal_sv.astype(np.float32)
         out["sv_eigenvalues"] = w
@@ -243,22 +377,22 @@ def _nrgb(ctx: BlockContext) -> np.ndarray | None:
 
 def _mcrf(ctx: BlockContext) -> dict[str, np.ndarray]:
     """The mCRF (ch. 5): class index, confidence and LAS code of every point."""
-    from pipeline.model.classifier import classify_block, load_model
-
-    prm = ctx.params["mcrf"]
-    model = load_model(prm["model_path"])
-    if prm.get("model"):
-        model = model.with_model(prm["model"])
-    sv: Supervoxels = ctx.extras["supervoxels"]
+    run = ctx.params.mcrf
+    if run is None:
+        raise StageError("stage 'mcrf' has no classifier settings (StageParams.mcrf)")
+    model = load_model(run.model_path)
+    if run.params is not None:  # the run's inference-time keys over the file's values
+        model = dataclasses.replace(model, params=run.params)
+    sv = ctx.extras.supervoxels
+    assert sv is not None  # needs_extras, checked with the chain
     lab, conf, P = classify_block(
         model, ctx.fields["xyz"], sv, nrgb=_nrgb(ctx), rng=ctx.rng, where=f"block {ctx.block}",
-        eigen=ctx.extras.get("supervoxel_eigen"),
+        eigen=ctx.extras.supervoxel_eigen,
     )  # fmt: skip
     codes = np.asarray(model.class_map.codes, dtype=np.uint8)
     cls = np.where(lab >= 0, codes[np.maximum(lab, 0)], UNCLASSIFIED).astype(np.uint8)
     return {
-        "label": lab.astype(np.int16),  # stored as the laz dim; not a context field
-        "mcrf_label": lab.astype(np.int16),  # (the context's "label" is the ground truth)
+        "label": lab.astype(np.int16),
         "confidence": conf,
         "classification": cls,
         # per super-voxel marginals (none for the point-level CRF, whose P is per point)
@@ -272,22 +406,19 @@ def _mcrf(ctx: BlockContext) -> dict[str, np.ndarray]:
 
 def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
     """The classifier's training data of a block (super-voxel and local graphs)."""
-    from pipeline.model.classifier import block_inputs, point_training_arrays, training_arrays
-    from pipeline.model.classmaps import ClassMap
-    from workers.mcrf import MCRFParams
-
-    prm = ctx.params["mcrf"]
-    cmap = ClassMap.from_dict(prm["class_map_dict"])
-    params = MCRFParams.from_dict(prm["params"])
-    sv: Supervoxels = ctx.extras["supervoxels"]
-    nrgb = _nrgb(ctx) if prm["colour"] else None
+    tr = ctx.params.mcrf_train
+    if tr is None:
+        raise StageError("stage 'mcrf_train' has no training settings (StageParams.mcrf_train)")
+    sv = ctx.extras.supervoxels
+    assert sv is not None  # needs_extras, checked with the chain
+    nrgb = _nrgb(ctx) if tr.colour else None
     bi = block_inputs(
-        ctx.fields["xyz"], sv, nrgb=nrgb, params=params, rng=ctx.rng,
-        eigen=ctx.extras.get("supervoxel_eigen"),
+        ctx.fields["xyz"], sv, nrgb=nrgb, params=tr.params, rng=ctx.rng,
+        eigen=ctx.extras.supervoxel_eigen,
     )  # fmt: skip
-    y = cmap.index_of(ctx.fields["label"])
-    out = training_arrays(bi, sv, y, cmap.n_classes)
-    out.update(point_training_arrays(ctx.fields["xyz"], sv, y, nrgb=nrgb, params=params))
+    y = tr.class_map.index_of(ctx.fields["truth"])
+    out = training_arrays(bi, sv, y, tr.class_map.n_classes)
+    out.update(point_training_arrays(ctx.fields["xyz"], sv, y, nrgb=nrgb, params=tr.params))
     return out
 
 
@@ -320,26 +451,19 @@ def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
     comparison instead (one plane per voxel over every core point, whatever its
     class; ids are the store index of the patch's first point).
     """
-    from workers.ransac_planes import RansacParams, patch_outlines, ransac_planes
-
-    prm = ctx.params["ransac"]
+    prm = ctx.params.ransac
     f = ctx.fields
     if "classification" in f:
         codes = f["classification"]
-    elif "label" in f:
-        codes = f["label"]
+    elif "truth" in f:
+        codes = f["truth"]
     else:
         raise StageError(
             "stage 'ransac' needs point classes: put 'mcrf' before it in [graph] stages, "
             "or give inputs with a classification"
         )
-    if prm.get("method", "thesis") == "hansen":  # the comparison: all core points, voxels
-        from workers.hansen_planes import HansenParams, hansen_planes
-
-        hp = hansen_planes(
-            f["xyz"], HansenParams.from_dict(dict(prm["hansen"])), eligible=f["core"],
-            rng=ctx.rng,
-        )  # fmt: skip
+    if prm.method == "hansen":  # the comparison: all core points, voxels
+        hp = hansen_planes(f["xyz"], prm.hansen, eligible=f["core"], rng=ctx.rng)
         pp = hp.patches
         # a patch's id and division: those of its first point (its store index is unique)
         first_pt = np.full(pp.n_patches, f["xyz"].shape[0], dtype=np.int64)
@@ -348,11 +472,9 @@ def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
         ids = f["pid"][first_pt] if pp.n_patches else np.zeros(0, np.int64)
         division = f["division"][first_pt] if pp.n_patches else np.zeros(0, np.int64)
     else:
-        planar = np.isin(codes, np.asarray(prm["planar_codes"])) & f["core"]
+        planar = np.isin(codes, np.asarray(prm.planar_codes)) & f["core"]
         group = np.where(planar, f["division"], -1).astype(np.int64)
-        pp = ransac_planes(
-            f["xyz"], group, RansacParams.from_dict(dict(prm["params"])), rng=ctx.rng
-        )
+        pp = ransac_planes(f["xyz"], group, prm.params, rng=ctx.rng)
         division = pp.group
         first = (
             np.r_[0, np.flatnonzero(np.diff(pp.group)) + 1] if pp.n_patches else np.zeros(0, int)
@@ -410,6 +532,7 @@ STAGES: dict[str, Stage] = {
         point_outputs=("supervoxel",),
         laz_dims=(("supervoxel", "int64"),),
         table_outputs=SUPERVOXEL_TABLE,
+        provides_extras=("supervoxels",),
     ),
     "features": Stage(
         name="features",
@@ -419,15 +542,17 @@ STAGES: dict[str, Stage] = {
         point_outputs=FEATURE_DIMS,
         laz_dims=tuple((d, "float32") for d in FEATURE_DIMS),
         table_outputs=SV_FEATURE_TABLE,
+        provides_extras=("supervoxel_eigen",),  # when an earlier stage gave super-voxels
     ),
     "mcrf": Stage(
         name="mcrf",
         needs=("xyz", "supervoxel"),
-        provides=("mcrf_label", "confidence", "classification"),
+        provides=("label", "confidence", "classification"),
         run=_mcrf,
         point_outputs=("label", "confidence", "classification"),
         laz_dims=MCRF_DIMS,
         table_outputs=("sv_probability",),
+        needs_extras=("supervoxels",),
     ),
     "ransac": Stage(
         name="ransac",
@@ -440,10 +565,11 @@ STAGES: dict[str, Stage] = {
     ),
     "mcrf_train": Stage(
         name="mcrf_train",
-        needs=("xyz", "supervoxel", "label"),
+        needs=("xyz", "supervoxel", "truth"),
         provides=(),
         run=_mcrf_train,
         table_outputs=CRF_TABLES,
+        needs_extras=("supervoxels",),
     ),
 }
 
@@ -459,8 +585,9 @@ def check_chain(
     need that is neither an input field nor provided by an earlier stage of
     the chain is a configuration error.
     """
-    have = set(BASE_FIELDS) | (set(store_fields) & {"rgb", "intensity", "label"})
-    input_fields = {"rgb", "intensity", "label"}
+    have = set(BASE_FIELDS) | context_fields(store_fields)
+    input_fields = set(INPUT_FIELDS)
+    extras: set[str] = set()
     run: list[Stage] = []
     skipped: dict[str, str] = {}
     for n in names:
@@ -476,7 +603,13 @@ def check_chain(
             raise StageError(
                 f"stage {n!r} needs {missing}, which no earlier stage of {list(names)} provides"
             )
+        lacking = [e for e in st.needs_extras if e not in extras]
+        if lacking:
+            raise StageError(
+                f"stage {n!r} needs {lacking}, which no earlier stage of {list(names)} provides"
+            )
         have |= set(st.provides)
+        extras |= set(st.provides_extras)
         run.append(st)
     return run, skipped
 
@@ -510,7 +643,7 @@ def empty_context(
     grid: Grid,
     store_fields: Sequence[str],
     block: int = 0,
-    params: dict[str, Any] | None = None,
+    params: StageParams | None = None,
 ) -> BlockContext:
     """A context with zero points (and a job's stage parameters), for the dry run of a chain."""
     f: dict[str, np.ndarray] = {
@@ -524,15 +657,15 @@ def empty_context(
     if "intensity" in store_fields:
         f["intensity"] = np.zeros(0, dtype=np.uint16)
     if "label" in store_fields:
-        f["label"] = np.zeros(0, dtype=np.int32)
-    return BlockContext(block, grid, 0, f, np.random.default_rng(0), dict(params or {}))
+        f["truth"] = np.zeros(0, dtype=np.int32)
+    return BlockContext(block, grid, 0, f, np.random.default_rng(0), params or StageParams())
 
 
 def dry_run(
     stages: Sequence[Stage],
     grid: Grid,
     store_fields: Sequence[str],
-    params: dict[str, Any] | None = None,
+    params: StageParams | None = None,
 ) -> None:
     """Run a chain on an empty block before any real work.
 

@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import laspy
+import lazrs
 import numpy as np
 
 from pipeline.errors import ConfigError, InputError
@@ -174,7 +176,6 @@ class Source(ABC):
 # --------------------------------------------------------------------- LAS/LAZ
 def _selection(want: set[str]) -> Any:
     """The LAZ 1.4 layers to decode (formats 6-10 decode only these)."""
-    import laspy
 
     sel = laspy.DecompressionSelection
     if "record" in want:
@@ -310,7 +311,6 @@ def _laz_records(path: Path, header: Any) -> tuple[int | None, bool]:
     lazrs until the size matches the chunk's (see :func:`_pointwise_chunk_points`).
     Without an exact count, the lower bound a chunk table gives is returned.
     """
-    import lazrs
 
     vlr = next(
         (v for v in header.vlrs if getattr(v, "record_id", None) == 22204),
@@ -374,7 +374,6 @@ def _pointwise_chunk_points(
     50 000 point chunk), then a bisection over ``m``. None when no ``m`` matches
     (a chunk written by an encoder whose bytes lazrs does not reproduce).
     """
-    import lazrs
 
     if len(chunk) != nbytes or cs > 1_000_000:  # a corrupt chunk size: no search
         return None
@@ -427,7 +426,6 @@ class LasSource(Source):
     """
 
     def __init__(self, path: Path, *, extra_points: str = "error") -> None:
-        import laspy
 
         _check_record_counts(path)
         try:
@@ -509,7 +507,6 @@ class LasSource(Source):
 
     def _records(self, selection: Any, chunk_points: int) -> Iterator[tuple[int, Any]]:
         """(start, laspy records) in file order; read errors and short files named."""
-        import laspy
 
         start = 0
         try:
@@ -593,7 +590,6 @@ class LasSource(Source):
 
     def header(self) -> Any:
         """The file's LAS header (with its EVLRs)."""
-        import laspy
 
         with laspy.open(self.info.path) as reader:
             header = reader.header

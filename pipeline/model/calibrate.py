@@ -15,6 +15,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import laspy
 import numpy as np
 
 from pipeline.config import JobConfig
@@ -29,7 +30,6 @@ def read_planes(
     paths: Sequence[str | os.PathLike[str]], dim: str = "plane_id"
 ) -> tuple[np.ndarray, np.ndarray]:
     """xyz (float64) and the plane-id dimension ``dim`` of LAS/LAZ files, concatenated."""
-    import laspy
 
     xyz_l, gid_l = [], []
     for p in paths:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import JobConfig, as_plain
+from pipeline.engine.cluster import dask_client
 from pipeline.engine.graph import plan_blocks, raise_for_failures, run_graph
 from pipeline.engine.ingest import ingest, open_sources
 from pipeline.engine.outdir import OutputLock, check_out_dir
@@ -71,7 +72,6 @@ def _train_locked(
     client: Any,
 ) -> ClassifierModel:
     """The training proper, with the work folder locked."""
-    from pipeline.job import dask_client
 
     ing = ingest(inputs, work / "tiles.zarr", config, sources=sources, log=say)
     store = ing.store
@@ -120,7 +120,7 @@ def _train_locked(
                 store.read_block(b, "crf_pt_edges").reshape(-1, 2),
             )
         )
-    rnames, pnames = feature_names(config.mcrf.colour, config.mcrf.mcrf_params())
+    rnames, pnames = feature_names(config.mcrf.colour, config.mcrf.params)
     info = {
         "trained_on": [str(Path(p).resolve()) for p in inputs],
         "points": int(store.n_points),
@@ -131,7 +131,7 @@ def _train_locked(
         region,
         points,
         class_map=cmap,
-        params=config.mcrf.mcrf_params(),
+        params=config.mcrf.params,
         colour=config.mcrf.colour,
         region_names=rnames,
         point_names=pnames,
