@@ -45,7 +45,7 @@ MODELS = ("mcrf", "local", "regional", "lr", "point")
 
 
 def _scene(n: int, seed: int, folder: Path) -> list[Path]:
-    from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
     if folder.exists() and any(folder.glob("*.las")):
         return sorted(folder.glob("*.las"))

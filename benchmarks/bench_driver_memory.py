@@ -137,7 +137,7 @@ def child_generate(n_points: int, path: str, tile_points: int) -> dict[str, Any]
     import laspy
     import numpy as np
 
-    from pipeline.sim.simulate import SceneConfig, scan_las_header, simulate_city_block
+    from pipeline.sim import SceneConfig, scan_las_header, simulate_city_block
 
     base = (500_000.0, 4_000_000.0)
     n_tiles = max(1, math.ceil(n_points / tile_points))

@@ -103,7 +103,7 @@ WHAT = {
 
 # ------------------------------------------------------------------ scene
 def make_cloud(n_points: int) -> np.ndarray:
-    from pipeline.sim.simulate import SceneConfig, simulate_city_block
+    from pipeline.sim import SceneConfig, simulate_city_block
 
     scan = simulate_city_block(SceneConfig(n_points=n_points))
     return np.ascontiguousarray(scan.xyz, dtype=np.float64)

@@ -160,7 +160,7 @@ def _las_header(origin_xy: tuple[float, float]) -> Any:
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
-    from pipeline.sim.simulate import scan_las_header
+    from pipeline.sim import scan_las_header
 
     offsets = np.array([math.floor(origin_xy[0]) - 100, math.floor(origin_xy[1]) - 100, -10])
     return scan_las_header(offsets, 0.001)
@@ -172,7 +172,7 @@ def generate(n_points: int, workdir: Path, tile_points: int) -> dict[str, Any]:
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
-    from pipeline.sim.simulate import SceneConfig, simulate_city_block
+    from pipeline.sim import SceneConfig, simulate_city_block
 
     tag = f"{n_points / 1e6:g}M"
     las_p = workdir / f"scan_{tag}.las"

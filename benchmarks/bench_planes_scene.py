@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.outputs import read_patches
     from pipeline.planes import cluster_patches
     from pipeline.report.evaluate import patch_truth, plane_evaluation
-    from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
     scan = simulate_city_block(SceneConfig(n_points=int(args.points), seed=args.seed))
     names = {p.plane_id: p.name for p in scan.planes}

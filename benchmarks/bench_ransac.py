@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
-    from pipeline.sim.simulate import SceneConfig, simulate_city_block
+    from pipeline.sim import SceneConfig, simulate_city_block
     from workers.ransac_planes import RansacParams, ransac_iterations, ransac_planes
 
     t = time.perf_counter()

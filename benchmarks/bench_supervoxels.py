@@ -86,7 +86,7 @@ def generate(n_points: int, seed: int, workdir: Path) -> dict[str, Any]:
     """LAS files of the synthetic block of about ``n_points`` points (cached)."""
     import numpy as np
 
-    from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
     tag = f"{n_points / 1e6:g}M" if n_points >= 1_000_000 else f"{n_points / 1e3:g}k"
     folder = workdir / f"sv_scan_{tag}_s{seed}"

@@ -5,7 +5,7 @@
 
 For two labelled point clouds
 
-* the synthetic city block (:func:`pipeline.sim.simulate.simulate_city_block`,
+* the synthetic city block (:func:`pipeline.sim.simulate_city_block`,
   ``--points`` points, ``--seed``), thesis classes vegetation, trunk, man-made,
   pathway, terrain;
 * the Oakland 3-D validation block ``oakland_part3_am`` (all ~100 k points),
@@ -60,7 +60,7 @@ if str(ROOT) not in sys.path:
 from pipeline.engine.tiling import make_grid  # noqa: E402
 from pipeline.io.readers import open_source  # noqa: E402
 from pipeline.model.classmaps import OAKLAND5  # noqa: E402
-from pipeline.sim.simulate import SceneConfig, simulate_city_block  # noqa: E402
+from pipeline.sim import SceneConfig, simulate_city_block  # noqa: E402
 from workers.colour import normalised_rgb  # noqa: E402
 from workers.features import (  # noqa: E402
     PointFeatureParams,

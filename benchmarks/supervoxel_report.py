@@ -59,7 +59,7 @@ if str(ROOT) not in sys.path:
 
 from pipeline.io.readers import open_source  # noqa: E402
 from pipeline.model.classmaps import OAKLAND5  # noqa: E402
-from pipeline.sim.simulate import SceneConfig, simulate_city_block  # noqa: E402
+from pipeline.sim import SceneConfig, simulate_city_block  # noqa: E402
 from workers.scale import calibrate, noise_sigma  # noqa: E402
 from workers.supervoxels import (  # noqa: E402
     SupervoxelParams,

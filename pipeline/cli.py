@@ -162,7 +162,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.job import run_job
-    from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
     cfg = _config(args)
     scene = SceneConfig(n_points=args.points, pedestrians=args.pedestrians, seed=cfg.seed)

@@ -2,7 +2,7 @@
 
 Reads LAS/LAZ scans whose points carry a ground-truth plane id (an integer
 dimension, ``plane_id`` by default, -1 or negative for points on no plane;
-the synthetic scans of :mod:`pipeline.sim.simulate` have it), estimates the noise
+the synthetic scans of :mod:`pipeline.sim` have it), estimates the noise
 constant sigma and the constants d1, d2 of eq 4-3 by eq 4-6
 (:func:`workers.scale.calibrate`), and writes them into a config file.
 """

@@ -21,7 +21,7 @@ from pipeline.job import run_job
 from pipeline.outputs import read_patches
 from pipeline.planes import cluster_patches, patch_scatter, read_planes
 from pipeline.report.evaluate import patch_truth, plane_evaluation
-from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
+from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
 
 def _cfg(**kw):

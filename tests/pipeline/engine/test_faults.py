@@ -257,7 +257,7 @@ def _record(case: str, run: Run, identical: str) -> None:
 @pytest.fixture(scope="module")
 def job(tmp_path_factory, request) -> Job:
     """The scan, the config and a clean reference run (run twice: what is exact)."""
-    from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
     base = tmp_path_factory.mktemp("faults")
     scan = simulate_city_block(SceneConfig(n_points=10_000, stations=1))

@@ -19,7 +19,7 @@ from pipeline.engine.store import TileStore
 from pipeline.errors import StageError
 from pipeline.job import run_job
 from pipeline.outputs import read_patches
-from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
+from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
 
 def _cfg(**kw):

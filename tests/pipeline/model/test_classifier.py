@@ -28,7 +28,7 @@ from pipeline.job import run_job
 from pipeline.model.classifier import MODEL_VERSION, load_model, save_model
 from pipeline.model.classmaps import load_class_map
 from pipeline.model.train import train
-from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
+from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
 THESIS = load_class_map("thesis")
 THESIS_CODES = {5, 64, 6, 11, 2}
