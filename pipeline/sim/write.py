@@ -11,6 +11,7 @@ from __future__ import annotations
 import pathlib
 from typing import Any
 
+import laspy
 import numpy as np
 
 from pipeline.errors import ConfigError, InputError
@@ -30,7 +31,6 @@ def scan_las_header(offsets: np.ndarray, scale: float = 0.001) -> Any:
     extra-bytes dimensions ``plane_id``, ``row``, ``col`` (int32) and ``range``
     (float32, metres); ``offsets`` and ``scale`` (metres) set the frame.
     """
-    import laspy
 
     header = laspy.LasHeader(point_format=7, version="1.4")
     header.add_extra_dims(
@@ -70,7 +70,6 @@ def write_scans_las(
     list of Path
         The files, in scan order (one per scan, even if a scan has no points).
     """
-    import laspy
 
     try:
         scale = _SCALE.check("", "scale", scale)
