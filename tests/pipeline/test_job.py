@@ -13,7 +13,7 @@ from pipeline.engine.graph import FAIL_ENV
 from pipeline.engine.store import TileStore
 from pipeline.errors import BlockFailedError, InputError
 from pipeline.job import run_job
-from pipeline.report.recording import read_points, read_recording
+from pipeline.report.rrd_reader import read_points, read_recording
 from workers.colour import normalised_rgb
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import laspy
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ from pipeline.job import run_job
 from pipeline.outputs import read_patches
 from pipeline.planes import cluster_patches, patch_scatter, read_planes
 from pipeline.report.evaluate import patch_truth, plane_evaluation
+from pipeline.report.rrd_reader import read_recording
 from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
 
 
@@ -99,8 +101,6 @@ def test_planes_outputs_account_for_every_patch_and_point(run) -> None:
     head = (out / "planes.ply").read_bytes()[:400].decode("ascii", "replace")
     assert head.startswith("ply") and "element face" in head
     assert rep["outputs"]["planes"] == "planes.json"
-    import cv2
-
     fig = cv2.imread(str(out / rep["outputs"]["planes_convergence"]))
     assert fig is not None and fig.shape[0] > 100
     assert rep["planes"]["seconds"] < 60
@@ -183,8 +183,6 @@ def test_no_patches_no_planes() -> None:
 
 @pytest.mark.slow
 def test_recording_shows_the_planes_and_the_convergence(run) -> None:
-    from pipeline.report.recording import read_recording
-
     rep, out = run
     ents = read_recording(out / "recording.rrd")
     n = rep["recording"]["planes_patches"]

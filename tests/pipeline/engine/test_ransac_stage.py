@@ -203,7 +203,7 @@ def test_hansen_baseline_is_selectable_and_keeps_fewer_plane_points(
 
 
 def test_recording_shows_the_patches_and_the_rasters(run):
-    from pipeline.report.recording import read_recording
+    from pipeline.report.rrd_reader import read_recording
 
     rep, out = run
     ents = read_recording(out / "recording.rrd")

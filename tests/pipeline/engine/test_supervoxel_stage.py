@@ -21,7 +21,7 @@ from pipeline.config import JobConfig, load_config
 from pipeline.engine.graph import read_block
 from pipeline.engine.store import TileStore
 from pipeline.job import run_job
-from pipeline.report.recording import read_recording
+from pipeline.report.rrd_reader import read_recording
 from pipeline.sim.simulate import SceneConfig, simulate_city_block, write_scans_las
 
 

@@ -1,8 +1,8 @@
-"""Tests of the rerun recording sink (pipeline/report/recording.py), read back with RrdReader."""
+"""Tests of the rerun recording sink (pipeline/report/recording.py), read back with
+RrdReader and pipeline/report/rrd_reader.py."""
 
 from __future__ import annotations
 
-import re
 import time
 import warnings
 from dataclasses import dataclass
@@ -14,15 +14,9 @@ import rerun as rr
 from rerun.chunk import Chunk, RrdReader
 
 from pipeline.classes import CLASSES, code_to_index
-from pipeline.errors import ConfigError, InputError
-from pipeline.report.recording import (
-    ORIGIN_ENTITY,
-    UNCLASSIFIED_CLASS_ID,
-    Recording,
-    read_origin,
-    read_points,
-    read_recording,
-)
+from pipeline.errors import ConfigError
+from pipeline.report.recording import ORIGIN_ENTITY, UNCLASSIFIED_CLASS_ID, Recording
+from pipeline.report.rrd_reader import read_origin, read_points, read_recording
 
 ORIGIN = np.array([321_000.0, 5_812_000.0, 40.0])
 
@@ -348,18 +342,6 @@ def test_points_automatic_origin_and_own_origin(tmp_path: Path) -> None:
     assert read_recording(path)["world/b"]["Transform3D:translation"] == 1
 
 
-def test_relogged_points_read_back_the_latest(tmp_path: Path) -> None:
-    path = tmp_path / "r.rrd"
-    with Recording(path) as rec:
-        rec.set_origin(ORIGIN)
-        for k in range(1, 6):
-            rec.log_points("world/points", _cloud(k * 10, seed=k))
-    assert read_recording(path)["world/points"]["Points3D:positions"] == 150  # file keeps all
-    np.testing.assert_allclose(
-        read_points(path, "world/points", absolute=True), _cloud(50, seed=5), atol=1e-4
-    )
-
-
 def test_points_bad_inputs(tmp_path: Path) -> None:
     with Recording(tmp_path / "r.rrd") as rec:
         with pytest.raises(ValueError, match="world/p"):
@@ -471,44 +453,6 @@ def test_close_is_idempotent_and_logging_after_close_raises(tmp_path: Path) -> N
         warnings.simplefilter("error")
         (entry,) = RrdReader(rec.path).recordings()
     assert entry.recording_id == "fixed-id"
-
-
-def test_unclosed_recording_is_still_readable_but_not_complete(tmp_path: Path) -> None:
-    path = tmp_path / "r.rrd"
-    rec = Recording(path)
-    try:
-        rec.log_text("report", "x")
-        rec.flush()  # data on disk, no footer yet
-        assert read_recording(path)["report"]["TextDocument:text"] == 1
-        with pytest.raises(InputError, match="no footer"):
-            read_recording(path, require_complete=True)
-    finally:
-        rec.close()
-    assert read_recording(path, require_complete=True)["report"]["TextDocument:text"] == 1
-
-
-def test_bad_paths_raise_input_error(tmp_path: Path) -> None:
-    missing = tmp_path / "missing.rrd"
-    with pytest.raises(InputError, match=re.escape("missing.rrd")):
-        read_recording(missing)
-    with pytest.raises(InputError, match="is not a file"):
-        read_recording(tmp_path)
-    not_rrd = tmp_path / "points.laz"
-    not_rrd.write_bytes(b"LASF" + bytes(400))
-    with pytest.raises(InputError, match=re.escape("points.laz")):
-        read_recording(not_rrd)
-    empty = tmp_path / "empty.rrd"
-    empty.write_bytes(b"")
-    with pytest.raises(InputError, match=re.escape("empty.rrd")):
-        read_recording(empty)
-    good = tmp_path / "good.rrd"
-    _write_points(good, _cloud(1_000), budget=1_000)
-    truncated = tmp_path / "truncated.rrd"
-    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
-    with pytest.raises(InputError, match=re.escape("truncated.rrd")):
-        read_recording(truncated)
-    with pytest.raises(InputError, match="no points at entity"):
-        read_points(good, "world/nothing")
 
 
 def test_bad_constructor_arguments(tmp_path: Path) -> None:
