@@ -378,7 +378,8 @@ def evaluate_job(store: TileStore, config: JobConfig, out: Path) -> dict[str, An
     """Scores against the inputs' labels (the model's class map) and ``confusion.png``."""
     from pipeline.engine.graph import model_path
     from pipeline.model.classifier import load_model
-    from pipeline.report.evaluate import StreamingEvaluation, write_confusion_png
+    from pipeline.report.drawing import write_confusion_png
+    from pipeline.report.evaluate import StreamingEvaluation
 
     model = load_model(model_path(config, store.fields))
     cmap = evaluation_class_map(config, model)

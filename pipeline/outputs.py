@@ -11,16 +11,20 @@ dimension ``truth``.
 Writing is streamed: block results are spilled into one file per output window
 (``[output] write_chunk`` points of one source), then each window is assembled
 and written while its source is read again, so memory is bounded by the window.
+
+This module assembles the job's outputs from the store; the file formats are
+written by :mod:`pipeline.io.las` (``points.laz``), :mod:`pipeline.io.ply`
+(meshes) and :mod:`pipeline.io.png` (hillshades), and the store is read and
+written through :class:`~pipeline.engine.store.TileStore`.
 """
 
 from __future__ import annotations
 
-import datetime as _dt
 import itertools
 import json
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,14 +33,17 @@ import numpy as np
 
 from pipeline.classes import UNCLASSIFIED, code_colours
 from pipeline.engine.stages import Stage
-from pipeline.engine.store import TileStore, block_key
+from pipeline.engine.store import TileStore
 from pipeline.errors import InputError, StoreError
-from pipeline.io.atomic import atomic_write, fsync_dir, fsync_file, write_bytes
+from pipeline.io.atomic import atomic_write, part_path
+from pipeline.io.las import input_record, output_header, set_dim, write_las
+from pipeline.io.ply import rectangle_triangles, write_mesh_ply
+from pipeline.io.png import write_png
 from pipeline.io.readers import Source
+from workers.divisions import grouped_points
+from workers.surface_models import Raster, fill_holes, hillshade, surface_rasters
 
 __all__ = ["LazDim", "merge_divisions", "write_points"]
-
-WKT_RECORD_ID = 2112
 
 
 @dataclass(frozen=True)
@@ -65,13 +72,9 @@ def merge_divisions(
     store: TileStore, stages: Sequence[Stage], blocks: Sequence[int]
 ) -> dict[str, int]:
     """Gather per-division block outputs into ``divisions/<name>`` arrays."""
-    import zarr
-
     grid = store.grid
     names = [n for st in stages for n in st.division_outputs]
-    old = store.path / "divisions"
-    if old.exists():  # tables of an earlier chain must not look current
-        shutil.rmtree(old)
+    store.remove_group("divisions")  # tables of an earlier chain must not look current
     if not names:
         return {}
     merged: dict[str, np.ndarray] = {}
@@ -83,16 +86,9 @@ def merge_divisions(
                 fill = np.nan if a.dtype.kind == "f" else 0
                 merged[n] = np.full((grid.n_divisions, *a.shape[1:]), fill, dtype=a.dtype)
             merged[n][f:last] = a
-    g = zarr.open_group(str(store.path), mode="r+")
     for n, a in merged.items():
         short = n.removeprefix("division_")
-        g.create_array(
-            f"divisions/{short}",
-            shape=a.shape,
-            dtype=a.dtype,
-            chunks=(min(a.shape[0], 1 << 18), *a.shape[1:]),
-            overwrite=True,
-        )[...] = a
+        store.write_array(f"divisions/{short}", a, chunks=(min(a.shape[0], 1 << 18), *a.shape[1:]))
     return {n: int(a.shape[0]) for n, a in merged.items()}
 
 
@@ -112,18 +108,13 @@ def merge_tables(
     order (a super-voxel belongs to the block owning its seed, so each appears
     once). Returns the rows of each group.
     """
-    import zarr
-
     names = [n for st in stages for n in st.table_outputs]
     for group in TABLE_GROUPS.values():  # tables of an earlier chain must not look current
-        old = store.path / group
-        if old.exists():
-            shutil.rmtree(old)
+        store.remove_group(group)
     if not names:
         return {}
     # one table at a time, block by block, written in whole chunks: the driver holds
     # one block's table and one chunk, never a job-wide table (issue 16, driver memory)
-    g = zarr.open_group(str(store.path), mode="r+")
     rows: dict[str, int] = {}
     arrays_of = {b: set(store.block_arrays(b)) for b in blocks}
     for n in names:
@@ -133,20 +124,19 @@ def merge_tables(
         have = [b for b in blocks if n in arrays_of[b]]
         if not have:
             continue
-        metas: list[Any] = [store.group[f"{block_key(b)}/{n}"] for b in have]
-        total = int(sum(int(m.shape[0]) for m in metas))
+        metas = [store.block_array_info(b, n) for b in have]  # (shape, dtype) of each
+        total = int(sum(int(shape[0]) for shape, _ in metas))
         if total == 0 and prefix == "sv_" and n != "sv_id":
             continue  # e.g. super-voxel features of a chain without super-voxels
-        tail = tuple(metas[0].shape[1:])
-        dtype = np.result_type(*[m.dtype for m in metas])
+        tail = tuple(metas[0][0][1:])
+        dtype = np.result_type(*[dt for _, dt in metas])
         chunk = max(1, min(total, TABLE_CHUNK))
         group = TABLE_GROUPS[prefix]
-        arr = g.create_array(
+        arr = store.create_array(
             f"{group}/{n.removeprefix(prefix)}",
             shape=(total, *tail),
             dtype=dtype,
             chunks=(chunk, *tail),
-            overwrite=True,
         )
         buf: list[np.ndarray] = []
         n_buf = at = 0
@@ -172,7 +162,7 @@ def merge_tables(
 
 def read_patches(store: TileStore) -> dict[str, np.ndarray] | None:
     """The job's plane patches (the ``patches/`` tables of the store), or None."""
-    return read_group(store, "patches")
+    return store.read_group("patches")
 
 
 def patches_summary(patches: dict[str, np.ndarray], points_planar: int | None) -> dict[str, Any]:
@@ -199,53 +189,6 @@ def patches_summary(patches: dict[str, np.ndarray], points_planar: int | None) -
             round(inl / points_planar, 4) if points_planar else None
         )
     return out
-
-
-def write_mesh_ply(
-    path: Path, xyz: np.ndarray, rgb: np.ndarray, triangles: np.ndarray, comment: str
-) -> None:
-    """A binary little-endian PLY mesh (double-precision vertices: UTM coordinates,
-    uchar colours, triangles), written under a temporary name and renamed."""
-    n, f = len(xyz), len(triangles)
-    vert = np.zeros(
-        n,
-        dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
-               ("red", "u1"), ("green", "u1"), ("blue", "u1")],
-    )  # fmt: skip
-    vert["x"], vert["y"], vert["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    vert["red"], vert["green"], vert["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    face = np.zeros(f, dtype=[("k", "u1"), ("i", "<i4", (3,))])
-    face["k"] = 3
-    face["i"] = triangles
-    header = (
-        f"ply\nformat binary_little_endian 1.0\ncomment {comment}\n"
-        f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-        f"element face {f}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    with atomic_write(path) as fh:  # NAME.part, fsync, rename
-        fh.write(header.encode("ascii"))
-        fh.write(vert.tobytes())
-        fh.write(face.tobytes())
-
-
-def rectangle_triangles(n: int) -> np.ndarray:
-    """(2n, 3) triangles of n rectangles whose corners are vertices 4i .. 4i + 3."""
-    base = 4 * np.arange(n, dtype=np.int64)
-    return np.c_[
-        np.repeat(base, 2), np.c_[base + 1, base + 2].ravel(), np.c_[base + 2, base + 3].ravel()
-    ]
-
-
-def read_group(store: TileStore, name: str) -> dict[str, np.ndarray] | None:
-    """The arrays of the store's group ``name`` (``patches``, ``planes``), or None."""
-    import zarr
-
-    root = store.path / name
-    if not (root / "zarr.json").is_file():
-        return None
-    g = zarr.open_group(str(root), mode="r")
-    return {k: np.asarray(g[k][...]) for k in g.array_keys()}  # type: ignore[index]
 
 
 def write_patches(
@@ -336,9 +279,6 @@ def surface_rasters_by_block(
     -------
     (dtm, dsm) : workers.surface_models.Raster
     """
-    from workers.divisions import grouped_points
-    from workers.surface_models import Raster, surface_rasters
-
     if codes not in ("classification", "label"):
         raise ValueError(f"codes={codes!r}: 'classification' or 'label'")
     b = store.attrs["bounds"]
@@ -390,28 +330,18 @@ def write_surface_models(
     choose the points: ``"classification"`` (the blocks' output) or ``"label"``
     (the inputs'); the points are read block by block
     (:func:`surface_rasters_by_block`)."""
-    import cv2
-    import zarr
-
-    from workers.surface_models import fill_holes, hillshade
-
     dtm, dsm = surface_rasters_by_block(
         store, codes, cell=cell, ground_codes=dtm_codes, surface_codes=dsm_codes
     )
-    g = zarr.open_group(str(store.path), mode="r+")
     info: dict[str, Any] = {"cell_m": cell, "shape": list(dtm.shape)}
     for name, r in (("dtm", fill_holes(dtm, fill)), ("dsm", fill_holes(dsm, fill))):
-        a = g.create_array(
-            f"rasters/{name}", shape=r.z.shape, dtype="float32",
-            chunks=(min(r.z.shape[0], 1024), min(r.z.shape[1], 1024)), overwrite=True,
+        store.write_array(
+            f"rasters/{name}", r.z, dtype="float32",
+            chunks=(min(r.z.shape[0], 1024), min(r.z.shape[1], 1024)),
+            attrs={"origin": list(r.origin), "cell": r.cell, "north_up": True},
         )  # fmt: skip
-        a[...] = r.z
-        a.attrs.update({"origin": list(r.origin), "cell": r.cell, "north_up": True})
         png = out_dir / f"{name}.png"
-        encoded, buf = cv2.imencode(".png", hillshade(r))
-        if not encoded:
-            raise InputError(f"{png}: cannot encode the {name.upper()} hillshade")
-        write_bytes(png, buf.tobytes())  # NAME.part, fsync, rename
+        write_png(png, hillshade(r), what=f"the {name.upper()} hillshade")
         info[name] = {
             "file": png.name,
             "cells_with_data": int(np.isfinite(r.z).sum()),
@@ -422,19 +352,15 @@ def write_surface_models(
     return info
 
 
-def read_raster(store: TileStore, name: str) -> Any:
+def read_raster(store: TileStore, name: str) -> Raster | None:
     """The store's ``rasters/<name>`` (dtm, dsm) as a ``workers.surface_models.Raster``,
     or None when the job wrote none."""
-    import zarr
-
-    from workers.surface_models import Raster
-
-    if not (store.path / "rasters" / name / "zarr.json").is_file():
+    got = store.read_array(f"rasters/{name}")
+    if got is None:
         return None
-    a: Any = zarr.open_array(str(store.path / "rasters" / name), mode="r")
-    attrs: dict[str, Any] = dict(a.attrs)
+    z, attrs = got
     org = [float(v) for v in attrs["origin"]]
-    return Raster(np.asarray(a[...]), (org[0], org[1]), float(attrs["cell"]))
+    return Raster(z, (org[0], org[1]), float(attrs["cell"]))
 
 
 def _pair_counts(
@@ -458,14 +384,10 @@ def supervoxel_summary(store: TileStore) -> dict[str, Any]:
     label is the majority label of their primary super-voxel (each point counted
     once). Points labelled 0 (never classified) count like any other label.
     """
-    import zarr
-
-    g: Any = zarr.open_group(str(store.path), mode="r")
-    if "supervoxels" not in g:
+    t = store.read_group("supervoxels", ("radius", "count"))
+    if t is None:
         return {}
-    t: Any = g["supervoxels"]
-    radius = np.asarray(t["radius"][...])
-    count = np.asarray(t["count"][...])
+    radius, count = t["radius"], t["count"]
     n_points = store.n_points
     out: dict[str, Any] = {
         "supervoxels": int(radius.shape[0]),
@@ -503,105 +425,6 @@ def supervoxel_summary(store: TileStore) -> dict[str, Any]:
     return out
 
 
-# -------------------------------------------------------------------- header
-CRS_RECORD_IDS = {2111, 2112, 34735, 34736, 34737}  # LASF_Projection: WKT and GeoTIFF keys
-WRITER_VLRS = {("laszip encoded", 22204), ("LASF_Spec", 4)}  # LAZ and extra-bytes records
-
-
-def _extra_params(sources: Sequence[Source]) -> dict[str, Any]:
-    """Extra-bytes dimensions of every LAS input (union by name), with scales and offsets."""
-    import laspy
-
-    out: dict[str, Any] = {}
-    for s in sources:
-        if s.info.kind != "las":
-            continue
-        fmt = s.header().point_format  # type: ignore[attr-defined]
-        for name in fmt.extra_dimension_names:
-            d = fmt.dimension_by_name(name)
-            base = np.dtype(d.dtype).base if np.dtype(d.dtype).subdtype else np.dtype(d.dtype)
-            typ = f"{d.num_elements}{base.name}" if d.num_elements > 1 else base
-            p = laspy.ExtraBytesParams(
-                name=name,
-                type=typ,
-                description=d.description or "",
-                offsets=d.offsets,
-                scales=d.scales,
-                no_data=d.no_data,
-            )
-            prev = out.get(name)
-            if prev is None:
-                out[name] = (p, d)
-            elif (prev[1].kind, prev[1].num_bits, prev[1].num_elements) != (
-                d.kind,
-                d.num_bits,
-                d.num_elements,
-            ):
-                raise InputError(
-                    f"{s.info.path}: extra dimension {name!r} has another type than in an "
-                    "earlier input; inputs of one job must agree on their extra dimensions"
-                )
-    return {k: v[0] for k, v in out.items()}
-
-
-def _output_header(sources: Sequence[Source], store: TileStore, dims: Sequence[LazDim]) -> Any:
-    import laspy
-
-    las = [s for s in sources if s.info.kind == "las"]
-    has_rgb = any(s.info.has_rgb for s in sources)
-    hdr = laspy.LasHeader(point_format=7 if has_rgb else 6, version="1.4")
-    wkt_vlr = None
-    if las:
-        src_hdr = las[0].header()  # type: ignore[attr-defined]
-        hdr.scales = np.asarray(src_hdr.scales)
-        hdr.offsets = np.asarray(src_hdr.offsets)
-        for v in src_hdr.vlrs:
-            uid = v.user_id.rstrip("\x00")
-            if type(v).__name__ == "ExtraBytesVlr" or (uid, v.record_id) in WRITER_VLRS:
-                continue  # the writer makes its own
-            if uid == "LASF_Projection" and v.record_id in CRS_RECORD_IDS:
-                if v.record_id == WKT_RECORD_ID and wkt_vlr is None:
-                    wkt_vlr = v  # an input WKT is kept verbatim
-                continue  # the CRS is written once below, as WKT (LAS 1.4, formats 6-10)
-            hdr.vlrs.append(v)
-        for v in src_hdr.evlrs or []:
-            if getattr(v, "record_id", None) == WKT_RECORD_ID and wkt_vlr is None:
-                wkt_vlr = v
-        hdr.system_identifier = src_hdr.system_identifier
-        date = src_hdr.creation_date
-    else:
-        sc = float(sources[0].info.scales[0])
-        hdr.scales = np.full(3, sc)
-        mins = np.asarray(store.attrs["bounds"]["mins"], dtype=np.float64)
-        hdr.offsets = np.floor(mins)
-        date = None
-    wkt = store.attrs.get("crs_wkt")
-    if wkt_vlr is not None:
-        hdr.vlrs.append(wkt_vlr)
-        hdr.global_encoding.wkt = True
-    elif wkt:  # GeoTIFF keys only: LAS 1.4 formats 6-10 need WKT
-        import pyproj
-        from laspy.vlrs.known import WktCoordinateSystemVlr
-
-        hdr.vlrs.append(WktCoordinateSystemVlr(pyproj.CRS.from_wkt(wkt).to_wkt("WKT1_GDAL")))
-        hdr.global_encoding.wkt = True
-    if date is None:
-        mtime = os.stat(sources[0].info.path).st_mtime
-        date = _dt.datetime.fromtimestamp(mtime, tz=_dt.UTC).date()
-    hdr.creation_date = date
-    hdr.generating_software = "urbanmodel"
-    extra = _extra_params(sources)
-    params = list(extra.values())
-    if "label" in store.fields and "truth" not in extra:
-        params.append(laspy.ExtraBytesParams(name="truth", type=np.int32))
-    for d in dims:
-        if d.name != "classification" and d.name not in extra:
-            params.append(laspy.ExtraBytesParams(name=d.name, type=np.dtype(d.dtype)))
-    if params:
-        hdr.add_extra_dims(params)
-    return hdr
-
-
 # ------------------------------------------------------------------ writing
 def _spill_dtype(dims: Sequence[LazDim]) -> np.dtype:
     return np.dtype([("i", "<i8")] + [(d.name, np.dtype(d.dtype).str) for d in dims])
@@ -626,8 +449,6 @@ def write_points(
     The file is written under a temporary name and renamed at the end, so a
     crash never leaves a file that looks complete.
     """
-    import laspy
-
     store_dims = laz_dims(stages)
     dims = list(store_dims)
     lut = None
@@ -684,42 +505,41 @@ def write_points(
             for h in handles.values():
                 h.close()
         # 2. assemble each window while re-reading its source
-        hdr = _output_header(sources, store, dims)
-        part = out.parent / (out.name + ".part")
-        written = 0
-        backend = laspy.LazBackend.LazrsParallel if laz else None
-        with laspy.open(
-            part, mode="w", header=hdr, do_compress=laz, laz_backend=backend
-        ) as writer:
+        hdr = output_header(
+            sources,
+            dims=[(d.name, d.dtype) for d in dims],
+            truth="label" in store.fields,
+            crs_wkt=store.attrs.get("crs_wkt"),
+            mins=store.attrs["bounds"]["mins"],
+        )
+        written = [0]
+
+        def records() -> Iterator[Any]:
             for si, s in enumerate(sources):
                 n_src = 0
                 for ch in s.chunks(window):
                     if ch.start % window:
                         raise InputError(f"{s.info.path}: reader chunks are not window-aligned")
                     wk = ch.start // window
-                    rec = laspy.ScaleAwarePointRecord.zeros(len(ch), header=hdr)
-                    _copy_input(rec, ch, s, hdr)
-                    if "truth" in rec.point_format.extra_dimension_names:
-                        _set(rec, "truth", ch.label if ch.label is not None else -1)
+                    rec = input_record(ch, s, hdr)
                     res = _window_results(tmp_dir, si, wk, len(ch), window, dt, dims)
                     for d in dims:
-                        _set(rec, d.name, res[d.name])
+                        set_dim(rec, d.name, res[d.name])
                     if not any(d.name == "classification" for d in dims):
-                        _set(rec, "classification", UNCLASSIFIED)
-                    writer.write_points(rec)
+                        set_dim(rec, "classification", UNCLASSIFIED)
+                    yield rec
                     n_src += len(ch)
                 if n_src != counts[si]:
                     raise InputError(
                         f"{s.info.path}: {n_src} points now but {counts[si]} at ingest; "
                         "an input changed during the job - re-run it"
                     )
-                written += n_src
-        fsync_file(part)
-        os.replace(part, out)
-        fsync_dir(out.parent)
-        return written
+                written[0] += n_src
+
+        write_las(out, hdr, records(), laz=laz)  # NAME.part, fsync, rename
+        return written[0]
     except BaseException:
-        (out.parent / (out.name + ".part")).unlink(missing_ok=True)
+        part_path(out).unlink(missing_ok=True)  # also a stale one when the spill failed
         raise
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
@@ -753,73 +573,3 @@ def _window_results(
     for d in dims:
         res[d.name][local] = rec[d.name]
     return res
-
-
-def _set(rec: Any, name: str, values: Any) -> None:
-    """``rec[name] = values``; straight into the record's array for a whole, unscaled
-    field (format 6/7 classification, our extra dimensions), which skips laspy's
-    per-call checks (a third of writing ``points.laz``)."""
-    if name in rec.array.dtype.names and not rec.point_format.dimension_by_name(name).is_scaled:
-        rec.array[name] = values
-    else:
-        rec[name] = values
-
-
-def _copy_input(rec: Any, ch: Any, src: Source, hdr: Any) -> None:
-    """Copy a chunk's original dimensions into the output record."""
-    same_frame = (
-        src.info.kind == "las"
-        and np.array_equal(np.asarray(src.info.scales), np.asarray(hdr.scales))
-        and np.array_equal(np.asarray(src.info.offsets), np.asarray(hdr.offsets))
-    )
-    skip = {"X", "Y", "Z", "classification"}
-    if (
-        ch.record is not None
-        and ch.record.point_format.id == rec.point_format.id
-        and ch.record.array.flags.c_contiguous
-    ):
-        # the same point format: the standard fields have the same byte layout, so
-        # they are copied as one block of bytes per point (a tenth of the time of
-        # field-by-field assignment, which checks and packs every bit field)
-        nstd = rec.point_format.num_standard_bytes
-        src_arr = ch.record.array
-        # the input's extra bytes come first in the output's (``_output_header``): when
-        # their fields sit at the same offsets with the same types, the whole input
-        # record is one block too
-        fo, fi = rec.array.dtype.fields, src_arr.dtype.fields
-        whole = all(n in fo and fo[n][:2] == fi[n][:2] for n in src_arr.dtype.names)
-        nb = src_arr.dtype.itemsize if whole else nstd
-
-        def head(a: np.ndarray) -> np.ndarray:  # the first nb bytes of each record, as one field
-            dt = np.dtype({"names": ["h"], "formats": [f"V{nb}"], "offsets": [0],
-                           "itemsize": a.dtype.itemsize})  # fmt: skip
-            return a.view(dt)["h"]
-
-        head(rec.array)[...] = head(src_arr)  # a memcpy per point: 15x a 2-D byte copy
-        skip |= set(rec.point_format.standard_dimension_names)
-        if whole:
-            skip |= set(ch.record.point_format.dimension_names)
-        if not same_frame:  # the integer coordinates are in another frame: rescale them
-            rec.x, rec.y, rec.z = ch.xyz[:, 0], ch.xyz[:, 1], ch.xyz[:, 2]
-    elif same_frame and ch.record is not None:
-        rec["X"] = ch.record["X"]
-        rec["Y"] = ch.record["Y"]
-        rec["Z"] = ch.record["Z"]
-    else:
-        rec.x = ch.xyz[:, 0]
-        rec.y = ch.xyz[:, 1]
-        rec.z = ch.xyz[:, 2]
-    if ch.record is not None:
-        in_dims = set(ch.record.point_format.dimension_names)
-        for name in rec.point_format.dimension_names:
-            if name in in_dims and name not in skip:
-                rec[name] = ch.record[name]
-        if "scan_angle_rank" in in_dims and "scan_angle" in rec.point_format.dimension_names:
-            rec["scan_angle"] = np.round(np.asarray(ch.record["scan_angle_rank"]) / 0.006).astype(
-                np.int16
-            )
-    else:
-        if ch.rgb is not None and "red" in rec.point_format.dimension_names:
-            rec["red"], rec["green"], rec["blue"] = ch.rgb[:, 0], ch.rgb[:, 1], ch.rgb[:, 2]
-        if ch.intensity is not None:
-            rec["intensity"] = ch.intensity

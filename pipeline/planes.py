@@ -29,9 +29,17 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.classes import CLASSES
 from pipeline.config import PlanesConfig
+from pipeline.engine.store import TileStore
 from pipeline.errors import JobError
 from pipeline.io.atomic import write_bytes
+from pipeline.io.ply import fan_triangles, write_mesh_ply
+from pipeline.outputs import read_patches
+from pipeline.report.drawing import id_colours, write_convergence_png
+from workers.igmm import igmm, tls_planes
+from workers.pcm import PcmParams, pcm
+from workers.ransac_planes import plane_outlines
 
 __all__ = [
     "cluster_patches",
@@ -63,9 +71,6 @@ def cluster_patches(
 ) -> dict[str, np.ndarray | dict[str, Any]]:
     """Cluster the job's patches into planes; returns the ``planes/`` arrays and a
     summary (``"summary"``)."""
-    from workers.igmm import igmm, tls_planes
-    from workers.ransac_planes import plane_outlines
-
     ids = np.asarray(patches["id"], dtype=np.int64)
     P = int(ids.size)
     u, c = np.unique(ids, return_counts=True)
@@ -87,8 +92,6 @@ def cluster_patches(
     if P == 0:
         lab = np.zeros(0, np.int64)
     elif cfg.method == "pcm":
-        from workers.pcm import PcmParams, pcm
-
         pr = pcm(x, patches["normal"], PcmParams(eta=cfg.pcm_eta, max_k=cfg.pcm_max_k), rng=seed)
         lab = pr.labels.astype(np.int64)
         trace["costs"] = np.asarray(pr.costs, dtype=np.float64)
@@ -163,44 +166,28 @@ def cluster_patches(
 
 def planes_task(store_path: str, cfg_dict: dict[str, Any], seed: int) -> dict[str, Any]:
     """The Dask task: read ``patches/``, cluster, write ``planes/``; returns the summary."""
-    import zarr
-
-    from pipeline.engine.store import TileStore
-    from pipeline.outputs import read_patches
-
     store = TileStore.open(store_path, mode="r")
     patches = read_patches(store)
     if patches is None:
         raise JobError(f"{store_path}: no patches/ to cluster; the chain needs the ransac stage")
     res = cluster_patches(patches, PlanesConfig.from_dict(cfg_dict), seed=seed)
     summary = res.pop("summary")
-    root = Path(store_path) / "planes"
-    g = zarr.open_group(str(store_path), mode="r+")
-    if root.exists():
-        import shutil
-
-        shutil.rmtree(root)
+    store.remove_group("planes")
     for name, a in res.items():
         arr = np.asarray(a)
-        g.create_array(
+        store.write_array(
             f"planes/{name}",
-            shape=arr.shape,
-            dtype=arr.dtype,
+            arr,
             chunks=(max(1, min(arr.shape[0], 1 << 18)), *arr.shape[1:]) if arr.ndim else (),
-            overwrite=True,
-        )[...] = arr
+        )
     assert isinstance(summary, dict)
-    zarr.open_group(str(root), mode="r+").attrs.update(
-        {"summary": json.loads(json.dumps(summary))}
-    )
+    store.update_group_attrs("planes", {"summary": json.loads(json.dumps(summary))})
     return summary
 
 
-def read_planes(store: Any) -> dict[str, np.ndarray] | None:
+def read_planes(store: TileStore) -> dict[str, np.ndarray] | None:
     """The job's planes (the ``planes/`` arrays of the store), or None."""
-    from pipeline.outputs import read_group
-
-    return read_group(store, "planes")
+    return store.read_group("planes")
 
 
 def planes_summary(planes: dict[str, np.ndarray], summary: dict[str, Any]) -> dict[str, Any]:
@@ -222,8 +209,6 @@ def write_planes(
     """``planes.json`` (one record per plane), ``planes.ply`` (each plane's outline
     as a triangle fan, coloured by plane) and, for the IGMM, ``planes_convergence.png``
     (log-likelihood and clusters per sweep) in ``out_dir``."""
-    from pipeline.classes import CLASSES
-
     K = int(planes["id"].size)
     hptr = np.r_[0, np.cumsum(planes["hull_count"])].astype(np.int64)
     members = planes["patch_plane"]
@@ -281,70 +266,8 @@ def write_planes(
     return out
 
 
-def write_convergence_png(
-    path: Path, loglik: np.ndarray, clusters: np.ndarray, *, burn_in: int, map_sweep: int
-) -> None:
-    """The sampler's convergence figure: log-likelihood and clusters per Gibbs sweep
-    (two panels; the burn-in shaded, the maximum a-posteriori sweep marked)."""
-    import cv2
-
-    from pipeline.report.evaluate import _put
-
-    W, H, L, R, T, G = 900, 560, 90, 20, 40, 50  # size, margins, gap between the panels
-    img = np.full((H, W, 3), 255, np.uint8)
-    S = len(loglik)
-    ph = (H - T - G - 40) // 2
-    _put(
-        img,
-        f"IGMM convergence ({S} sweeps, MAP sample at sweep {map_sweep})",
-        L,
-        8,
-        0.6,
-        (0, 0, 0),
-    )
-    for row, (vals, name) in enumerate(((loglik, "log-likelihood"), (clusters, "clusters"))):
-        y0 = T + row * (ph + G)
-        x0, x1 = L, W - R
-        v = np.asarray(vals, dtype=np.float64)
-        ok = np.isfinite(v)
-        lo, hi = (float(v[ok].min()), float(v[ok].max())) if ok.any() else (0.0, 1.0)
-        if hi <= lo:
-            lo, hi = lo - 1.0, hi + 1.0
-        if S > 1 and burn_in > 0:
-            bx = x0 + int((x1 - x0) * min(burn_in, S - 1) / (S - 1))
-            img[y0 : y0 + ph, x0:bx] = (235, 235, 235)
-        cv2.rectangle(img, (x0, y0), (x1, y0 + ph), (0, 0, 0), 1)
-        xs = x0 + (x1 - x0) * np.arange(S) / max(S - 1, 1)
-        ys = y0 + ph - (ph - 4) * (v - lo) / (hi - lo) - 2
-        pts = np.c_[xs, np.where(ok, ys, y0 + ph)].astype(np.int32)
-        cv2.polylines(img, [pts[ok]], False, (180, 80, 20), 2, cv2.LINE_AA)
-        if 0 <= map_sweep < S:
-            mx = int(xs[map_sweep])
-            cv2.line(img, (mx, y0), (mx, y0 + ph), (40, 40, 220), 1, cv2.LINE_AA)
-        _put(img, name, x0 + 6, y0 + 4, 0.5, (0, 0, 0))
-        _put(img, f"{hi:.4g}", 4, y0, 0.4, (0, 0, 0))
-        _put(img, f"{lo:.4g}", 4, y0 + ph - 12, 0.4, (0, 0, 0))
-    _put(img, "sweep", W // 2 - 20, H - 24, 0.5, (0, 0, 0))
-    _put(img, "0", L, H - 40, 0.4, (0, 0, 0))
-    _put(img, str(max(S - 1, 0)), W - R - 24, H - 40, 0.4, (0, 0, 0))
-    encoded, buf = cv2.imencode(".png", img)
-    if not encoded:
-        raise JobError(f"{path}: could not encode the convergence figure")
-    write_bytes(path, buf.tobytes())  # NAME.part, fsync, rename
-
-
 def _write_ply(path: Path, hull: np.ndarray, hull_count: np.ndarray) -> None:
     """Each outline a triangle fan from its first vertex, one colour per plane."""
-    from pipeline.outputs import write_mesh_ply
-    from pipeline.report.observe import id_colours
-
     K = int(hull_count.size)
-    hptr = np.r_[0, np.cumsum(hull_count)].astype(np.int64)
     col = id_colours(np.repeat(np.arange(K), hull_count)) if K else np.zeros((0, 3), np.uint8)
-    faces = [
-        np.c_[np.full(b - a - 2, a), np.arange(a + 1, b - 1), np.arange(a + 2, b)]
-        for a, b in zip(hptr[:-1].tolist(), hptr[1:].tolist(), strict=True)
-        if b - a >= 3
-    ]
-    f = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
-    write_mesh_ply(path, hull, col, f, "urbanmodel planes (thesis ch. 6)")
+    write_mesh_ply(path, hull, col, fan_triangles(hull_count), "urbanmodel planes (thesis ch. 6)")

@@ -1,4 +1,4 @@
-"""The zarr (v3) layout of a job: ``tiles.zarr``.
+"""The zarr (v3) layout of a job: ``tiles.zarr``; the one module that opens zarr.
 
 ::
 
@@ -18,6 +18,10 @@
                                     points, halo_points; arrays: per-point results
                                     (length = the block's own points) and per-division
                                     results (length = the block's divisions)
+      divisions/, supervoxels/,     job-wide tables the driver gathers from the blocks
+      patches/, planes/, rasters/   after the graph (``pipeline.outputs``,
+                                    ``pipeline.planes``): :meth:`TileStore.write_array`,
+                                    :meth:`TileStore.read_group`, ...
 
 Point arrays are sharded so that a block read decodes only the inner chunks it
 needs; they are written once, by the ingest, in whole shards. A block's results
@@ -30,7 +34,7 @@ import asyncio
 import json
 import os
 import shutil
-from collections.abc import Container, Iterable, Iterator, Sequence
+from collections.abc import Container, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple, cast
@@ -537,6 +541,11 @@ class TileStore:
             )
             yield PointBlock(b, lo, hi, res, pts)
 
+    def block_array_info(self, block: int, name: str) -> tuple[tuple[int, ...], np.dtype]:
+        """The shape and dtype of a block's array, from its metadata (no data read)."""
+        a = self._arr(f"{block_key(block)}/{name}")
+        return tuple(a.shape), a.dtype
+
     def block_arrays(self, block: int) -> list[str]:
         g = self.group[block_key(block)]
         return sorted(g.array_keys())  # type: ignore[union-attr]
@@ -546,3 +555,80 @@ class TileStore:
         if root.exists():
             shutil.rmtree(root)
         self.group.create_group("blocks", overwrite=True)
+
+    # ------------------------------------------------------- job-wide arrays
+    # The groups the driver writes after the graph (``divisions/``, ``supervoxels/``,
+    # ``patches/``, ``planes/``, ``rasters/``): plain arrays with zarr's default
+    # codecs, each replaced whole.
+    def has_group(self, name: str) -> bool:
+        """Whether the store holds the group ``name`` (e.g. ``supervoxels``)."""
+        return (self.path / name / "zarr.json").is_file()
+
+    def group_arrays(self, name: str) -> list[str] | None:
+        """The array names of the group ``name``, or None when there is no such group."""
+        if not self.has_group(name):
+            return None
+        g = zarr.open_group(str(self.path / name), mode="r")
+        return list(g.array_keys())
+
+    def read_group(
+        self, name: str, names: Sequence[str] | None = None
+    ) -> dict[str, np.ndarray] | None:
+        """The arrays of the group ``name`` (``patches``, ``planes``, ``supervoxels``),
+        all of them or ``names``; None when there is no such group.
+
+        Raises
+        ------
+        KeyError
+            When one of ``names`` is not in the group.
+        """
+        if not self.has_group(name):
+            return None
+        g = zarr.open_group(str(self.path / name), mode="r")
+        keys = list(g.array_keys()) if names is None else list(names)
+        return {k: np.asarray(g[k][...]) for k in keys}  # type: ignore[index]
+
+    def read_array(self, key: str) -> tuple[np.ndarray, dict[str, Any]] | None:
+        """The array ``key`` (e.g. ``rasters/dtm``) and its attributes, or None when
+        the store has none."""
+        if not (self.path / key / "zarr.json").is_file():
+            return None
+        a: Any = zarr.open_array(str(self.path / key), mode="r")
+        attrs: dict[str, Any] = dict(a.attrs)
+        return np.asarray(a[...]), attrs
+
+    def create_array(
+        self, key: str, *, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...]
+    ) -> zarr.Array:
+        """A new array ``key`` (one of that key is replaced), to be filled by the
+        caller in parts (``arr[lo:hi] = rows``); its parent groups are created."""
+        g = zarr.open_group(str(self.path), mode="r+")
+        return g.create_array(key, shape=shape, dtype=dtype, chunks=chunks, overwrite=True)
+
+    def write_array(
+        self,
+        key: str,
+        data: np.ndarray,
+        *,
+        chunks: tuple[int, ...],
+        dtype: Any = None,
+        attrs: Mapping[str, Any] | None = None,
+    ) -> None:
+        """Write ``data`` as the array ``key`` (replacing one of that key; of
+        ``dtype``, default the data's), then its attributes."""
+        a = self.create_array(
+            key, shape=data.shape, dtype=data.dtype if dtype is None else dtype, chunks=chunks
+        )
+        a[...] = data
+        if attrs is not None:
+            a.attrs.update(dict(attrs))
+
+    def update_group_attrs(self, name: str, attrs: Mapping[str, Any]) -> None:
+        """Add ``attrs`` to the attributes of the group ``name``."""
+        zarr.open_group(str(self.path / name), mode="r+").attrs.update(dict(attrs))
+
+    def remove_group(self, name: str) -> None:
+        """Delete the group ``name`` and everything in it (nothing when it is absent)."""
+        root = self.path / name
+        if root.exists():
+            shutil.rmtree(root)

@@ -31,15 +31,21 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.classes import CLASSES, code_to_index
+from pipeline.classes import CLASSES, code_colours, code_to_index
 from pipeline.config import JobConfig
-from pipeline.engine.graph import GraphResult
+from pipeline.engine.graph import GraphResult, model_path
 from pipeline.engine.store import TileStore
 from pipeline.errors import StoreError
 from pipeline.io.atomic import atomic_path
+from pipeline.io.ply import rectangle_triangles
+from pipeline.model.classifier import load_model
+from pipeline.outputs import read_patches, read_raster
+from pipeline.planes import read_planes
+from pipeline.report.drawing import height_colours, id_colours
 from pipeline.report.recording import Recording
+from workers.surface_models import hillshade
 
-__all__ = ["sample_store", "write_job_recording"]
+__all__ = ["sample_store", "supervoxel_region", "write_job_recording"]
 
 
 def sample_store(
@@ -115,38 +121,21 @@ def sample_store(
     return res
 
 
-def _height_colours(z: np.ndarray) -> np.ndarray:
-    if z.size == 0:
-        return np.zeros((0, 3), dtype=np.uint8)
-    lo, hi = np.percentile(z, [2, 98])
-    t = np.clip((z - lo) / max(hi - lo, 1e-9), 0, 1)
-    return np.stack([255 * t, 80 + 120 * (1 - np.abs(2 * t - 1)), 255 * (1 - t)], axis=1).astype(
-        np.uint8
-    )
-
-
-def id_colours(ids: np.ndarray) -> np.ndarray:
-    """A stable, well-spread colour per integer id (uint8 RGB)."""
-    h = (np.asarray(ids, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)
-    rgb = np.stack([(h >> np.uint64(s)) & np.uint64(0xFF) for s in (0, 8, 16)], axis=1)
-    return (60 + (rgb.astype(np.int64) * 195) // 255).astype(np.uint8)
-
-
 def supervoxel_region(
     store: TileStore, region: tuple[float, ...], budget: int
 ) -> dict[str, np.ndarray] | None:
     """The super-voxels shown (seeds in ``region``, at most ``budget``) and their points."""
-    import zarr
-
-    g: Any = zarr.open_group(str(store.path), mode="r")
-    if budget <= 0 or "supervoxels" not in g or "seed" not in g["supervoxels"]:
+    arrays = store.group_arrays("supervoxels")
+    if budget <= 0 or arrays is None or "seed" not in arrays:
         return None
-    t: Any = g["supervoxels"]
-    seed = np.asarray(t["seed"][...]).reshape(-1, 3)
+    t = store.read_group("supervoxels", ("seed",))
+    assert t is not None  # the group exists: it has arrays
+    seed = t["seed"].reshape(-1, 3)
     if seed.shape[0] == 0:
         return None
-    ids = np.asarray(t["id"][...])
-    radius = np.asarray(t["radius"][...])
+    t = store.read_group("supervoxels", ("id", "radius"))
+    assert t is not None
+    ids, radius = t["id"], t["radius"]
     if region:
         x0, y0, x1, y1 = region
         inside = (seed[:, 0] >= x0) & (seed[:, 0] <= x1) & (seed[:, 1] >= y0) & (seed[:, 1] <= y1)
@@ -191,9 +180,6 @@ def supervoxel_region(
 def _log_patches(rec: Recording, pt: dict[str, np.ndarray], budget: int, seed: int) -> int:
     """The plane patches' rectangles as one mesh coloured by class (at most ``budget``,
     a uniform sample with the job seed)."""
-    from pipeline.classes import code_colours
-    from pipeline.outputs import rectangle_triangles
-
     keep = _patch_sample(int(pt["id"].size), budget, seed)
     v = pt["rectangle"][keep].reshape(-1, 3)
     col = np.repeat(code_colours(pt["class"][keep]), 4, axis=0)
@@ -214,8 +200,6 @@ def _log_planes(
 ) -> dict[str, int]:
     """The patches coloured by their plane (grey: no plane) and the IGMM's convergence
     (log-likelihood and clusters per sweep)."""
-    from pipeline.outputs import rectangle_triangles
-
     keep = _patch_sample(int(pt["id"].size), budget, seed)
     plane = pl["patch_plane"][keep]
     col = np.where((plane >= 0)[:, None], id_colours(np.maximum(plane, 0) + 1), 110)
@@ -265,7 +249,7 @@ def write_job_recording(
         rec.set_origin(np.floor(mins))
         rec.log_classes(CLASSES)
         rgb = sample.get("rgb")
-        colours = rgb if rgb is not None and len(rgb) == len(xyz) else _height_colours(xyz[:, 2])
+        colours = rgb if rgb is not None and len(rgb) == len(xyz) else height_colours(xyz[:, 2])
         logged["points"] = rec.log_points("world/points", xyz, rgb=colours)
         if "label" in sample:
             idx = code_to_index(np.clip(sample["label"], 0, 255)).astype(np.int64)
@@ -277,9 +261,6 @@ def write_job_recording(
             pidx = code_to_index(pc).astype(np.int64)
             logged["predicted"] = rec.log_points("world/predicted", xyz, class_ids=pidx)
             if "result:label" in sample:
-                from pipeline.engine.graph import model_path
-                from pipeline.model.classifier import load_model
-
                 cmap = load_model(model_path(config, store.fields)).class_map
                 truth = cmap.index_of(sample["label"]).astype(np.int64)
                 pred = sample["result:label"].astype(np.int64)
@@ -318,19 +299,12 @@ def write_job_recording(
                 rgb=id_colours(reg["member_sv"]),
             )
         if "ransac" in gres.stages:
-            from pipeline.outputs import read_patches
-
             pt = read_patches(store)
             if pt is not None and pt["id"].size:
                 logged["patches"] = _log_patches(rec, pt, rc.patch_budget, config.seed)
-                from pipeline.planes import read_planes
-
                 pl = read_planes(store)
                 if pl is not None and pl["patch_id"].size == pt["id"].size:
                     logged.update(_log_planes(rec, pt, pl, rc.patch_budget, config.seed))
-        from pipeline.outputs import read_raster
-        from workers.surface_models import hillshade
-
         for name in ("dtm", "dsm"):
             r = read_raster(store, name)
             if r is not None:

@@ -1,15 +1,36 @@
-"""points.laz assembly: per-point results land on their input points, in input order."""
+"""The job's outputs assembled from the store (pipeline/outputs.py): points.laz (per-point
+results land on their input points, in input order), the merged tables, rasters,
+summaries and patches, streamed block by block."""
+
+import json
+import tracemalloc
+from types import SimpleNamespace
 
 import laspy
 import numpy as np
 import pytest
 from conftest import write_las
 
+import pipeline.job as job_mod
+import pipeline.outputs as outputs
 from pipeline.config import JobConfig
+from pipeline.engine.graph import GraphResult, model_path
 from pipeline.engine.ingest import ingest, open_sources
 from pipeline.engine.stages import Stage
-from pipeline.job import run_job
-from pipeline.outputs import write_points
+from pipeline.engine.store import TileStore
+from pipeline.job import evaluate_job, run_job
+from pipeline.model.classifier import load_model
+from pipeline.model.classmaps import load_class_map
+from pipeline.outputs import (
+    read_raster,
+    supervoxel_summary,
+    write_patches,
+    write_points,
+    write_surface_models,
+)
+from pipeline.report.evaluate import StreamingEvaluation, evaluation
+from pipeline.report.observe import sample_store, write_job_recording
+from workers.surface_models import fill_holes, surface_rasters
 
 
 def test_results_follow_their_points_across_windows_and_sources(tmp_path, rng):
@@ -56,89 +77,6 @@ def test_results_follow_their_points_across_windows_and_sources(tmp_path, rng):
     assert not (tmp_path / "points.laz.part").exists()
 
 
-# ---------------------------------------------------------------- CRS, extra bytes
-def _las(path, xyz, *, version="1.4", fmt=7, crs=None, evlr_wkt=None, extra=None, rgb=None):
-    import laspy
-    import pyproj
-    from laspy.vlrs.known import WktCoordinateSystemVlr
-
-    hdr = laspy.LasHeader(point_format=fmt, version=version)
-    hdr.scales = np.full(3, 0.001)
-    hdr.offsets = np.floor(xyz.min(axis=0))
-    if crs is not None:
-        hdr.add_crs(pyproj.CRS.from_epsg(crs))
-    if extra is not None:
-        hdr.add_extra_dims([extra[0]])
-    las = laspy.LasData(hdr)
-    las.x, las.y, las.z = xyz.T
-    if rgb is not None:
-        las.red, las.green, las.blue = rgb.T
-    if extra is not None:
-        las[extra[0].name] = extra[1]
-    if evlr_wkt is not None:
-        from laspy.vlrs.vlrlist import VLRList
-
-        las.evlrs = VLRList([WktCoordinateSystemVlr(pyproj.CRS.from_epsg(evlr_wkt).to_wkt())])
-    las.write(str(path))
-    return path
-
-
-def _run(tmp_path, paths, client):
-    cfg = JobConfig().replace(**{"grid.divisions": 8, "graph.progress": False})
-    return run_job(paths, tmp_path / "out", cfg, client=client, log=lambda m: None)
-
-
-def test_geotiff_only_crs_becomes_wkt_and_evlr_wkt_is_kept(tmp_path, rng, dask_client):
-    import pyproj
-
-    xyz = np.round(rng.uniform(0, 10, (300, 3)) + [500_000, 4_000_000, 0], 3)
-    p = _las(tmp_path / "gt.las", xyz, version="1.2", fmt=3, crs=32633)
-    _run(tmp_path, [p], dask_client)
-    out = laspy.read(tmp_path / "out" / "points.laz")
-    assert out.header.global_encoding.wkt
-    assert out.header.parse_crs() == pyproj.CRS.from_epsg(32633)
-    assert not any(v.record_id in (34735, 34736, 34737) for v in out.header.vlrs)
-    q = _las(tmp_path / "ev.las", xyz, evlr_wkt=32632)
-    _run(tmp_path / "b", [q], dask_client)
-    out = laspy.read(tmp_path / "b" / "out" / "points.laz")
-    assert out.header.parse_crs() == pyproj.CRS.from_epsg(32632)
-
-
-def test_inputs_with_and_without_crs_are_refused(tmp_path, rng):
-    from pipeline.errors import InputError
-
-    xyz = np.round(rng.uniform(0, 10, (50, 3)), 3)
-    a = _las(tmp_path / "a.las", xyz, crs=32633)
-    b = _las(tmp_path / "b.las", xyz)
-    c = _las(tmp_path / "c.las", xyz, crs=32632)
-    cfg = JobConfig()
-    with pytest.raises(
-        InputError, match=r"a.las \('WGS 84 / UTM zone 33N'\) and b.las \(no CRS\)"
-    ):
-        open_sources([a, b], cfg)
-    with pytest.raises(InputError, match="carry different CRSs"):
-        open_sources([a, c], cfg)
-    assert len(open_sources([a, a], cfg)) == 2
-
-
-def test_scaled_extra_bytes_and_mixed_colour_survive(tmp_path, rng, dask_client):
-    xyz = np.round(rng.uniform(0, 10, (400, 3)), 3)
-    rng_m = np.round(rng.uniform(1, 50, 400), 2)
-    p = _las(
-        tmp_path / "x.las",
-        xyz,
-        extra=(laspy.ExtraBytesParams("range_m", "int32", scales=[0.01], offsets=[0.0]), rng_m),
-        rgb=rng.integers(0, 65535, (400, 3)),
-    )
-    q = _las(tmp_path / "y.las", xyz + 20, fmt=6)  # no colour
-    _run(tmp_path, [p, q], dask_client)
-    out = laspy.read(tmp_path / "out" / "points.laz")
-    assert out.header.point_format.id == 7  # some input has colour: keep it
-    np.testing.assert_allclose(np.asarray(out["range_m"])[:400], rng_m, atol=1e-9)
-    np.testing.assert_array_equal(np.asarray(out.red)[:400], laspy.read(p).red)
-    assert np.all(np.asarray(out.red)[400:] == 0)
-
-
 # ---------------------------------------------------------------- driver memory
 # The driver streams the per-point data block by block after the graph (issue 16,
 # "Driver memory"): nothing in the output phase may read or build an array over
@@ -160,8 +98,6 @@ def _whole_purity(sv, lab):
 def fake_store(tmp_path_factory):
     """A store of 240 k labelled points in 100 blocks with fake per-point block results
     (classification codes, class indices, super-voxel ids), and its whole arrays."""
-    import zarr
-
     tmp = tmp_path_factory.mktemp("fake_store")
     rng = np.random.default_rng(7)
     n = 240_000
@@ -186,9 +122,8 @@ def fake_store(tmp_path_factory):
         )
         sv_rows.append(np.unique(sv[sv >= 0]))
     ids = np.unique(np.concatenate(sv_rows))
-    g = zarr.open_group(str(store.path), mode="r+")
     for name, a in (("id", ids), ("radius", np.ones(ids.size)), ("count", np.ones(ids.size))):
-        g.create_array(f"supervoxels/{name}", shape=a.shape, dtype=a.dtype)[...] = a
+        store.write_array(f"supervoxels/{name}", a, chunks=a.shape)
     whole = {
         "xyz": store.read_range("xyz", 0, store.n_points),
         "truth": store.read_range("label", 0, store.n_points),
@@ -200,13 +135,6 @@ def fake_store(tmp_path_factory):
 
 
 def test_streamed_outputs_equal_the_whole_array_computation(fake_store):
-    from pipeline.job import evaluate_job
-    from pipeline.model.classmaps import load_class_map
-    from pipeline.outputs import read_raster, supervoxel_summary, write_surface_models
-    from pipeline.report.evaluate import StreamingEvaluation, evaluation
-    from pipeline.report.observe import sample_store
-    from workers.surface_models import fill_holes, surface_rasters
-
     store, whole, tmp = fake_store
     out = tmp / "out_equal"
     out.mkdir()
@@ -257,8 +185,6 @@ def test_streamed_outputs_equal_the_whole_array_computation(fake_store):
 
 def test_the_sample_is_uniform_over_blocks(fake_store):
     """Each point's chance of being drawn is budget / n, whatever its block."""
-    from pipeline.report.observe import sample_store
-
     store, _, _ = fake_store
     n, budget, runs = store.n_points, 12_000, 10
     hits = np.zeros(n)
@@ -276,13 +202,6 @@ def test_the_sample_is_uniform_over_blocks(fake_store):
 def test_output_phase_memory_is_bounded_by_a_block_not_the_scan(fake_store):
     """tracemalloc peak of each output function against the largest block: the whole
     scan's coordinates alone (N x 24 bytes, 5.8 MB) would break the bound."""
-    import tracemalloc
-
-    from pipeline.engine.graph import GraphResult
-    from pipeline.job import evaluate_job
-    from pipeline.outputs import supervoxel_summary, write_surface_models
-    from pipeline.report.observe import write_job_recording
-
     store, _, tmp = fake_store
     out = tmp / "out_memory"
     out.mkdir()
@@ -321,14 +240,6 @@ def test_a_job_reads_no_whole_scan_array_after_its_graph(tmp_path, dask_client, 
     """After the graph, every read of per-point data is at most one block long, and
     ``point_results`` (every block's output concatenated) is never called; the
     report's metrics and rasters are those of the whole arrays."""
-    import pipeline.job as job_mod
-    from pipeline.engine.graph import model_path
-    from pipeline.engine.store import TileStore
-    from pipeline.model.classifier import load_model
-    from pipeline.outputs import read_raster
-    from pipeline.report.evaluate import evaluation
-    from workers.surface_models import fill_holes, surface_rasters
-
     n = 6000
     xyz = np.round(np.c_[rng.uniform(0, 30, (n, 2)), rng.uniform(0, 8, n)], 3)
     xyz[: n // 3, 2] = rng.normal(0, 0.02, n // 3)  # some ground
@@ -398,18 +309,12 @@ def test_a_job_reads_no_whole_scan_array_after_its_graph(tmp_path, dask_client, 
 
 
 def json_round_trip(d):
-    import json
-
     return json.loads(json.dumps(d))
 
 
 def test_patches_json_written_in_chunks_is_the_one_document(tmp_path, rng):
     """``patches.json`` encoded a chunk of patches at a time has the bytes of one
     ``json.dumps`` of every record (the encoding before it was chunked)."""
-    import json
-
-    from pipeline.outputs import write_patches
-
     n = 11
     hull_count = rng.integers(3, 7, n)
     patches = {
@@ -451,10 +356,6 @@ def test_merged_tables_are_streamed_in_whole_chunks_and_equal_the_concatenation(
     tmp_path, monkeypatch, chunk
 ):
     """merge_tables holds one block's table and one chunk, not a job-wide table."""
-    from types import SimpleNamespace
-
-    import pipeline.outputs as outputs
-
     rng = np.random.default_rng(5)
     p = write_las(tmp_path / "s.las", rng.uniform(0, 40, (3000, 3)))
     cfg = JobConfig().replace(**{"grid.divisions": 8, "grid.block": 2})
@@ -475,9 +376,9 @@ def test_merged_tables_are_streamed_in_whole_chunks_and_equal_the_concatenation(
     stage = SimpleNamespace(table_outputs=tuple(want))
     rows = outputs.merge_tables(store, [stage], blocks)
     assert rows == {"supervoxels": sum(a.shape[0] for a in want["sv_id"])}
-    got = outputs.read_group(store, "supervoxels")
+    got = store.read_group("supervoxels")
     np.testing.assert_array_equal(got["id"], np.concatenate(want["sv_id"]))
     np.testing.assert_array_equal(got["normal"], np.concatenate(want["sv_normal"]))
     np.testing.assert_array_equal(
-        outputs.read_group(store, "patches")["hull"], np.concatenate(want["patch_hull"])
+        store.read_group("patches")["hull"], np.concatenate(want["patch_hull"])
     )

@@ -1,14 +1,13 @@
+"""Scores of a classification against ground truth (pipeline/report/evaluate.py)."""
+
 import json
 
-import cv2
 import numpy as np
 import pytest
 
 from pipeline.errors import InputError
 from pipeline.model.classmaps import OAKLAND5, THESIS, ClassMap
-from pipeline.report.evaluate import colour_ramp, evaluation, write_confusion_png
-
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+from pipeline.report.evaluate import StreamingEvaluation, evaluation, plane_evaluation
 
 # ------------------------------------------------------------------ evaluation
 
@@ -72,83 +71,15 @@ def test_evaluation_empty_and_errors():
         evaluation(np.array([5]), np.array([0.0]), THESIS)
 
 
-# ------------------------------------------------------------------ figure
-
-
-def _read(path):
-    data = path.read_bytes()
-    assert data[:8] == PNG_MAGIC
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    assert img is not None and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
-    return data, img
-
-
-def test_png_is_written_valid_and_deterministic(tmp_path):
-    conf = np.array([[50, 3, 0], [7, 20, 1], [0, 0, 9]])
-    names = ["vegetation", "pole/trunk", "ground"]
-    kw = {"title": "test", "overall_accuracy": 0.875, "miou": 0.5}
-    img = write_confusion_png(tmp_path / "a.png", conf, names, **kw)
-    img2 = write_confusion_png(tmp_path / "sub" / "b.png", conf, names, **kw)
-    data, back = _read(tmp_path / "a.png")
-    assert (back == img).all() and (img2 == img).all()
-    assert data == (tmp_path / "sub" / "b.png").read_bytes()
-    h, w = img.shape[:2]
-    assert 200 <= h <= 800 and 300 <= w <= 1000
-    # other inputs, other pixels
-    other = write_confusion_png(tmp_path / "c.png", conf.T.copy(), names, **kw)
-    assert other.shape != img.shape or (other != img).any()
-
-
-@pytest.mark.parametrize("n", [1, 2, 5, 12, 20])
-def test_png_size_grows_sensibly_with_the_class_count(tmp_path, n):
-    rng = np.random.default_rng(n)
-    conf = rng.integers(0, 1000, (n, n)) + np.diag(rng.integers(0, 10**6, n))
-    names = [f"class-{k}" for k in range(n)]
-    img = write_confusion_png(tmp_path / "m.png", conf, names, title=f"{n} classes")
-    _, back = _read(tmp_path / "m.png")
-    assert back.shape == img.shape
-    h, w = img.shape[:2]
-    assert 150 <= h <= 2200 and 300 <= w <= 2600
-    # cells: roughly as many distinct fill colours as there are distinct row shares
-    packed = img.astype(np.int32) @ np.array([1, 256, 65536], np.int32)
-    assert len(np.unique(packed)) > 10
-
-
-def test_png_with_a_zero_support_row_and_odd_names(tmp_path):
-    conf = np.array([[10, 2, 0], [0, 0, 0], [1, 0, 5]])  # class 1: no support, never predicted
-    names = ["a", "vég\tétation with a very long name indeed, longer than 32", "c"]
-    img = write_confusion_png(tmp_path / "z.png", conf, names)
-    _, back = _read(tmp_path / "z.png")
-    assert (back == img).all()
-    empty = np.array([232, 232, 232], np.uint8)
-    assert (img.reshape(-1, 3) == empty).all(axis=1).sum() > 500  # the grey row is drawn
-    img0 = write_confusion_png(tmp_path / "e.png", np.zeros((2, 2), np.int64), ["x", "y"])
-    assert img0.shape[0] > 100
-
-
-def test_png_errors(tmp_path):
-    p = tmp_path / "x.png"
-    with pytest.raises(InputError, match=r"write_confusion_png: confusion must be a square"):
-        write_confusion_png(p, np.zeros((2, 3), int), ["a", "b"])
-    with pytest.raises(InputError, match="class_names has 1 names"):
-        write_confusion_png(p, np.eye(2, dtype=int), ["a"])
-    with pytest.raises(InputError, match=r"overall_accuracy = 1.5 is out of range; valid: 0..1"):
-        write_confusion_png(p, np.eye(2, dtype=int), ["a", "b"], overall_accuracy=1.5)
-    with pytest.raises(InputError, match="miou = 'x' must be a number"):
-        write_confusion_png(p, np.eye(2, dtype=int), ["a", "b"], miou="x")  # type: ignore[arg-type]
-    with pytest.raises(InputError, match="65 classes is too many"):
-        write_confusion_png(p, np.eye(65, dtype=int), [str(k) for k in range(65)])
-    (tmp_path / "file").write_text("")
-    with pytest.raises(InputError, match="cannot write"):
-        write_confusion_png(tmp_path / "file" / "x.png", np.eye(2, dtype=int), ["a", "b"])
-    assert not p.exists()
-
-
-def test_colour_ramp_is_monotone_in_lightness():
-    ramp = colour_ramp()
-    assert ramp.shape == (256, 3) and ramp.dtype == np.uint8
-    lab = cv2.cvtColor(ramp[None, :, :], cv2.COLOR_BGR2Lab)[0].astype(float)
-    lightness = lab[:, 0] * 100 / 255
-    assert lightness[0] > 90 and lightness[-1] < 35
-    assert (np.diff(lightness) <= 0.5).all()  # falls steadily (8-bit rounding aside)
-    assert lightness[0] - lightness[-1] > 55
+def test_streaming_equals_one_part_and_plane_scores():
+    rng = np.random.default_rng(3)
+    truth = rng.choice(np.array([2, 5, 6, 11, 64, 1]), 500)
+    pred = rng.integers(-1, 5, 500)
+    acc = StreamingEvaluation(THESIS)
+    for lo, hi in ((0, 0), (0, 123), (123, 500)):
+        acc.add(truth[lo:hi], pred[lo:hi])
+    assert acc.result() == evaluation(truth, pred, THESIS)
+    # two true planes of 3 patches, found as one plane; a patch left out
+    ev = plane_evaluation(np.array([0, 0, 0, 0, 0, -1]), np.array([4, 4, 4, 7, 7, 7]))
+    assert ev["true_planes"] == 2 and ev["planes"] == 1 and ev["plane_count_ratio"] == 0.5
+    assert ev["patches"] == 6 and ev["patches_with_true_plane"] == 6 and ev["ari"] < 1
