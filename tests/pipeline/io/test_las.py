@@ -77,6 +77,7 @@ def test_scaled_extra_bytes_and_mixed_colour_survive(tmp_path, rng, dask_client)
     p = _las(
         tmp_path / "x.las",
         xyz,
+        fmt=6,
         extra=(laspy.ExtraBytesParams("range_m", "int32", scales=[0.01], offsets=[0.0]), rng_m),
         rgb=rng.integers(0, 65535, (400, 3)),
     )
@@ -95,13 +96,14 @@ def test_header_frame_and_dimension_order(tmp_path, rng):
     p = _las(
         tmp_path / "x.las",
         xyz,
+        fmt=6,
         extra=(laspy.ExtraBytesParams("range_m", "int32", scales=[0.01], offsets=[0.0]),
                np.ones(50)),
     )  # fmt: skip
     (src,) = open_sources([p], JobConfig())
     dims = [("classification", "uint8"), ("patch", "int32"), ("range_m", "int32")]
     hdr = output_header([src], dims=dims, truth=True, crs_wkt=None, mins=[0.0, 0.0, 0.0])
-    assert hdr.version == "1.4" and hdr.point_format.id == 6  # no colour
+    assert str(hdr.version) == "1.4" and hdr.point_format.id == 6  # no colour
     # the input's frame, its extra bytes first, then truth and the results not in the input
     np.testing.assert_array_equal(hdr.scales, laspy.read(p).header.scales)
     np.testing.assert_array_equal(hdr.offsets, laspy.read(p).header.offsets)
