@@ -54,7 +54,8 @@ from pipeline.outputs import (
     write_surface_models,
 )
 from pipeline.planes import planes_summary, planes_task, read_planes, write_planes
-from pipeline.report.evaluate import StreamingEvaluation, write_confusion_png
+from pipeline.report.drawing import write_confusion_png
+from pipeline.report.evaluate import StreamingEvaluation
 from pipeline.report.observe import write_job_recording
 
 # dask_client, worker_environ and WORKER_MALLOC live in .cluster; importable from here too

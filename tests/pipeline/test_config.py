@@ -115,8 +115,11 @@ def job_configs(draw):
 
 
 @given(cfg=job_configs())
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
-                                                                  HealthCheck.filter_too_much])
+@settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 def test_dict_and_toml_round_trip(cfg, tmp_path_factory):
     assert JobConfig.from_dict(cfg.to_dict()) == cfg
     p = tmp_path_factory.mktemp("cfg") / "c.toml"

@@ -82,7 +82,7 @@ def test_defaults_are_valid_and_declared_once():
         ({"scales": "10"}, "[demo] scales = '10'"),
         ({"cell": -1.0}, "valid: absent or a number > 0"),
         ({"name": 3}, "valid: a string"),
-        ({"mode": "bp", "on": False}, '[demo] mode = \'bp\' with on = false'),
+        ({"mode": "bp", "on": False}, "[demo] mode = 'bp' with on = false"),
     ],
 )
 def test_out_of_range_names_section_key_value_and_valid(kw, text_):
