@@ -386,8 +386,8 @@ class RansacConfig(Section):
         doc="thesis: Algorithm 5-1 on the planar classes; hansen: the thesis's comparison, "
         "one plane per fixed voxel over all points whatever their class.",
     )  # fmt: skip
-    params: RansacParams = embed(RansacParams, exclude=("sigma",))  # noqa: RUF009
-    hansen: HansenParams = embed(  # noqa: RUF009
+    params: RansacParams = embed(RansacParams, exclude=("sigma",))
+    hansen: HansenParams = embed(
         HansenParams, exclude=("ransac",), rename={"min_fraction": "voxel_fraction"}
     )
 
@@ -417,8 +417,8 @@ class PlanesConfig(Section):
         3, integer(1, 1_000_000), unit="patches", source="beyond the thesis",
         doc="A cluster of fewer patches is no plane: its patches and points get plane -1.",
     )  # fmt: skip
-    igmm: IgmmParams = embed(IgmmParams, exclude=("model",))  # noqa: RUF009
-    pcm: PcmParams = embed(PcmParams, prefix="pcm_")  # noqa: RUF009
+    igmm: IgmmParams = embed(IgmmParams, exclude=("model",))
+    pcm: PcmParams = embed(PcmParams, prefix="pcm_")
 
     def igmm_params(self) -> IgmmParams:
         """The IGMM's parameters (``method`` picks the model)."""
@@ -456,7 +456,7 @@ class MCRFConfig(Section):
         False, flag(), source="eq 2-3",
         doc="Training: add the mean normalised RGB to the features (needs RGB inputs).",
     )  # fmt: skip
-    params: MCRFParams = embed(MCRFParams, exclude=("model",))  # noqa: RUF009
+    params: MCRFParams = embed(MCRFParams, exclude=("model",))
 
     def inference_params(self, stored: MCRFParams) -> MCRFParams:
         """``stored`` (a model file's parameters) with this section's inference keys over it."""
