@@ -39,7 +39,6 @@ LAZY: dict[tuple[str, str], str] = {
     # an optional dependency: CRS conversions only when an input has a CRS
     ("pipeline.engine.ingest", "pyproj"): "optional (only for inputs with a CRS)",
     ("pipeline.io.las", "pyproj"): "optional (only for inputs with a CRS)",
-    ("pipeline.outputs", "pyproj"): "optional (only for inputs with a CRS)",
 }
 
 
