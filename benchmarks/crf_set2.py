@@ -39,6 +39,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+import workers.crf as W  # noqa: E402
 import workers.mcrf as M  # noqa: E402
 from workers.features import region_features  # noqa: E402
 from workers.neighbours import knn  # noqa: E402
@@ -73,22 +74,22 @@ def majority(sv, y: np.ndarray) -> np.ndarray:
 
 
 def fit(z, y, e, prm, edges=True):
-    return M.fit_crf(z, y, e, M.edge_features(z, e), 2, params=prm, with_edges=edges)[0]
+    return W.fit_crf(z, y, e, W.edge_features(z, e), 2, params=prm, with_edges=edges)[0]
 
 
 def marg(w, z, e, prm):
-    return M.crf_marginals(w, z, e, M.edge_features(z, e), prm)
+    return W.crf_marginals(w, z, e, W.edge_features(z, e), prm)
 
 
-def run_pair(seed: int, prm: M.CRFParams) -> dict[str, tuple[float, float]]:
+def run_pair(seed: int, prm: W.CRFParams) -> dict[str, tuple[float, float]]:
     xtr, ytr = set2(2 * seed)
     xte, yte = set2(2 * seed + 1)
     out: dict[str, tuple[float, float]] = {}
     # points
     ftr, fte = point_features(xtr), point_features(xte)
-    mu, sd = M.fit_standardiser(ftr)
-    ztr, zte = M.standardise(ftr, mu, sd), M.standardise(fte, mu, sd)
-    etr, ete = M.knn_edges(xtr, 4), M.knn_edges(xte, 4)
+    mu, sd = W.fit_standardiser(ftr)
+    ztr, zte = W.standardise(ftr, mu, sd), W.standardise(fte, mu, sd)
+    etr, ete = W.knn_edges(xtr, 4), W.knn_edges(xte, 4)
     t = time.perf_counter()
     w = fit(ztr, ytr, etr, prm)
     out["point CRF"] = (
@@ -105,27 +106,27 @@ def run_pair(seed: int, prm: M.CRFParams) -> dict[str, tuple[float, float]]:
     t = time.perf_counter()
     svtr = supervoxels(xtr, params=SP, rng=seed)
     s_tr = sv_features(xtr, svtr)
-    mu, sd = M.fit_standardiser(s_tr)
-    z = M.standardise(s_tr, mu, sd)
-    e = M.knn_edges(xtr[svtr.seeds], 4)
+    mu, sd = W.fit_standardiser(s_tr)
+    z = W.standardise(s_tr, mu, sd)
+    e = W.knn_edges(xtr[svtr.seeds], 4)
     w = fit(z, majority(svtr, ytr), e, prm)
     t_sv = time.perf_counter() - t
     svte = supervoxels(xte, params=SP, rng=seed)
-    zt = M.standardise(sv_features(xte, svte), mu, sd)
-    et = M.knn_edges(xte[svte.seeds], 4)
+    zt = W.standardise(sv_features(xte, svte), mu, sd)
+    et = W.knn_edges(xte[svte.seeds], 4)
     pr = marg(w, zt, et, prm)
     lab, _ = M.point_labels(pr, svte.indptr, svte.members, xte.shape[0])
     out["super-voxel CRF"] = (float((lab == yte).mean()), t_sv)
     # the local model on top (eq 5-6)
     t = time.perf_counter()
     g = M.local_graph(svtr.seeds, svtr.indptr, svtr.members, 4, np.random.default_rng(seed))
-    mu2, sd2 = M.fit_standardiser(ftr[g.points])
-    lz = M.standardise(ftr[g.points], mu2, sd2)
+    mu2, sd2 = W.fit_standardiser(ftr[g.points])
+    lz = W.standardise(ftr[g.points], mu2, sd2)
     wl = fit(lz, ytr[g.points], g.edges, prm)
     t_l = time.perf_counter() - t
     # inference as the pipeline's default: 8 points drawn, P_l the mean over the 8 + 1
     gt = M.local_graph(svte.seeds, svte.indptr, svte.members, 8, np.random.default_rng(seed))
-    lt = M.standardise(fte[gt.points], mu2, sd2)
+    lt = W.standardise(fte[gt.points], mu2, sd2)
     pl = M.local_term(
         marg(wl, lt, gt.edges, prm), gt.supervoxel, gt.mid, svte.n_supervoxels, "mean"
     )
@@ -145,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--training", choices=["pl", "bp"], default="bp")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    prm = M.CRFParams(training=args.training, bp_iterations=50)
+    prm = W.CRFParams(training=args.training, bp_iterations=50)
     runs = [run_pair(s, prm) for s in range(args.seeds)]
     names = list(runs[0])
     print(f"set II, {args.seeds} train/test pairs, training {args.training!r}")

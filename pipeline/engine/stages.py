@@ -272,9 +272,9 @@ def _mcrf(ctx: BlockContext) -> dict[str, np.ndarray]:
 
 def _mcrf_train(ctx: BlockContext) -> dict[str, np.ndarray]:
     """The classifier's training data of a block (super-voxel and local graphs)."""
-    from pipeline.model.classifier import block_inputs, point_training_arrays, training_arrays
     from pipeline.model.classmaps import ClassMap
     from workers.mcrf import MCRFParams
+    from workers.mcrf_inputs import block_inputs, point_training_arrays, training_arrays
 
     prm = ctx.params["mcrf"]
     cmap = ClassMap.from_dict(prm["class_map_dict"])

@@ -23,8 +23,9 @@ from pipeline.engine.graph import plan_blocks, raise_for_failures, run_graph
 from pipeline.engine.ingest import ingest, open_sources
 from pipeline.engine.outdir import OutputLock, check_out_dir
 from pipeline.errors import InputError
-from pipeline.model.classifier import ClassifierModel, feature_names, fit_model, save_model
+from pipeline.model.classifier import ClassifierModel, fit_model, save_model
 from pipeline.model.classmaps import load_class_map
+from workers.mcrf_inputs import feature_names
 
 __all__ = ["train"]
 
