@@ -35,14 +35,15 @@ Choices beyond the thesis and Dey et al. (documented where they act):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
 from .errors import ParameterError, ShapeError
 from .neighbours import knn
+from .params import Params, integer, number, param
 
 __all__ = ["BDBNormals", "BDBParams", "bdb_normals"]
 
@@ -52,61 +53,26 @@ _DUPLICATE_TOL = 1e-9
 
 
 @dataclass(frozen=True)
-class BDBParams:
-    """Parameters of Big Delaunay Balls normal estimation.
+class BDBParams(Params):
+    """Parameters of Big Delaunay Balls normal estimation (each field's declaration gives
+    its unit and range)."""
 
-    Parameters
-    ----------
-    k : int, >= 1, default 5
-        Number of nearest neighbours (p itself excluded) whose mean distance is
-        the local spacing lambda_p. Thesis 3.3.3 and Dey et al. 2005: k = 5.
-    c : float, > 0, default 2.5
-        A Delaunay ball incident to p is big when its radius exceeds
-        ``c * lambda_p`` (dimensionless factor). Thesis 3.3.3: c = 2.5 (Dey et
-        al. choose c empirically against clean reference normals).
-    max_radius_factor : float, > 0, default 100.0
-        Delaunay balls with a radius above ``max_radius_factor`` times the
-        bounding-box diagonal of the input are discarded as degenerate (flat
-        hull or zero-volume tetrahedra). Dimensionless; not in the thesis or in
-        Dey et al. (an implementation safeguard, see the module notes).
-    """
-
-    k: int = 5
-    c: float = 2.5
-    max_radius_factor: float = 100.0
-
-    def __post_init__(self) -> None:
-        k = self.k
-        if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
-            raise ParameterError(f"k={k!r} must be an integer >= 1 (neighbours)")
-        for name in ("c", "max_radius_factor"):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float | np.integer | np.floating)
-                or not np.isfinite(v)
-                or v <= 0
-            ):
-                raise ParameterError(f"{name}={v!r} must be a finite number > 0")
-        object.__setattr__(self, "k", int(k))
-        object.__setattr__(self, "c", float(self.c))
-        object.__setattr__(self, "max_radius_factor", float(self.max_radius_factor))
-
-    def to_dict(self) -> dict[str, Any]:
-        """The parameters as a plain ``dict`` (JSON/TOML serialisable)."""
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> BDBParams:
-        """Parameters from a ``dict`` such as :meth:`to_dict` returns.
-
-        Unknown keys raise :class:`ParameterError`; missing keys take defaults.
-        """
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ParameterError(f"unknown BDBParams fields {unknown}; valid: {sorted(names)}")
-        return cls(**d)
+    SECTION: ClassVar[str] = "bdb"
+    k: int = param(
+        5, integer(1), unit="points", source="3.3.3 (Dey et al. 2005: k = 5)",
+        doc="Nearest neighbours (p itself excluded) whose mean distance is the local "
+        "spacing lambda_p.",
+    )  # fmt: skip
+    c: float = param(
+        2.5, number(0, lo_open=True), source="3.3.3 (Dey et al. 2005: c = 2.5)",
+        doc="A Delaunay ball incident to p is big when its radius exceeds c * lambda_p "
+        "(Dey et al. choose c empirically against clean reference normals).",
+    )  # fmt: skip
+    max_radius_factor: float = param(
+        100.0, number(0, lo_open=True), source="beyond the thesis (module notes)",
+        doc="Delaunay balls with a radius above this many bounding-box diagonals of the "
+        "input are discarded as degenerate (flat hull or zero-volume tetrahedra).",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

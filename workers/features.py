@@ -19,8 +19,8 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -28,6 +28,7 @@ from .covariance import csr_eigen
 from .errors import ParameterError, ShapeError
 from .neighbours import Neighbourhoods, knn
 from .normals import orient_mst, orient_up, robust_tls_normals
+from .params import Params, choice, integer, param
 from .saliency import SALIENCY_FLOOR, SALIENCY_NAMES, normalised_saliency, saliency
 
 __all__ = [
@@ -62,59 +63,50 @@ class EigenFeatures:
 
 
 @dataclass(frozen=True)
-class PointFeatureParams:
-    """Parameters of :func:`point_features`.
+class PointFeatureParams(Params):
+    """Parameters of :func:`point_features` (each field's declaration gives its unit and
+    range)."""
 
-    k : int, 3..256, default 16
-        k nearest neighbours of the support region (thesis 3.2).
-    backend : {"pgeof", "numpy"}, default "pgeof"
-        See the module notes; ``robust_iterations > 0`` needs ``"numpy"``.
-    robust_iterations : int, 0..20, default 0
-        Tukey reweighting passes of the TLS normal.
-    orientation : {"up", "mst"}, default "up"
-        n_z >= 0, or Hoppe's MST propagation (thesis 3.3).
-    k_max : int, 0 or k+1..256, default 0
-        Adaptive support regions: each point takes the k in ``k, k + k_step,
-        ..., k_max`` whose region has the least eigen-entropy (Weinmann et al.
-        2015; pgeof backend). 0 = a fixed k. Super-voxel radii (ch. 4) replace
-        this adaptive size once they exist.
-    k_step : int, 1..64, default 5
-        Step of the adaptive search.
-    """
+    SECTION: ClassVar[str] = "features"
+    k: int = param(
+        16, integer(3, 256), unit="points", source="3.2",
+        doc="k nearest neighbours of the support region (the region covariance); with "
+        "k_max > 0 the smallest k of the adaptive search.",
+    )  # fmt: skip
+    backend: str = param(
+        "pgeof", choice("pgeof", "numpy"), source="beyond the thesis (benchmarks/README.md)",
+        doc='"pgeof": pgeof\'s C++ k-NN and the compiled float64 eigen kernel; "numpy": the '
+        "LAPACK reference, needed for robust_iterations > 0.",
+    )  # fmt: skip
+    robust_iterations: int = param(
+        0, integer(0, 20), source="eq 3-3 (reweighting: beyond the thesis)",
+        doc="Tukey reweighting passes of the TLS normal (0 = plain eq 3-3).",
+    )  # fmt: skip
+    orientation: str = param(
+        "up", choice("up", "mst"), source="3.3",
+        doc='Normal orientation: "up" (n_z >= 0) or Hoppe\'s MST propagation ("mst").',
+    )  # fmt: skip
+    k_max: int = param(
+        0, integer(0, 256), unit="points", source="beyond the thesis (Weinmann et al. 2015)",
+        doc="Adaptive support regions: each point takes the k in k, k + k_step, ..., k_max "
+        "of least eigen-entropy (pgeof backend); 0 = a fixed k, else k+1..256. Super-voxel "
+        "radii (ch. 4) replace this adaptive size once they exist.",
+    )  # fmt: skip
+    k_step: int = param(
+        5, integer(1, 64), unit="points", source="beyond the thesis (Weinmann et al. 2015)",
+        doc="Step of the adaptive search.",
+    )  # fmt: skip
 
-    k: int = 16
-    backend: str = "pgeof"
-    robust_iterations: int = 0
-    orientation: str = "up"
-    k_max: int = 0
-    k_step: int = 5
-
-    def __post_init__(self) -> None:
-        if int(self.k) != self.k or not 3 <= self.k <= 256:
-            raise ParameterError(f"k={self.k!r} must be an integer in 3..256")
-        if self.backend not in ("pgeof", "numpy"):
-            raise ParameterError(f"backend={self.backend!r}; valid: 'pgeof' or 'numpy'")
-        ri = self.robust_iterations
-        if int(ri) != ri or not 0 <= ri <= 20:
-            raise ParameterError(f"robust_iterations={ri!r} must be an integer in 0..20")
-        if self.orientation not in ("up", "mst"):
-            raise ParameterError(f"orientation={self.orientation!r}; valid: 'up' or 'mst'")
-        if int(self.k_max) != self.k_max or not (self.k_max == 0 or self.k < self.k_max <= 256):
-            raise ParameterError(f"k_max={self.k_max!r} must be 0 or an integer in k+1..256")
-        if int(self.k_step) != self.k_step or not 1 <= self.k_step <= 64:
-            raise ParameterError(f"k_step={self.k_step!r} must be an integer in 1..64")
+    def _check(self) -> None:
+        if self.k_max and self.k_max <= self.k:
+            raise self.invalid(
+                "k_max", f"is out of range; valid: 0 or an integer {self.k + 1}..256"
+            )
         if self.k_max and self.backend != "pgeof":
-            raise ParameterError("adaptive regions (k_max > 0) need backend='pgeof'")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> PointFeatureParams:
-        unknown = set(d) - {"k", "backend", "robust_iterations", "orientation", "k_max", "k_step"}
-        if unknown:
-            raise ParameterError(f"unknown PointFeatureParams keys {sorted(unknown)}")
-        return cls(**d)
+            raise self.invalid(
+                "k_max", f'is not valid with backend = "{self.backend}": adaptive regions '
+                '(k_max > 0) need backend = "pgeof"',
+            )  # fmt: skip
 
 
 def eigen_features(

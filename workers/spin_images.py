@@ -26,14 +26,14 @@ slices of ``_CHUNK`` entries to bound the memory.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from .errors import ParameterError, ShapeError
+from .errors import ShapeError
 from .neighbours import Neighbourhoods
+from .params import Params, flag, integer, number, optional, param
 
 __all__ = ["SpinImageParams", "spin_image_names", "spin_images"]
 
@@ -48,80 +48,40 @@ _EDGE_TOL = 1e-9
 neighbourhood radius is not lost to rounding."""
 
 
-def _check_bins(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ParameterError(f"{name}={value!r} must be an integer in 1..{MAX_BINS}")
-    if not 1 <= int(value) <= MAX_BINS:
-        raise ParameterError(f"{name}={value!r} must be in 1..{MAX_BINS}")
-    return int(value)
-
-
 @dataclass(frozen=True)
-class SpinImageParams:
-    """Parameters of :func:`spin_images`.
+class SpinImageParams(Params):
+    """Parameters of :func:`spin_images` (each field's declaration gives its unit and
+    range)."""
 
-    Parameters
-    ----------
-    alpha_bins : int, 1..64, default 5
-        Radial bins over ``alpha in [0, R]`` (distance from the normal line),
-        each ``R / alpha_bins`` wide. Source: 5 x 5 keeps the feature small
-        beside the other ch. 5 features; J&H use images of 10-20 bins a side
-        for object recognition, which is not the task here.
-    beta_bins : int, 1..64, default 5
-        Elevation bins over ``beta in [-R, R]`` (signed height along the
-        normal), each ``2 R / beta_bins`` wide. An odd count centres a bin on
-        the tangent plane (beta = 0); an even one puts the plane on the edge of
-        the two middle bins. Source: as ``alpha_bins``.
-    support : float or None, metres, > 0, default None
-        Support radius ``R`` of every image (J&H's image width). ``None`` uses
-        each point's own neighbourhood radius (``Neighbourhoods.radius``), so
-        the image adapts to the support region as the super-voxel radius of
-        ch. 4 does. Source: thesis 4.2 (adaptive support).
-    normalise : bool, default True
-        Divide each image by its total so it sums to 1 and does not depend on
-        the point density; images without any binned neighbour stay all 0.
-        ``False`` returns the raw counts. Source: J&H 1999 normalise images
-        before comparing them (their correlation coefficient).
-    """
-
-    alpha_bins: int = 5
-    beta_bins: int = 5
-    support: float | None = None
-    normalise: bool = True
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "alpha_bins", _check_bins("alpha_bins", self.alpha_bins))
-        object.__setattr__(self, "beta_bins", _check_bins("beta_bins", self.beta_bins))
-        s = self.support
-        if s is not None:
-            if isinstance(s, bool) or not isinstance(s, int | float | np.integer | np.floating):
-                raise ParameterError(f"support={s!r} must be None or a number of metres > 0")
-            if not (np.isfinite(s) and s > 0):
-                raise ParameterError(f"support={s!r} must be None or finite and > 0 metres")
-            object.__setattr__(self, "support", float(s))
-        if not isinstance(self.normalise, bool | np.bool_):
-            raise ParameterError(f"normalise={self.normalise!r} must be True or False")
-        object.__setattr__(self, "normalise", bool(self.normalise))
+    SECTION: ClassVar[str] = "spin_images"
+    alpha_bins: int = param(
+        5, integer(1, MAX_BINS), source="ch. 5 feature list (Johnson & Hebert 1999)",
+        doc="Radial bins over alpha in [0, R] (distance from the normal line), each "
+        "R / alpha_bins wide. 5 x 5 keeps the feature small beside the other ch. 5 "
+        "features; J&H use 10-20 bins a side for object recognition, not the task here.",
+    )  # fmt: skip
+    beta_bins: int = param(
+        5, integer(1, MAX_BINS), source="ch. 5 feature list (Johnson & Hebert 1999)",
+        doc="Elevation bins over beta in [-R, R] (signed height along the normal), each "
+        "2 R / beta_bins wide. An odd count centres a bin on the tangent plane (beta = 0); "
+        "an even one puts the plane on the edge of the two middle bins.",
+    )  # fmt: skip
+    support: float | None = param(
+        None, optional(number(0, lo_open=True)), unit="metres", source="4.2 (adaptive support)",
+        doc="Support radius R of every image (J&H's image width); None uses each point's own "
+        "neighbourhood radius (Neighbourhoods.radius), so the image adapts to the support "
+        "region as the super-voxel radius of ch. 4 does.",
+    )  # fmt: skip
+    normalise: bool = param(
+        True, flag(), source="Johnson & Hebert 1999 (normalised before comparison)",
+        doc="Divide each image by its total so it sums to 1 and does not depend on the point "
+        "density (images without any binned neighbour stay 0); false: raw counts.",
+    )  # fmt: skip
 
     @property
     def n_bins(self) -> int:
         """Length of one image, ``alpha_bins * beta_bins``."""
         return self.alpha_bins * self.beta_bins
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain (JSON-friendly) dict of the parameters."""
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> SpinImageParams:
-        """Parameters from a dict as written by :meth:`to_dict` (missing keys: defaults)."""
-        unknown = set(d) - {"alpha_bins", "beta_bins", "support", "normalise"}
-        if unknown:
-            raise ParameterError(
-                f"unknown SpinImageParams field(s) {sorted(unknown)}; valid: "
-                "alpha_bins, beta_bins, support, normalise"
-            )
-        return cls(**dict(d))
 
 
 def spin_image_names(params: SpinImageParams | None = None) -> list[str]:

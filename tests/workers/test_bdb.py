@@ -284,6 +284,9 @@ def test_params_round_trip_and_defaults():
         BDBParams.from_dict({"k": 5, "kk": 1})
     with pytest.raises(AttributeError):
         p.k = 3  # type: ignore[misc]
+    decl = BDBParams.declarations()
+    assert [x.name for x in decl] == ["k", "c", "max_radius_factor"]
+    assert all(x.section == "bdb" and x.source and x.doc for x in decl)
 
 
 @pytest.mark.parametrize(

@@ -110,6 +110,11 @@ def test_params_validation_and_round_trip():
             PointFeatureParams(**bad)
     with pytest.raises(ParameterError, match="robust_iterations > 0 needs"):
         point_features(np.zeros((5, 3)), params=PointFeatureParams(robust_iterations=2))
+    decl = PointFeatureParams.declarations()
+    assert [d.name for d in decl] == list(PointFeatureParams().to_dict())
+    assert all(d.section == "features" and d.source and d.doc for d in decl)
+    with pytest.raises(ParameterError, match=r"^\[features\] k = 2 is out of range; valid"):
+        PointFeatureParams(k=2)
 
 
 def test_adaptive_regions_grow_on_planes_and_shrink_in_clutter():
@@ -124,7 +129,7 @@ def test_adaptive_regions_grow_on_planes_and_shrink_in_clutter():
     assert np.median(f.normals[:4000, 2]) > 0.999
     with pytest.raises(ParameterError, match="k_max"):
         PointFeatureParams(k=10, k_max=5)
-    with pytest.raises(ParameterError, match="need backend='pgeof'"):
+    with pytest.raises(ParameterError, match='need backend = "pgeof"'):
         PointFeatureParams(k=10, k_max=20, backend="numpy")
 
 

@@ -450,6 +450,9 @@ def test_parameters_round_trip():
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.alpha_bins = 4
     assert p.n_bins == 192
+    decl = SpinImageParams.declarations()
+    assert [x.name for x in decl] == ["alpha_bins", "beta_bins", "support", "normalise"]
+    assert all(x.section == "spin_images" and x.source and x.doc for x in decl)
 
 
 def test_names():
