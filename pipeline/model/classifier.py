@@ -254,6 +254,16 @@ def _check_model_arrays(path: str, arrays: dict[str, np.ndarray], meta: dict[str
 
 # -------------------------------------------------------------- inference
 def check_features(model: ClassifierModel, bi: BlockInputs, where: str) -> None:
+    """Raise :class:`InputError` when the block's region features are not the model's.
+
+    Parameters
+    ----------
+    model : ClassifierModel
+    bi : BlockInputs
+        The block's inputs (:func:`workers.mcrf_inputs.block_inputs`).
+    where : str
+        Names the block in the message.
+    """
     if tuple(bi.region_names) != model.region_names:
         missing = sorted(set(model.region_names) - set(bi.region_names))
         extra = sorted(set(bi.region_names) - set(model.region_names))
@@ -332,7 +342,31 @@ def fit_model(
     point_graph: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
 ) -> ClassifierModel:
     """Fit the regional CRF, its logistic regression, the local CRF (eq 5-10) and,
-    given ``point_graph``, the point-level CRF baseline."""
+    given ``point_graph``, the point-level CRF baseline (:func:`workers.mcrf.fit_mcrf`).
+
+    Parameters
+    ----------
+    region, points, point_graph : list of (x, y, edges)
+        Per block the training graphs of the ``mcrf_train`` stage (labels are class
+        indices of ``class_map``, -1 unlabelled).
+    class_map : ClassMap
+    params : MCRFParams
+    colour : bool
+        The features include the mean normalised RGB.
+    region_names, point_names : list of str
+        The feature names (:func:`workers.mcrf_inputs.feature_names`).
+    config, info : dict
+        Stored in the model file; ``info`` gains the training counts and the fit time.
+
+    Returns
+    -------
+    ClassifierModel
+
+    Raises
+    ------
+    InputError
+        No labelled super-voxel (the labels do not match the class map).
+    """
     C = class_map.n_classes
     t0 = time.perf_counter()
     if not any((np.asarray(y) >= 0).any() for _, y, _ in region):
