@@ -32,13 +32,7 @@ import numpy as np
 from pipeline.classes import UNCLASSIFIED
 from pipeline.engine.tiling import Grid
 from pipeline.errors import ConfigError, InputError, StageError
-from pipeline.model.classifier import (
-    block_inputs,
-    classify_block,
-    load_model,
-    point_training_arrays,
-    training_arrays,
-)
+from pipeline.model.classifier import classify_block, load_model
 from pipeline.model.classmaps import ClassMap
 from workers.colour import normalised_rgb
 from workers.covariance import region_covariance
@@ -46,6 +40,7 @@ from workers.divisions import division_statistics
 from workers.features import EigenFeatures, PointFeatureParams, point_features
 from workers.hansen_planes import HansenParams, hansen_planes
 from workers.mcrf import MCRFParams
+from workers.mcrf_inputs import block_inputs, point_training_arrays, training_arrays
 from workers.neighbours import Neighbourhoods, knn
 from workers.normals import orient_mst, orient_up
 from workers.ransac_planes import RansacParams, patch_outlines, ransac_planes
