@@ -202,10 +202,14 @@ class Section(Params):
         for key, path in cls.key_map().items():
             if len(path) == 1:
                 f = fs[key]
-            else:
-                f = dict(_leaves(type(default_of(fs[path[0]]))))[path[1:]]
+                dflt = default_of(f)
+            else:  # the embedded default object's value (a nested object may set its own)
+                emb = default_of(fs[path[0]])
+                f = dict(_leaves(type(emb)))[path[1:]]
+                dflt = emb
+                for p in path[1:]:
+                    dflt = getattr(dflt, p)
             md = f.metadata
-            dflt = default_of(f)
             out.append(
                 Declaration(cls.SECTION, key, dflt, md["valid"], md["unit"], md["source"],
                             md["doc"], md["inference"])

@@ -38,7 +38,7 @@ from pipeline.io.ply import fan_triangles, write_mesh_ply
 from pipeline.outputs import read_patches
 from pipeline.report.drawing import id_colours, write_convergence_png
 from workers.igmm import igmm, tls_planes
-from workers.pcm import PcmParams, pcm
+from workers.pcm import pcm
 from workers.ransac_planes import plane_outlines
 
 __all__ = [
@@ -92,7 +92,7 @@ def cluster_patches(
     if P == 0:
         lab = np.zeros(0, np.int64)
     elif cfg.method == "pcm":
-        pr = pcm(x, patches["normal"], PcmParams(eta=cfg.pcm_eta, max_k=cfg.pcm_max_k), rng=seed)
+        pr = pcm(x, patches["normal"], cfg.pcm, rng=seed)
         lab = pr.labels.astype(np.int64)
         trace["costs"] = np.asarray(pr.costs, dtype=np.float64)
     else:

@@ -69,7 +69,7 @@ class PointFeatureParams(Params):
 
     SECTION: ClassVar[str] = "features"
     k: int = param(
-        16, integer(3, 256), unit="points", source="3.2",
+        10, integer(3, 256), unit="points", source="3.2",
         doc="k nearest neighbours of the support region (the region covariance); with "
         "k_max > 0 the smallest k of the adaptive search.",
     )  # fmt: skip
@@ -87,7 +87,7 @@ class PointFeatureParams(Params):
         doc='Normal orientation: "up" (n_z >= 0) or Hoppe\'s MST propagation ("mst").',
     )  # fmt: skip
     k_max: int = param(
-        0, integer(0, 256), unit="points", source="beyond the thesis (Weinmann et al. 2015)",
+        40, integer(0, 256), unit="points", source="beyond the thesis (Weinmann et al. 2015)",
         doc="Adaptive support regions: each point takes the k in k, k + k_step, ..., k_max "
         "of least eigen-entropy (pgeof backend); 0 = a fixed k, else k+1..256. Super-voxel "
         "radii (ch. 4) replace this adaptive size once they exist.",

@@ -75,6 +75,13 @@ _K = list_of(integer(3, 256))  # k of a multi-scale feature
 _METRES = list_of(number(0, lo_open=True))  # cell sizes, heights
 
 
+def mcrf_crf_params() -> CRFParams:
+    """The mCRF's CRF settings: the BP (Bethe) likelihood, 60 L-BFGS iterations and 15
+    BP sweeps. The pseudo-likelihood (the generic CRF's default) over-smooths at
+    inference here: 0.964 against 0.998 super-voxel accuracy on the synthetic block."""
+    return CRFParams(training="bp", max_iter=60, bp_iterations=15)
+
+
 @dataclass(frozen=True)
 class MCRFParams(Params):
     """The multi-scale CRF (eq 5-6) and its baselines (each field's declaration gives
@@ -120,7 +127,7 @@ class MCRFParams(Params):
         doc="Quantile bins per feature in the node potentials (:func:`workers.crf.expand_bins`, "
         "a piecewise term on top of eq 5-9's linear one); 0 = linear only, 1 is not valid.",
     )  # fmt: skip
-    crf: CRFParams = nested(CRFParams)  # noqa: RUF009 (a field: its default_factory)
+    crf: CRFParams = nested(mcrf_crf_params)
     slab_cells: tuple[float, ...] = param(
         (), _METRES, unit="metres", source="beyond the thesis",
         doc="Cell sizes of the slab features (:func:`workers.features.slab_features`: the z "
