@@ -165,7 +165,7 @@ def method(name: str) -> Callable[[np.ndarray], Any]:
     if name in ("ours-pgeof", "ours-numpy"):
         from workers.features import PointFeatureParams, point_features
 
-        params = PointFeatureParams(k=K, backend=name.split("-")[1])
+        params = PointFeatureParams(k=K, k_max=0, backend=name.split("-")[1])
         return lambda p: point_features(p, params=params)
     if name == "pgeof-raw":
         import pgeof
@@ -332,7 +332,7 @@ def profile_ours(pts: np.ndarray, top: int = 25, repeat: int = 3) -> dict[str, A
     from workers.neighbours import knn
     from workers.normals import orient_up
 
-    params = PointFeatureParams(k=K, backend="pgeof")
+    params = PointFeatureParams(k=K, k_max=0, backend="pgeof")
     point_features(pts, params=params)  # warm
     times: dict[str, list[float]] = {}
 

@@ -199,7 +199,7 @@ def heights(xyz: np.ndarray, cell: float) -> np.ndarray:
 
 def compute_features(ds: Dataset, *, spin: bool) -> None:
     t = time.perf_counter()
-    ef = point_features(ds.xyz, params=PointFeatureParams(k=K))
+    ef = point_features(ds.xyz, params=PointFeatureParams(k=K, k_max=0))
     ds.seconds["eigen-features"] = time.perf_counter() - t
     t = time.perf_counter()
     for c in sorted(set(CELL_SIZES) | {ds.cell}):

@@ -82,7 +82,7 @@ def test_feature_matrix_is_finite_for_degenerate_neighbourhoods(n, kind, seed):
     elif kind == "few":
         xyz = xyz[: min(n, 2)]
     for backend in ("pgeof", "numpy"):
-        f = point_features(xyz, params=PointFeatureParams(k=16, backend=backend))
+        f = point_features(xyz, params=PointFeatureParams(k=16, backend=backend, k_max=0))
         nb = knn(xyz, k=16)
         sp = spin_images(xyz, f.normals, neighbourhoods=nb)
         mat, names = feature_matrix(
@@ -98,7 +98,7 @@ def test_feature_matrix_is_finite_for_degenerate_neighbourhoods(n, kind, seed):
 
 
 def test_params_validation_and_round_trip():
-    p = PointFeatureParams(k=20, backend="numpy", robust_iterations=3, orientation="mst")
+    p = PointFeatureParams(k=20, k_max=0, backend="numpy", robust_iterations=3, orientation="mst")
     assert PointFeatureParams.from_dict(p.to_dict()) == p
     for bad in (
         dict(k=2),
@@ -123,7 +123,7 @@ def test_adaptive_regions_grow_on_planes_and_shrink_in_clutter():
     p = PointFeatureParams(k=10, k_max=40, k_step=5)
     f = point_features(xyz, params=p)
     assert np.isfinite(f.saliency).all() and np.all(f.radius > 0)
-    fixed = point_features(xyz, params=PointFeatureParams(k=10))
+    fixed = point_features(xyz, params=PointFeatureParams(k=10, k_max=0))
     # the search may only add neighbours: regions are at least the k = 10 ones
     assert np.all(f.radius >= fixed.radius - 1e-6)
     assert np.median(f.normals[:4000, 2]) > 0.999
@@ -143,7 +143,7 @@ def test_shuffled_input_gives_the_same_features_in_input_order():
     perm = rng.permutation(xyz.shape[0])
     shuffled = coherent[perm]
     assert spatial_order(shuffled) is not None
-    p = PointFeatureParams(k=12)
+    p = PointFeatureParams(k=12, k_max=0)
     a = point_features(coherent, params=p)
     b = point_features(shuffled, params=p)
     np.testing.assert_allclose(b.eigenvalues, a.eigenvalues[perm], rtol=1e-9, atol=1e-15)
