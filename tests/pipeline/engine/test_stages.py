@@ -52,3 +52,74 @@ def test_dry_run_on_an_empty_block_and_core_only_outputs():
     assert out["nrgb"].shape == (3, 3) and ctx.fields["nrgb"].shape == (5, 3)
     assert out["division_count"].tolist() == [1, 1, 1, 0]
     assert out["division_density"].tolist() == [1.0, 1.0, 1.0, 0.0]
+
+
+def test_a_stage_s_extras_must_come_from_an_earlier_stage(monkeypatch):
+    # a stage that provides the supervoxel field but does not hand the super-voxels on
+    monkeypatch.setitem(STAGES, "fake_sv", Stage("fake_sv", ("xyz",), ("supervoxel",), dict))
+    with pytest.raises(StageError, match=r"'mcrf' needs \['supervoxels'\], which no earlier"):
+        check_chain(["fake_sv", "mcrf"], ["xyz"])
+    run, _ = check_chain(["supervoxels", "mcrf"], ["xyz"])
+    assert [s.name for s in run] == ["supervoxels", "mcrf"]
+
+
+# ------------------------------------------------------------------ inference-time keys
+@pytest.fixture(scope="module")
+def block():
+    """A small block of the synthetic city (with RGB), core only."""
+    from pipeline.sim import SceneConfig, simulate_city_block
+
+    scan = simulate_city_block(SceneConfig(n_points=30_000, seed=5))
+    keep = np.abs(scan.xyz[:, 0]) < 12
+    xyz = scan.xyz[keep]
+    g = Grid(-15.0, -70.0, 30.0, 140.0, 1, 1, 1, 1)
+    return xyz, scan.rgb[keep], g
+
+
+def _probabilities(block, overrides):
+    from pipeline.config import JobConfig
+    from pipeline.engine.graph import stage_params
+
+    xyz, rgb, g = block
+    cfg = JobConfig().replace(**overrides)
+    names = ["normalised_rgb", "supervoxels", "features", "mcrf"]
+    stages, _ = check_chain(names, ["xyz", "rgb"])
+    n = xyz.shape[0]
+    ctx = BlockContext(
+        block=0, grid=g, n_core=n,
+        fields={"xyz": xyz, "rgb": rgb, "core": np.ones(n, bool),
+                "division": np.zeros(n, np.int64), "pid": np.arange(n)},
+        rng=np.random.default_rng(0), params=stage_params(cfg, ["xyz", "rgb"]),
+    )  # fmt: skip
+    return run_chain(stages, ctx)["sv_probability"]
+
+
+@pytest.mark.parametrize(
+    "override",
+    [
+        {"mcrf.model": "lr"},
+        {"mcrf.m_inference": 2},
+        {"mcrf.local_term": "mid"},
+        {"mcrf.bp_iterations": 2},
+        {"mcrf.bp_damping": 0.0},
+    ],
+    ids=lambda o: next(iter(o)),
+)
+def test_each_inference_time_key_changes_the_result(block, override):
+    from pipeline.config import MCRFConfig
+
+    assert next(iter(override)).split(".")[1] in MCRFConfig.inference_keys()
+    base = _probabilities(block, {})
+    again = _probabilities(block, {})
+    np.testing.assert_array_equal(base, again)  # the same config and seed: the same result
+    got = _probabilities(block, override)
+    assert got.shape[0] == base.shape[0]
+    assert not np.array_equal(got, base), f"{override} changed nothing"
+
+
+def test_every_inference_time_key_is_tested():
+    from pipeline.config import MCRFConfig
+
+    assert set(MCRFConfig.inference_keys()) == {
+        "model", "m_inference", "local_term", "bp_iterations", "bp_damping"
+    }  # fmt: skip
