@@ -63,7 +63,8 @@ def cluster_patches(
 ) -> dict[str, np.ndarray | dict[str, Any]]:
     """Cluster the job's patches into planes; returns the ``planes/`` arrays and a
     summary (``"summary"``)."""
-    from workers.igmm import igmm, tls_planes
+    from workers.igmm import igmm
+    from workers.plane_geometry import tls_planes
     from workers.ransac_planes import plane_outlines
 
     ids = np.asarray(patches["id"], dtype=np.int64)

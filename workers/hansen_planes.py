@@ -19,70 +19,54 @@ and co-planar neighbouring patches are grouped.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import ClassVar
 
 import numpy as np
 
 from .divisions import grouped_points
-from .errors import ParameterError
+from .params import Params, nested, number, param
+from .plane_geometry import coplanar
 from .ransac_planes import PlanePatches, RansacParams, patch_outlines, ransac_planes
 
 __all__ = ["HansenParams", "HansenPatches", "hansen_planes"]
 
 
 @dataclass(frozen=True)
-class HansenParams:
+class HansenParams(Params):
     """Parameters of the direct-RANSAC baseline.
 
-    voxel : float, metres, (0, 1000], default 1.0
-        Side of the cubic voxels.
-    min_density : float, points per m^2, >= 0, default 50
-        Patches sparser than this (inliers over their hull area) are dropped.
-    min_fraction : float, [0, 1], default 0.3
-        A patch must hold this share of its voxel's points.
-    max_angle : float, degrees, [0, 90], default 5
-    max_offset : float, metres, >= 0, default 0.05
-        Co-planarity of neighbouring patches for the grouping.
-    ransac : RansacParams
-        The per-voxel fit (``max_planes`` is forced to 1 and ``min_fraction``
-        to this one's).
+    Each field's declaration gives its unit, valid values and source. ``ransac``
+    is the per-voxel fit (its ``max_planes`` is forced to 1 and its
+    ``min_fraction`` to this one's).
     """
 
-    voxel: float = 1.0
-    min_density: float = 50.0
-    min_fraction: float = 0.3
-    max_angle: float = 5.0
-    max_offset: float = 0.05
-    ransac: RansacParams = field(default_factory=RansacParams)
+    SECTION: ClassVar[str] = "ransac"
+    voxel: float = param(
+        1.0, number(0, 1000, lo_open=True), unit="metres", source="5.4 (Hansen et al. 2006)",
+        doc="Side of the cubic voxels.",
+    )  # fmt: skip
+    min_density: float = param(
+        50.0, number(0, 1e9), unit="points per m^2", source="5.4 (Hansen et al. 2006)",
+        doc="Patches sparser than this (inliers over their hull area) are dropped.",
+    )  # fmt: skip
+    min_fraction: float = param(
+        0.3, number(0, 1), source="5.4 (Hansen et al. 2006)",
+        doc="A patch must hold this share of its voxel's points.",
+    )  # fmt: skip
+    max_angle: float = param(
+        5.0, number(0, 90), unit="degrees", source="5.4 (Hansen et al. 2006)",
+        doc="Largest angle between the normals of grouped neighbouring patches.",
+    )  # fmt: skip
+    max_offset: float = param(
+        0.05, number(0, 1e6), unit="metres", source="5.4 (Hansen et al. 2006)",
+        doc="Largest distance of a grouped patch's centroid to its neighbour's plane.",
+    )  # fmt: skip
+    ransac: RansacParams = nested(RansacParams)  # noqa: RUF009 - a default_factory field
 
-    def __post_init__(self) -> None:
-        for name, lo, hi in (
-            ("voxel", 0.0, 1000.0),
-            ("min_density", 0.0, 1e9),
-            ("min_fraction", 0.0, 1.0),
-            ("max_angle", 0.0, 90.0),
-            ("max_offset", 0.0, 1e6),
-        ):
-            v = getattr(self, name)
-            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            if not ok or v < lo or v > hi or (name == "voxel" and v <= 0):
-                raise ParameterError(f"{name}={v!r} must be a number in [{lo:g}, {hi:g}]")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["ransac"] = self.ransac.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> HansenParams:
-        d = dict(d)
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ParameterError(f"unknown HansenParams keys {sorted(unknown)}")
-        if "ransac" in d and not isinstance(d["ransac"], RansacParams):
-            d["ransac"] = RansacParams.from_dict(dict(d["ransac"]))
-        return cls(**d)
+    def _check(self) -> None:
+        if not isinstance(self.ransac, RansacParams):
+            raise self.invalid("ransac", "is out of range; valid: a table of RANSAC keys")
 
 
 @dataclass(frozen=True)
@@ -172,11 +156,8 @@ def hansen_planes(
                     jj.append(order[pos[hit]])
         i = np.concatenate(ii)
         j = np.concatenate(jj)
-        n = pp.normal
-        close = np.abs((n[i] * n[j]).sum(axis=1)) >= cos_max
-        di = np.abs((pp.centroid[i] * n[j]).sum(axis=1) + pp.offset[j])
-        dj = np.abs((pp.centroid[j] * n[i]).sum(axis=1) + pp.offset[i])
-        join = close & (di <= prm.max_offset) & (dj <= prm.max_offset)
+        n, d, c = pp.normal, pp.offset, pp.centroid
+        join = coplanar(n[i], d[i], c[i], n[j], d[j], c[j], cos_max, prm.max_offset)
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components
 

@@ -70,13 +70,13 @@ patch still gets a valid label).
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import ParameterError, ShapeError
+from .errors import ShapeError
+from .params import Params, integer, number, optional, param
 
 __all__ = ["PcmParams", "PcmResult", "pcm", "pcm_features"]
 
@@ -85,84 +85,57 @@ _MAX_D = 1e12  # largest |d / d_scale|: D, 1 / D and their squares stay finite
 
 
 @dataclass(frozen=True)
-class PcmParams:
+class PcmParams(Params):
     """Parameters of the Possibilistic C-Means of plane patches (thesis 6.2.3).
 
-    m : float, (1, 10], default 2.0
-        Fuzzifier of eqs 6-4 .. 6-6 (and of the FCM start); the thesis uses 2.
-    eta : float or None, [0, 1e12], default 2.0
-        eta_i of eqs 6-4, 6-5 in squared feature units, the same for every
-        cluster (the thesis: "determined empirically and set to 2"). None or 0:
-        Krishnapuram & Keller's per-cluster estimate from the FCM start,
-        eta_i = sum_j u_ij^m D_ij / sum_j u_ij^m.
-    max_k : int, 2..1000, default 100
-        Largest k of the search for the number of clusters.
-    k : int or None, 1..1000, default None
-        A fixed number of clusters (no search); None searches k = 2..max_k.
-    tol : float, [0, 1], default 0.01
-        The search stops at the first k with |J(k-1) - J(k)| < tol |J(k-1)|
-        (0: never stops before ``max_k``).
-    max_iter : int, 1..100000, default 100
-        Iterations of each FCM and each PCM at most.
-    tol_iter : float, [0, 1], default 1e-6
-        An FCM or PCM stops when no prototype moves more than ``tol_iter`` x
-        the feature scale (the largest range of a feature column) in an
-        iteration (0: always ``max_iter`` iterations).
-    d_scale : float, metres, (0, 1e9], default 1.0
-        The feature d is d / d_scale (the thesis: raw d, 1.0); eta, J and the
-        tolerances are in those scaled units, the result's prototypes are not.
+    Each field's declaration gives its unit, valid values and source.
     """
 
-    m: float = 2.0
-    eta: float | None = 2.0
-    max_k: int = 100
-    k: int | None = None
-    tol: float = 0.01
-    max_iter: int = 100
-    tol_iter: float = 1e-6
-    d_scale: float = 1.0
-
-    def __post_init__(self) -> None:
-        def number(name: str, lo: float, hi: float, lo_open: bool) -> None:
-            v = getattr(self, name)
-            ok = isinstance(v, int | float | np.floating | np.integer) and not isinstance(
-                v, bool | np.bool_
-            )
-            ok = ok and math.isfinite(v) and ((lo < v) if lo_open else (lo <= v)) and v <= hi
-            if not ok:
-                rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
-                raise ParameterError(f"PcmParams.{name}={v!r} must be a number in {rng}")
-
-        def integer(name: str, lo: int, hi: int) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | np.integer) or not lo <= v <= hi:
-                raise ParameterError(f"PcmParams.{name}={v!r} must be an integer in {lo}..{hi}")
-
-        number("m", 1.0, 10.0, True)
-        if self.eta is not None:
-            number("eta", 0.0, 1e12, False)
-        integer("max_k", 2, 1000)
-        if self.k is not None:
-            integer("k", 1, 1000)
-        number("tol", 0.0, 1.0, False)
-        integer("max_iter", 1, 100_000)
-        number("tol_iter", 0.0, 1.0, False)
-        number("d_scale", 0.0, 1e9, True)
+    SECTION: ClassVar[str] = "planes"
+    m: float = param(
+        2.0, number(1, 10, lo_open=True), source="eqs 6-4 .. 6-6",
+        doc="Fuzzifier of eqs 6-4 .. 6-6 (and of the FCM start); the thesis uses 2.",
+    )  # fmt: skip
+    eta: float | None = param(
+        2.0, optional(number(0, 1e12)), unit="squared feature units",
+        source="eqs 6-4, 6-5 (6.2.3: 2)",
+        doc="eta_i of eqs 6-4, 6-5, the same for every cluster (the thesis: determined "
+        "empirically and set to 2). Absent or 0: Krishnapuram & Keller's per-cluster "
+        "estimate from the FCM start, eta_i = sum_j u_ij^m D_ij / sum_j u_ij^m.",
+    )  # fmt: skip
+    max_k: int = param(
+        100, integer(2, 1000), unit="clusters", source="6.2.3",
+        doc="Largest k of the search for the number of clusters.",
+    )  # fmt: skip
+    k: int | None = param(
+        None, optional(integer(1, 1000)), unit="clusters", source="beyond the thesis",
+        doc="A fixed number of clusters (no search); absent searches k = 2..max_k.",
+    )  # fmt: skip
+    tol: float = param(
+        0.01, number(0, 1), source="6.2.3",
+        doc="The search stops at the first k with |J(k-1) - J(k)| < tol |J(k-1)| "
+        "(0: never stops before max_k).",
+    )  # fmt: skip
+    max_iter: int = param(
+        100, integer(1, 100_000), source="beyond the thesis",
+        doc="Iterations of each FCM and each PCM at most.",
+    )  # fmt: skip
+    tol_iter: float = param(
+        1e-6, number(0, 1), source="beyond the thesis",
+        doc="An FCM or PCM stops when no prototype moves more than tol_iter x the feature "
+        "scale (the largest range of a feature column) in an iteration (0: always "
+        "max_iter iterations).",
+    )  # fmt: skip
+    d_scale: float = param(
+        1.0, number(0, 1e9, lo_open=True), unit="metres", source="eq 6-17 (thesis: 1)",
+        doc="The feature d is d / d_scale (the thesis: raw d, 1.0); eta, J and the "
+        "tolerances are in those scaled units, the result's prototypes are not.",
+    )  # fmt: skip
 
     @property
     def estimate_eta(self) -> bool:
         """True when eta is estimated per cluster (``eta`` None or 0)."""
         return self.eta is None or self.eta == 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> PcmParams:
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ParameterError(f"unknown PcmParams keys {sorted(unknown)}")
-        return cls(**d)
 
 
 @dataclass(frozen=True)

@@ -35,14 +35,15 @@ hull is a sequential scan per patch that numpy cannot vectorise.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numba
 import numpy as np
 
 from .divisions import grouped_points
-from .errors import ParameterError
+from .params import Params, integer, number, param
+from .plane_geometry import orient_planes
 
 __all__ = [
     "PatchOutlines",
@@ -57,87 +58,61 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class RansacParams:
+class RansacParams(Params):
     """Parameters of the per-division RANSAC (Algorithm 5-1).
 
-    sigma : float, metres, (0, 10], default 0.0063
-        Noise sigma of the points (the super-voxels' calibrated constant by default).
-    tau_factor : float, (0, 100], default 1.5
-        Inlier threshold tau = tau_factor x sigma (thesis: 1.5).
-    confidence : float, (0, 1), default 0.99
-        p of eq 5-13: the probability that some hypothesis is all inliers.
-    batch : int, 1..256, default 16
-        Hypotheses drawn per division per scoring pass.
-    max_hypotheses : int, batch..100000, default 500
-        Cap on the hypotheses per plane (eq 5-13 asks for ever more as w -> 0);
-        hypotheses come in whole batches, so up to ``batch - 1`` more are drawn.
-    min_inliers : int, 3..10^6, default 10
-        Smallest patch.
-    min_fraction : float, [0, 1], default 0.05
-        Smallest patch as a share of the division's points.
-    max_planes : int, 1..1000, default 8
-        Planes per division at most.
-    local_scale : float, metres, >= 0, default 0.5
-        s of the kernel of eq 6-1 for the 2nd and 3rd points; 0 = uniform draws.
-    candidates : int, 1..64, default 8
-        Uniform candidates per drawn point that the kernel resamples.
-    refits : int, 1..20, default 3
-        Least-squares refits of the best plane to its inliers (each one taking
-        the inliers of the last).
+    Each field's declaration gives its unit, valid values and source.
     """
 
-    sigma: float = 0.0063
-    tau_factor: float = 1.5
-    confidence: float = 0.99
-    batch: int = 16
-    max_hypotheses: int = 500
-    min_inliers: int = 10
-    min_fraction: float = 0.05
-    max_planes: int = 8
-    local_scale: float = 0.5
-    candidates: int = 8
-    refits: int = 3
-
-    def __post_init__(self) -> None:
-        def number(name: str, lo: float, hi: float, lo_open: bool = True) -> None:
-            v = getattr(self, name)
-            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            if not ok or not ((lo < v) if lo_open else (lo <= v)) or v > hi:
-                rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
-                raise ParameterError(f"{name}={v!r} must be a number in {rng}")
-
-        def integer(name: str, lo: int, hi: int) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | np.integer) or not lo <= v <= hi:
-                raise ParameterError(f"{name}={v!r} must be an integer in {lo}..{hi}")
-
-        number("sigma", 0.0, 10.0)
-        number("tau_factor", 0.0, 100.0)
-        number("confidence", 0.0, 1.0)
-        if self.confidence >= 1.0:
-            raise ParameterError(f"confidence={self.confidence!r} must be < 1")
-        integer("batch", 1, 256)
-        integer("max_hypotheses", int(self.batch), 100_000)
-        integer("min_inliers", 3, 1_000_000)
-        number("min_fraction", 0.0, 1.0, lo_open=False)
-        integer("max_planes", 1, 1000)
-        number("local_scale", 0.0, 1e6, lo_open=False)
-        integer("candidates", 1, 64)
-        integer("refits", 1, 20)
+    SECTION: ClassVar[str] = "ransac"
+    sigma: float = param(
+        0.0063, number(0, 10, lo_open=True), unit="metres", source="5.4",
+        doc="Noise sigma of the points (the super-voxels' calibrated constant by default).",
+    )  # fmt: skip
+    tau_factor: float = param(
+        1.5, number(0, 100, lo_open=True), source="eq 5-15",
+        doc="Inlier threshold tau = tau_factor x sigma (thesis: 1.5).",
+    )  # fmt: skip
+    confidence: float = param(
+        0.99, number(0, 1, lo_open=True, hi_open=True), source="eq 5-13",
+        doc="p of eq 5-13: the probability that some hypothesis is all inliers.",
+    )  # fmt: skip
+    batch: int = param(
+        16, integer(1, 256), unit="hypotheses", source="beyond the thesis",
+        doc="Hypotheses drawn per division per scoring pass.",
+    )  # fmt: skip
+    max_hypotheses: int = param(
+        500, integer("batch", 100_000), unit="hypotheses", source="eq 5-13",
+        doc="Cap on the hypotheses per plane (eq 5-13 asks for ever more as w -> 0); "
+        "hypotheses come in whole batches, so up to batch - 1 more are drawn.",
+    )  # fmt: skip
+    min_inliers: int = param(
+        10, integer(3, 1_000_000), unit="points", source="5.4", doc="Smallest patch."
+    )  # fmt: skip
+    min_fraction: float = param(
+        0.05, number(0, 1), source="5.4",
+        doc="Smallest patch as a share of the division's points.",
+    )  # fmt: skip
+    max_planes: int = param(
+        8, integer(1, 1000), unit="planes", source="5.4", doc="Planes per division at most."
+    )  # fmt: skip
+    local_scale: float = param(
+        0.5, number(0, 1e6), unit="metres", source="eq 6-1",
+        doc="s of the kernel of eq 6-1 for the 2nd and 3rd points; 0 = uniform draws.",
+    )  # fmt: skip
+    candidates: int = param(
+        8, integer(1, 64), unit="points", source="eq 6-1",
+        doc="Uniform candidates per drawn point that the kernel resamples.",
+    )  # fmt: skip
+    refits: int = param(
+        3, integer(1, 20), source="Algorithm 5-1",
+        doc="Least-squares refits of the best plane to its inliers (each one taking the "
+        "inliers of the last).",
+    )  # fmt: skip
 
     @property
     def tau(self) -> float:
         return self.tau_factor * self.sigma
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> RansacParams:
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ParameterError(f"unknown RansacParams keys {sorted(unknown)}")
-        return cls(**d)
 
 
 @dataclass(frozen=True)
@@ -192,15 +167,6 @@ def ransac_iterations(w: np.ndarray | float, confidence: float, n: int = 3) -> n
     with np.errstate(divide="ignore", invalid="ignore"):
         out = np.where(q >= 1.0, 1.0, np.log1p(-confidence) / np.log1p(-np.minimum(q, 1.0)))
     return np.where(q <= 0.0, np.inf, np.maximum(out, 1.0))
-
-
-def _orient(normal: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flip planes so that n_z > 0 (then n_y, then n_x, on exact ties)."""
-    key = np.where(
-        normal[:, 2] != 0, normal[:, 2], np.where(normal[:, 1] != 0, normal[:, 1], normal[:, 0])
-    )
-    s = np.where(key < 0, -1.0, 1.0)
-    return normal * s[:, None], offset * s
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)
@@ -544,7 +510,7 @@ def ransac_planes(
     if out_n:
         normal = np.concatenate(out_n)
         offset = np.concatenate(out_d)
-        normal, offset = _orient(normal, offset)
+        normal, offset = orient_planes(normal, offset)
         ids_all = np.concatenate(out_pts)
         grp = np.concatenate(out_g).astype(np.int64)
         # order by group, then fitting order; renumber the points' patch ids to match

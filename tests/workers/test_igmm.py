@@ -10,7 +10,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from workers.errors import ParameterError, ShapeError
-from workers.igmm import IgmmParams, igmm, split_components, tls_planes
+from workers.igmm import IgmmParams, igmm
+from workers.igmm_moves import split_components
+from workers.igmm_sampling import sample_precision
 from workers.metrics import adjusted_rand_index
 
 
@@ -75,6 +77,16 @@ def test_params_round_trip_and_validation() -> None:
             IgmmParams(**bad)
     with pytest.raises(ParameterError, match="unknown"):
         IgmmParams.from_dict({"sweep": 3})
+    # one message format, the job configuration's: [section] key = value ...; valid: ...
+    with pytest.raises(ParameterError) as e:
+        IgmmParams(burn_in=60)
+    assert str(e.value) == (
+        "[planes] burn_in = 60 is out of range; valid: an integer 0..59 (< sweeps)"
+    )
+    with pytest.raises(ParameterError, match=r"\[planes\] thin = 61 .* an integer 1..60$"):
+        IgmmParams(thin=61)
+    with pytest.raises(ParameterError, match=r'valid: "modified" or "plain"$'):
+        IgmmParams(model="kmeans")
 
 
 def test_bad_inputs_are_named() -> None:
@@ -222,20 +234,6 @@ def test_trace_and_map_sample() -> None:
 
 
 # ------------------------------------------------------------------- helpers
-def test_tls_planes_of_groups() -> None:
-    rng = np.random.default_rng(9)
-    p = np.c_[rng.uniform(-1, 1, (50, 2)), np.zeros(50)]
-    q = np.c_[np.full(50, 2.0), rng.uniform(-1, 1, (50, 2))]
-    x = np.r_[p, q]
-    lab = np.repeat([0, 1], 50)
-    n, d, _, W, ok = tls_planes(x, lab, 2)
-    assert ok.all()
-    np.testing.assert_allclose(np.abs(n), [[0, 0, 1], [1, 0, 0]], atol=1e-9)
-    assert abs(d[1] + 2.0) < 1e-9 and W.tolist() == [50.0, 50.0]
-    n1, _, _, _, ok1 = tls_planes(x[:2], np.zeros(2, np.int64), 1)  # two points: no plane
-    assert not ok1[0] and np.isnan(n1).all()
-
-
 def test_split_components() -> None:
     x = np.c_[np.r_[np.arange(5.0), np.arange(20.0, 25.0)], np.zeros(10), np.zeros(10)]
     lab = np.zeros(10, np.int64)
@@ -267,13 +265,11 @@ def test_every_observation_labelled(n: int, seed: int, model: str, nu: float) ->
 def test_max_rms_bounds_the_precision_and_frees_a_trapped_plane() -> None:
     """One start component over two parallel planes 0.3 m apart is a trap for the
     thesis's sampler; with a plane's residual scale bounded by 5 cm it splits."""
-    from workers.igmm import _sample_precision
-
     rng = np.random.default_rng(10)
     lab = np.repeat(np.arange(3), 50)
     r2 = np.r_[np.full(50, 1e-6), np.full(50, 1.0), np.full(50, 4.0)]  # 1 mm, 1 m, 2 m
     size = np.bincount(lab)
-    s = _sample_precision(lab, 3, size, r2, 1.0, 1e-4, rng, s_min=1 / 0.05**2)
+    s = sample_precision(lab, 3, size, r2, 1.0, 1e-4, rng, s_min=1 / 0.05**2)
     assert (s >= 1 / 0.05**2).all() and s[0] > 1e5
     x, S, y = scene(rng, [([1, 0, 0], -3.0), ([1, 0, 0], -3.3)], n_each=120)
     free = igmm(x, IgmmParams(sweeps=30, burn_in=10, start="one", max_rms=0.05), scatter=S, rng=0)

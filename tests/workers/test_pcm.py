@@ -51,21 +51,21 @@ def test_params_round_trip():
 @pytest.mark.parametrize(
     ("kw", "needle"),
     [
-        ({"m": 1.0}, r"PcmParams.m=1.0 .*\(1, 10\]"),
-        ({"m": 11}, "PcmParams.m=11"),
-        ({"m": math.nan}, "PcmParams.m=nan"),
-        ({"eta": -1.0}, r"PcmParams.eta=-1.0 .*\[0, 1e\+12\]"),
-        ({"eta": "2"}, "PcmParams.eta='2'"),
-        ({"max_k": 1}, r"PcmParams.max_k=1 .*2..1000"),
-        ({"max_k": 2.0}, "PcmParams.max_k=2.0"),
-        ({"k": 0}, r"PcmParams.k=0 .*1..1000"),
-        ({"k": 1001}, "PcmParams.k=1001"),
-        ({"k": True}, "PcmParams.k=True"),
-        ({"tol": 1.5}, r"PcmParams.tol=1.5 .*\[0, 1\]"),
-        ({"max_iter": 0}, "PcmParams.max_iter=0"),
-        ({"tol_iter": -1e-9}, "PcmParams.tol_iter"),
-        ({"d_scale": 0.0}, r"PcmParams.d_scale=0.0 .*\(0, 1e\+09\]"),
-        ({"d_scale": math.inf}, "PcmParams.d_scale=inf"),
+        ({"m": 1.0}, r"\[planes\] m = 1.0 is out of range; valid: a number > 1 and <= 10"),
+        ({"m": 11}, r"\[planes\] m = 11 is out of range"),
+        ({"m": math.nan}, r"\[planes\] m = nan"),
+        ({"eta": -1.0}, r"eta = -1.0 .*valid: absent or a number >= 0 and <= 1000000000000.0"),
+        ({"eta": "2"}, r"\[planes\] eta = '2'"),
+        ({"max_k": 1}, r"max_k = 1 .*valid: an integer 2..1000"),
+        ({"max_k": 2.5}, r"\[planes\] max_k = 2.5"),
+        ({"k": 0}, r"k = 0 .*valid: absent or an integer 1..1000"),
+        ({"k": 1001}, r"\[planes\] k = 1001"),
+        ({"k": True}, r"\[planes\] k = True"),
+        ({"tol": 1.5}, r"tol = 1.5 .*valid: a number >= 0 and <= 1"),
+        ({"max_iter": 0}, r"\[planes\] max_iter = 0"),
+        ({"tol_iter": -1e-9}, r"\[planes\] tol_iter"),
+        ({"d_scale": 0.0}, r"d_scale = 0.0 .*valid: a number > 0 and <= 1000000000.0"),
+        ({"d_scale": math.inf}, r"\[planes\] d_scale = inf"),
     ],
 )
 def test_params_validation(kw, needle):
@@ -74,7 +74,7 @@ def test_params_validation(kw, needle):
 
 
 def test_params_from_dict_rejects_unknown_keys():
-    with pytest.raises(ParameterError, match="unknown PcmParams keys"):
+    with pytest.raises(ParameterError, match=r"\[planes\] unknown key\(s\) \['fuzz'\]"):
         PcmParams.from_dict({"m": 2.0, "fuzz": 1})
 
 
