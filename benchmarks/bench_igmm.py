@@ -381,7 +381,11 @@ def main(argv: list[str] | None = None) -> int:
                 "the BayesianGaussianMixture comparison is skipped"
             )
             have_bgm = False
-    files = ["workers/igmm.py", "workers/metrics.py", "benchmarks/bench_igmm.py"]
+    files = [
+        "workers/igmm.py", "workers/igmm_sampling.py", "workers/igmm_sweep.py",
+        "workers/igmm_moves.py", "workers/plane_geometry.py", "workers/metrics.py",
+        "benchmarks/bench_igmm.py",
+    ]  # fmt: skip
     code = code_version(files)  # before the import: the code that runs
     t = time.perf_counter()
     _warm_up()

@@ -238,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|")
     for r in rows:
         print(f"| {r[0]} | {r[1]:.3f} | {r[2]:.4f} | {r[3]:.2f} |")
-    res["code"] = code_version(["workers/ransac_planes.py", "workers/hansen_planes.py"])
+    res["code"] = code_version(
+        ["workers/ransac_planes.py", "workers/hansen_planes.py", "workers/plane_geometry.py"]
+    )
     if args.json:
         args.json.write_text(json.dumps(res, indent=2, default=float))
     return 0

@@ -56,6 +56,13 @@ its centroid.
 The final clustering is the maximum a-posteriori sample: of the sweeps after
 ``burn_in`` (every ``thin``-th), the one with the greatest log p(x | c, theta) +
 log p(c | alpha) (the Chinese-restaurant prior of eq 10-14).
+
+This module is the driver (parameters, the sweep loop, the result); the pieces
+live in their own modules: step 1's conditional draws in
+:mod:`workers.igmm_sampling`, step 2's compiled indicator sweep (one kernel for
+both models) in :mod:`workers.igmm_sweep`, the grown start, merges and split in
+:mod:`workers.igmm_moves`, and the plane fits and residuals, shared with RANSAC,
+in :mod:`workers.plane_geometry`.
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ they differ in two small pieces, each its own compiled helper:
 * p(x_n | theta_j): the modified model's residual is the point-to-plane
   distance t (eq 6-16; the distance to the centroid while a component has no
   plane) with precision s_j om_n, Gaussian or Student-t
-  (:func:`_log_weight_plane`); the plain model's is x - mu_j per axis with a
-  diagonal precision (eq 10-1, :func:`_log_weight_axes`);
+  (:func:`_log_weights_plane`); the plain model's is x - mu_j per axis with a
+  diagonal precision (eq 10-1, :func:`_log_gauss_axes`);
 * the new-component choices: the modified model has one, of weight
   alpha / D (the integral over G0, a uniform normal and an offset uniform over
   the data's extent D), which takes the observation's own plane and a precision
@@ -37,26 +37,36 @@ import numpy as np
 __all__ = ["indicator_sweep"]
 
 
-@numba.njit(cache=True)
-def _log_weight_plane(lp, x, i, j, nrm, off, cen, planar, sp, nu):  # pragma: no cover
-    """``lp`` + log p(x_i | component j) of the modified model without its
-    constants: residual t^2 to the plane (or |x - centroid|^2 without one),
-    precision ``sp`` = s_j om_i, Gaussian (``nu`` = 0) or Student-t."""
-    if planar[j]:
-        t = nrm[j, 0] * x[i, 0] + nrm[j, 1] * x[i, 1] + nrm[j, 2] * x[i, 2] + off[j]
-        t2 = t * t
-    else:
-        t2 = 0.0
-        for d in range(3):
-            e = x[i, d] - cen[j, d]
-            t2 += e * e
-    if nu > 0:  # Student-t (the Gaussian's scale mixture), constants in log_new
-        return lp + 0.5 * math.log(sp) - 0.5 * (nu + 1) * math.log1p(sp * t2 / nu)
-    return lp + 0.5 * math.log(sp) - 0.5 * sp * t2
+@numba.njit(cache=True, inline="always")
+def _log_weights_plane(
+    logp, active, na, cnt, x, i, nrm, off, cen, planar, prec, om_i, nu
+):  # pragma: no cover - compiled
+    """logp[a] = log N_j + log p(x_i | component j = active[a]) of the modified model
+    without its constants, for a < na: residual t^2 to the plane (|x - centroid|^2
+    without one), precision s_j om_i, Gaussian (``nu`` = 0) or Student-t.
+
+    A loop over the components (not one call per component) so that the
+    compiled kernel's inner loop stays as tight as a hand-written one."""
+    for a in range(na):
+        j = active[a]
+        if planar[j]:
+            t = nrm[j, 0] * x[i, 0] + nrm[j, 1] * x[i, 1] + nrm[j, 2] * x[i, 2] + off[j]
+            t2 = t * t
+        else:
+            t2 = 0.0
+            for d in range(3):
+                e = x[i, d] - cen[j, d]
+                t2 += e * e
+        sp = prec[j, 0] * om_i
+        if nu > 0:  # Student-t (the Gaussian's scale mixture), constants in log_new
+            lp = math.log(cnt[j]) + 0.5 * math.log(sp) - 0.5 * (nu + 1) * math.log1p(sp * t2 / nu)
+        else:
+            lp = math.log(cnt[j]) + 0.5 * math.log(sp) - 0.5 * sp * t2
+        logp[a] = lp
 
 
-@numba.njit(cache=True)
-def _log_weight_axes(lp, x, i, j, mu, s):  # pragma: no cover
+@numba.njit(cache=True, inline="always")
+def _log_gauss_axes(lp, x, i, mu, s, j):  # pragma: no cover - compiled
     """``lp`` + log p(x_i | mu_j, s_j) of the plain model without its constant:
     a Gaussian per axis (diagonal precision)."""
     for d in range(3):
@@ -65,8 +75,8 @@ def _log_weight_axes(lp, x, i, j, mu, s):  # pragma: no cover
     return lp
 
 
-@numba.njit(cache=True)
-def _choose(logp, n, new_first, u):  # pragma: no cover
+@numba.njit(cache=True, inline="always")
+def _choose(logp, n, new_first, u):  # pragma: no cover - compiled
     """The choice 0..n-1 drawn with probabilities proportional to exp(logp[:n]).
 
     ``u`` is a uniform in [0, 1). The choices are searched in order, the last one
@@ -208,19 +218,18 @@ def indicator_sweep(
             free[nf] = j0
             nf += 1
         # log weights: the na components in use, then the m new choices
-        for a in range(na):
-            j = active[a]
-            if modified:
-                logp[a] = _log_weight_plane(
-                    math.log(cnt[j]), x, i, j, nrm, off, mean, planar, prec[j, 0] * om[i], nu
-                )
-            else:
-                logp[a] = _log_weight_axes(math.log(cnt[j]), x, i, j, mean, prec)
-        for q in range(m):
-            if modified:
+        if modified:
+            _log_weights_plane(
+                logp, active, na, cnt, x, i, nrm, off, mean, planar, prec, om[i], nu
+            )
+            for q in range(m):
                 logp[na + q] = log_new
-            else:
-                logp[na + q] = _log_weight_axes(log_new, x, i, q, opt_mean, opt_prec)
+        else:
+            for a in range(na):
+                j = active[a]
+                logp[a] = _log_gauss_axes(math.log(cnt[j]), x, i, mean, prec, j)
+            for q in range(m):
+                logp[na + q] = _log_gauss_axes(log_new, x, i, opt_mean, opt_prec, q)
         pick = _choose(logp, na + m, modified, u[ii])
         if pick < na:
             j = active[pick]
