@@ -54,3 +54,7 @@ def test_params_round_trip_and_checks():
         HansenParams(voxel=0.0)
     with pytest.raises(ParameterError, match="max_angle"):
         HansenParams(max_angle=120.0)
+    with pytest.raises(ParameterError, match=r"^\[ransac\] ransac = "):
+        HansenParams(ransac={"sigma": 0.01})
+    nested = HansenParams.from_dict({"voxel": 2.0, "ransac": {"sigma": 0.01}})
+    assert nested == p

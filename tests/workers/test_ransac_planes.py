@@ -160,8 +160,11 @@ def test_params_and_inputs_are_checked():
         RansacParams(sigma=0.0)
     with pytest.raises(ParameterError, match="confidence"):
         RansacParams(confidence=1.0)
-    with pytest.raises(ParameterError, match="max_hypotheses"):
+    with pytest.raises(ParameterError) as e:
         RansacParams(batch=32, max_hypotheses=16)
+    assert str(e.value) == (
+        "[ransac] max_hypotheses = 16 is out of range; valid: an integer 32..100000"
+    )
     with pytest.raises(ParameterError, match="unknown"):
         RansacParams.from_dict({"sigmaa": 1.0})
     p = RansacParams(sigma=0.01, max_planes=3)
