@@ -37,8 +37,9 @@ from pipeline.io.atomic import write_bytes
 from pipeline.io.ply import fan_triangles, write_mesh_ply
 from pipeline.outputs import read_patches
 from pipeline.report.drawing import id_colours, write_convergence_png
-from workers.igmm import igmm, tls_planes
+from workers.igmm import igmm
 from workers.pcm import pcm
+from workers.plane_geometry import tls_planes
 from workers.ransac_planes import plane_outlines
 
 __all__ = [
