@@ -315,7 +315,12 @@ class GraphConfig(Section):
     )  # fmt: skip
     stages: tuple[str, ...] = param(
         DEFAULT_CHAIN, list_of(choice(*STAGE_NAMES)), source="4.3, 5.3, 5.4, 5.5",
-        doc="Stage chain run on every block, in order (pipeline/engine/stages.py).",
+        doc="Stage chain run on every block, in order (pipeline/engine/stages.py): "
+        "division_stats (count, bounds, density per division, 5.5), normalised_rgb "
+        "(eq 2-3), supervoxels (Algorithm 4-1, eqs 4-1 .. 4-4), features (TLS normals eq "
+        "3-3, normalised saliency eq 3-2, over each super-voxel), mcrf (the multi-scale "
+        "CRF, ch. 5: label, confidence, classification), ransac (Algorithm 5-1 per "
+        "division on the planar classes: patches); mcrf_train is `urbanmodel train`'s.",
     )  # fmt: skip
     progress: bool = param(True, flag(), source="beyond the thesis", doc="Progress bar on stderr.")
     connect_timeout: float = param(

@@ -57,8 +57,11 @@ MODULES = _modules()
 
 
 def _imports(path: Path) -> Iterator[tuple[str, list[str], bool, int]]:
-    """(module, names, at top level, line) of every import outside ``TYPE_CHECKING``."""
+    """(module, names, at top level, line) of every import outside ``TYPE_CHECKING``
+    (relative imports resolved)."""
     tree = ast.parse(path.read_text(encoding="utf-8"))
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    package = parts[:-1]
     typing_only: set[int] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
@@ -71,8 +74,10 @@ def _imports(path: Path) -> Iterator[tuple[str, list[str], bool, int]]:
         if isinstance(node, ast.Import):
             for a in node.names:
                 yield a.name, [], id(node) in top, node.lineno
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            yield node.module, [a.name for a in node.names], id(node) in top, node.lineno
+        elif isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - (node.level - 1)] if node.level else []
+            mod = ".".join([*base, *([node.module] if node.module else [])])
+            yield mod, [a.name for a in node.names], id(node) in top, node.lineno
 
 
 def _internal(mod: str) -> str | None:

@@ -36,6 +36,9 @@ from typing import Any, ClassVar
 
 import numba
 import numpy as np
+from scipy.optimize import minimize
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import ParameterError, ShapeError
@@ -196,8 +199,6 @@ def _binned_scores(w: CRFWeights, Z: np.ndarray, B: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------- BP
 def _is_forest(n: int, edges: np.ndarray) -> bool:
     """True when the undirected graph has no cycle (and no repeated edge)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
 
     if edges.shape[0] >= n:
         return False
@@ -488,7 +489,6 @@ def fit_crf(
     -------
     (CRFWeights, info) with ``info`` = L-BFGS iterations, final loss, success flag.
     """
-    from scipy.optimize import minimize
 
     prm = params or CRFParams()
     X, e, F = _check(x, edges, fe)

@@ -23,13 +23,15 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+import pgeof
 
-from .covariance import csr_eigen
+from .covariance import csr_eigen, region_covariance
 from .errors import ParameterError, ShapeError
 from .neighbours import Neighbourhoods, knn
 from .normals import orient_mst, orient_up, robust_tls_normals
 from .params import Params, choice, integer, param
 from .saliency import SALIENCY_FLOOR, SALIENCY_NAMES, normalised_saliency, saliency
+from .spin_images import SpinImageParams, spin_images
 
 __all__ = [
     "EigenFeatures",
@@ -132,8 +134,6 @@ def eigen_features(
     if backend == "pgeof":
         w, nrm, _, _ = csr_eigen(pts, neighbourhoods=neighbourhoods)
     elif backend == "numpy":
-        from .covariance import region_covariance
-
         rc = region_covariance(pts, neighbourhoods=neighbourhoods)
         w, nrm = rc.eigenvalues, rc.normals
     else:
@@ -144,7 +144,6 @@ def eigen_features(
 
 def _adaptive(pts: np.ndarray, p: PointFeatureParams) -> tuple[EigenFeatures, Neighbourhoods]:
     """Eigen-entropy-optimal k per point (pgeof), with r at that k."""
-    import pgeof
 
     n = pts.shape[0]
     kk = min(p.k_max, n)
@@ -231,7 +230,6 @@ def _point_features(pts: np.ndarray, p: PointFeatureParams) -> EigenFeatures:
         ef, nb = _adaptive(pts, p)
     elif p.backend == "pgeof" and pts.shape[0]:
         # pgeof's k-NN on float32 centred coordinates, then the float64 kernel
-        import pgeof
 
         n = pts.shape[0]
         kk = min(p.k, n)
@@ -284,7 +282,6 @@ def _folded_spin(
     p: np.ndarray, pq: np.ndarray, nb: Neighbourhoods, nrm: np.ndarray | None
 ) -> np.ndarray:
     """Spin images of the centres ``pq`` over ``nb`` with |beta| (sign-free normals)."""
-    from .spin_images import SpinImageParams, spin_images
 
     if nrm is None:
         nrm = csr_eigen(p, neighbourhoods=nb, centres=pq)[1]
@@ -421,7 +418,6 @@ def context_features(
     -------
     (m, F) float32, finite everywhere, and the F names.
     """
-    from .covariance import csr_eigen
 
     p = np.asarray(xyz, dtype=np.float64)
     q = np.asarray(query, dtype=np.int64)
@@ -629,7 +625,6 @@ def region_features(
     -------
     (matrix, names) as :func:`feature_matrix`: float32, finite everywhere.
     """
-    from .covariance import csr_eigen
 
     c = np.asarray(centres, dtype=np.float64)
     r = np.asarray(radius, dtype=np.float64)

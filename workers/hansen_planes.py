@@ -23,6 +23,8 @@ from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .divisions import grouped_points
 from .params import Params, nested, number, param
@@ -158,8 +160,6 @@ def hansen_planes(
         j = np.concatenate(jj)
         n, d, c = pp.normal, pp.offset, pp.centroid
         join = coplanar(n[i], d[i], c[i], n[j], d[j], c[j], cos_max, prm.max_offset)
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
 
         a = coo_matrix((np.ones(int(join.sum())), (i[join], j[join])), shape=(P, P))
         _, parent = connected_components(a, directed=False)

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
+from .covariance import region_covariance
 from .errors import ParameterError, ShapeError
 from .neighbours import Neighbourhoods
 
@@ -68,7 +69,6 @@ def robust_tls_normals(
     tukey_c : float, > 0, default 4.685
         Tukey constant in units of the robust scale (4.685: 95 % efficiency).
     """
-    from .covariance import region_covariance
 
     if int(iterations) != iterations or not 0 <= iterations <= 50:
         raise ParameterError(f"iterations={iterations!r} must be an integer in 0..50")

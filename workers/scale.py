@@ -41,6 +41,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
+from .covariance import eigh3
+from .divisions import grouped_points
 from .errors import ParameterError, ShapeError
 
 __all__ = [
@@ -210,8 +212,6 @@ def optimal_scales(
     dict with (s,) arrays ``k``, ``r``, ``d``, ``mu``, ``rho``, ``kappa`` at the
     best k of each sample, and ``error`` (1 - |cos| of the angle there).
     """
-
-    from .covariance import eigh3
 
     p = np.asarray(xyz, dtype=np.float64)
     s = np.asarray(sample, dtype=np.int64)
@@ -387,8 +387,6 @@ def calibrate(
     -------
     ScaleCalibration
     """
-
-    from .divisions import grouped_points
 
     p, g = grouped_points(xyz, groups, "calibrate")
     if not np.isfinite(p).all():

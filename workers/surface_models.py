@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .divisions import grouped_points
 from .errors import ParameterError
 
 __all__ = ["Raster", "fill_holes", "hillshade", "surface_rasters"]
@@ -80,7 +81,6 @@ def surface_rasters(
     -------
     (dtm, dsm) : Raster, NaN where a cell has no point of its classes.
     """
-    from .divisions import grouped_points
 
     p, c = grouped_points(xyz, codes, "surface_rasters", "codes")
     ok = np.isfinite(p).all(axis=1)

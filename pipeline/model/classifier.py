@@ -139,7 +139,6 @@ def load_model(path: str | os.PathLike[str]) -> ClassifierModel:
 
 @lru_cache(maxsize=4)
 def _load_cached(path: str, _mtime: int) -> ClassifierModel:
-    from pipeline.model.classmaps import ClassMap
 
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
@@ -199,7 +198,6 @@ def _check_model_arrays(path: str, arrays: dict[str, np.ndarray], meta: dict[str
     ``s_lo``, ``s_hi`` (D,); all float64 and finite (bin edges may be infinite). Checked at load, so a
     damaged file is named before any work instead of failing inside a worker.
     """
-    from pipeline.model.classmaps import ClassMap
 
     try:
         K = ClassMap.from_dict(meta["class_map"]).n_classes

@@ -160,7 +160,7 @@ def test_precedence_defaults_file_flags(tmp_path):
         ("[mcrf]\nm_inference = 99\n", r"\[mcrf\] m_inference = 99 is out of range"),
         ("[ransac]\nvoxel_fraction = 2\n", r"\[ransac\] voxel_fraction = 2 is out of range"),
         ("[ransac]\ntau_factor = 0\n", r"\[ransac\] tau_factor = 0 is out of range"),
-        ("[planes]\npcm_eta = 0\n", r"\[planes\] pcm_eta = 0 is out of range"),
+        ("[planes]\npcm_eta = -1\n", r"\[planes\] pcm_eta = -1 is out of range"),
         ("[planes]\nsweeps = 0\n", r"\[planes\] sweeps = 0 is out of range"),
         ("[supervoxels]\nk0 = 1\n", r"\[supervoxels\] k0 = 1 is out of range; valid: an integer 2..256"),
         ("[features]\nk = 1\n", r"\[features\] k = 1 is out of range"),

@@ -272,7 +272,13 @@ def test_max_rms_bounds_the_precision_and_frees_a_trapped_plane() -> None:
     s = sample_precision(lab, 3, size, r2, 1.0, 1e-4, rng, s_min=1 / 0.05**2)
     assert (s >= 1 / 0.05**2).all() and s[0] > 1e5
     x, S, y = scene(rng, [([1, 0, 0], -3.0), ([1, 0, 0], -3.3)], n_each=120)
-    free = igmm(x, IgmmParams(sweeps=30, burn_in=10, start="one", max_rms=0.05), scatter=S, rng=0)
+    thesis = {"nu": 0.0, "split_gap": 0.0}  # the thesis's Gaussian, no split
+    free = igmm(
+        x, IgmmParams(sweeps=30, burn_in=10, start="one", max_rms=0.05, **thesis), scatter=S, rng=0
+    )
     assert free.k == 2 and adjusted_rand_index(y, free.labels) == 1.0
-    trap = igmm(x, IgmmParams(sweeps=30, burn_in=10, start="one", merge=False), scatter=S, rng=0)
+    trap = igmm(
+        x, IgmmParams(sweeps=30, burn_in=10, start="one", merge=False, max_rms=0.0, **thesis),
+        scatter=S, rng=0,
+    )  # fmt: skip
     assert trap.k == 1
