@@ -156,6 +156,37 @@ class PlanePatches:
     def n_patches(self) -> int:
         return int(self.count.size)
 
+    def ranks(self) -> np.ndarray:
+        """(P,) int64: each patch's rank among the patches of its group (0, 1, ...).
+
+        Patches come grouped (all of a group together, in the order found), so
+        ``group * stride + rank`` is a patch id that is stable for a group.
+        """
+        P = self.n_patches
+        if P == 0:
+            return np.zeros(0, dtype=np.int64)
+        first = np.r_[0, np.flatnonzero(np.diff(self.group)) + 1]
+        return np.arange(P) - np.repeat(first, np.diff(np.r_[first, P]))
+
+    def first_points(self) -> np.ndarray:
+        """(P,) int64: the index of each patch's first inlier point."""
+        n = self.point_patch.shape[0]
+        first = np.full(self.n_patches, n, dtype=np.int64)
+        has = self.point_patch >= 0
+        np.minimum.at(first, self.point_patch[has], np.flatnonzero(has))
+        return first
+
+    def majority_codes(self, codes: np.ndarray) -> np.ndarray:
+        """(P,) uint8: the most frequent of the points' class ``codes`` (0..255) in each
+        patch (ties: the lower code)."""
+        P = self.n_patches
+        if P == 0:
+            return np.zeros(0, dtype=np.uint8)
+        has = self.point_patch >= 0
+        key = self.point_patch[has] * 256 + np.asarray(codes)[has].astype(np.int64)
+        votes = np.bincount(key, minlength=P * 256).reshape(P, 256)
+        return votes.argmax(axis=1).astype(np.uint8)
+
 
 def ransac_iterations(w: np.ndarray | float, confidence: float, n: int = 3) -> np.ndarray:
     """Eq 5-13: i = log(1 - p) / log(1 - w^n), hypotheses needed at inlier ratio w.

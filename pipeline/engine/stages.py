@@ -458,34 +458,21 @@ def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
             "or give inputs with a classification"
         )
     if prm.method == "hansen":  # the comparison: all core points, voxels
-        hp = hansen_planes(f["xyz"], prm.hansen, eligible=f["core"], rng=ctx.rng)
-        pp = hp.patches
+        pp = hansen_planes(f["xyz"], prm.hansen, eligible=f["core"], rng=ctx.rng).patches
         # a patch's id and division: those of its first point (its store index is unique)
-        first_pt = np.full(pp.n_patches, f["xyz"].shape[0], dtype=np.int64)
-        has = pp.point_patch >= 0
-        np.minimum.at(first_pt, pp.point_patch[has], np.flatnonzero(has))
-        ids = f["pid"][first_pt] if pp.n_patches else np.zeros(0, np.int64)
-        division = f["division"][first_pt] if pp.n_patches else np.zeros(0, np.int64)
+        first = pp.first_points()
+        ids = f["pid"][first] if pp.n_patches else np.zeros(0, np.int64)
+        division = f["division"][first] if pp.n_patches else np.zeros(0, np.int64)
     else:
         planar = np.isin(codes, np.asarray(prm.planar_codes)) & f["core"]
         group = np.where(planar, f["division"], -1).astype(np.int64)
         pp = ransac_planes(f["xyz"], group, prm.params, rng=ctx.rng)
         division = pp.group
-        first = (
-            np.r_[0, np.flatnonzero(np.diff(pp.group)) + 1] if pp.n_patches else np.zeros(0, int)
-        )
-        rank = np.arange(pp.n_patches) - np.repeat(first, np.diff(np.r_[first, pp.n_patches]))
-        ids = pp.group * PATCH_ID_STRIDE + rank
+        ids = pp.group * PATCH_ID_STRIDE + pp.ranks()
     ol = patch_outlines(f["xyz"], pp)
     pid = np.full(pp.point_patch.shape[0], -1, dtype=np.int64)
     pid[pp.point_patch >= 0] = ids[pp.point_patch[pp.point_patch >= 0]]
-    # each patch's class: the majority code of its points
-    cls = np.zeros(pp.n_patches, dtype=np.uint8)
-    if pp.n_patches:
-        has = pp.point_patch >= 0
-        key = pp.point_patch[has] * 256 + np.asarray(codes)[has].astype(np.int64)
-        votes = np.bincount(key, minlength=pp.n_patches * 256).reshape(pp.n_patches, 256)
-        cls = votes.argmax(axis=1).astype(np.uint8)
+    cls = pp.majority_codes(codes)  # each patch's class: the majority code of its points
     return {
         "patch": pid,
         "patch_id": ids.astype(np.int64),

@@ -176,3 +176,23 @@ def test_params_and_inputs_are_checked():
         ransac_planes(np.zeros((5, 3)), np.zeros(4, np.int64))
     with pytest.raises(ShapeError, match="non-finite"):
         ransac_planes(np.full((5, 3), np.nan), np.zeros(5, np.int64))
+
+
+def test_patch_ranks_first_points_and_majority_codes_hand_built():
+    from workers.ransac_planes import PlanePatches
+
+    P = 4
+    pp = PlanePatches(
+        normal=np.zeros((P, 3)), offset=np.zeros(P), count=np.array([2, 1, 2, 1]),
+        centroid=np.zeros((P, 3)), rms=np.zeros(P), group=np.array([3, 3, 7, 9]),
+        hypotheses=np.zeros(P, np.int64), inlier_ratio=np.zeros(P),
+        point_patch=np.array([-1, 1, 0, 0, 2, 3, 2, -1]),
+    )  # fmt: skip
+    assert pp.ranks().tolist() == [0, 1, 0, 0]
+    assert pp.first_points().tolist() == [2, 1, 4, 5]
+    codes = np.array([9, 6, 6, 2, 11, 2, 2, 5])
+    # patch 0: codes 6, 2 (a tie: the lower code); 1: 6; 2: 11, 2 (tie: 2); 3: 2
+    assert pp.majority_codes(codes).tolist() == [2, 6, 2, 2]
+    empty = PlanePatches(*(np.zeros((0, 3)) if i in (0, 3) else np.zeros(0, np.int64)
+                           for i in range(8)), point_patch=np.full(3, -1))  # fmt: skip
+    assert empty.ranks().size == 0 and empty.majority_codes(np.zeros(3)).size == 0
