@@ -389,7 +389,9 @@ def test_tls_keys_are_checked_at_config_time(certs, tmp_path):
         load_config(None, {**keys, "graph.tls_ca_file": str(junk)})
     with pytest.raises(ConfigError, match=r"\[graph\] tls_cert = .* do not load"):
         load_config(None, {**keys, "graph.tls_key": str(certs / "worker-key.pem")})  # no match
-    with pytest.raises(ConfigError, match=r"\[graph\] tls_key = 5 must be a path string"):
+    with pytest.raises(
+        ConfigError, match=r"\[graph\] tls_key = 5 is out of range; valid: absent or a string"
+    ):
         load_config(None, {**keys, "graph.tls_key": 5})
 
 
