@@ -15,12 +15,10 @@ terrestrial scans (ch. 2, occlusion removal from several scans of a station).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar
 
 from pipeline.errors import ConfigError
-from workers.errors import ParameterError
 from workers.params import Params, flag, integer, list_of, number, optional, param
 
 __all__ = ["STATION_SITES", "SceneConfig", "resolve_config"]
@@ -47,6 +45,7 @@ class SceneConfig(Params):
     """
 
     SECTION: ClassVar[str] = "scene"
+    ERROR: ClassVar[type[Exception]] = ConfigError
     n_points: int = param(
         1_000_000, integer(1_000, 100_000_000), unit="points",
         source="beyond the thesis (its large-scale scan had 1,009,942 points)",
@@ -132,16 +131,11 @@ class SceneConfig(Params):
         doc="Most rays cast at once; the output does not depend on it.",
     )  # fmt: skip
 
-    def __post_init__(self) -> None:
-        try:
-            super().__post_init__()
-        except ParameterError as exc:
-            raise ConfigError(str(exc)) from exc
-
     def _check(self) -> None:
         if not self.elevation_min < self.elevation_max:
             raise self.invalid(
-                "elevation_max", f"must be > elevation_min = {self.elevation_min!r}"
+                "elevation_max",
+                f"is out of range; valid: a number > elevation_min = {self.elevation_min!r}",
             )
 
     @property
@@ -150,14 +144,6 @@ class SceneConfig(Params):
         if self.scans_per_station is not None:
             return int(self.scans_per_station)
         return 2 if self.pedestrians else 1
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> Self:
-        """Inverse of :meth:`to_dict`; an unknown key raises :class:`ConfigError`."""
-        try:
-            return super().from_dict(d)
-        except ParameterError as exc:
-            raise ConfigError(str(exc)) from exc
 
 
 def resolve_config(config: SceneConfig | None, overrides: dict[str, Any]) -> SceneConfig:

@@ -83,7 +83,10 @@ def test_errors_read_the_shared_format() -> None:
     )
     with pytest.raises(ConfigError, match=r"\[scene\] origin = \[0.0, 0.0\] is out of range"):
         SceneConfig(origin=(0.0, 0.0))  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match=r"elevation_max = 5.0 must be > elevation_min = 10.0"):
+    with pytest.raises(
+        ConfigError,
+        match=r"elevation_max = 5.0 is out of range; valid: a number > elevation_min = 10.0",
+    ):
         SceneConfig(elevation_min=10.0, elevation_max=5.0)
     with pytest.raises(ConfigError, match=r"\[scene\] unknown key\(s\) \['bogus'\]"):
         simulate_city_block(bogus=1)
