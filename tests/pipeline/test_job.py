@@ -363,3 +363,39 @@ def test_a_class_map_other_than_the_models_fails_before_any_work(tmp_path):
     with pytest.raises(ConfigError, match=r"class_map 'oakland5' has classes .* the model's"):
         run_job([src], tmp_path / "o", _cfg(**{"mcrf.class_map": "oakland5"}), log=lambda m: None)
     assert not (tmp_path / "o").exists()
+
+
+# ---------------------------------------------------------------- issue 17
+@pytest.mark.parametrize(
+    ("key", "value", "model_value"),
+    [("mcrf.scales", [5], "[10, 30, 80]"), ("mcrf.bins", 3, "8"), ("mcrf.m", 7, "4")],
+)
+def test_a_training_key_in_a_run_config_is_refused_before_any_work(
+    tmp_path, key, value, model_value
+):
+    """A run uses the model file's training keys: setting one to another value used to be
+    silently ignored (and re-ran every block through the fingerprint)."""
+    from pipeline.errors import ConfigError
+
+    src = write_las(tmp_path / "a.las", np.random.default_rng(0).uniform(0, 10, (300, 3)))
+    name = key.split(".")[1]
+    with pytest.raises(ConfigError) as ei:
+        run_job([src], tmp_path / "o", _cfg(**{key: value}), log=lambda m: None)
+    msg = str(ei.value)
+    assert f"[mcrf] {name} = {value!r} (the model's: {model_value})" in msg
+    assert "training keys" in msg and "pipeline/models/default" in msg and "m_inference" in msg
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_training_key_equal_to_the_model_s_is_accepted(tmp_path):
+    """A config used for `urbanmodel train` can be used for the run of its model (the
+    inputs have RGB: the packaged colour model)."""
+    from pipeline.engine.graph import PACKAGED_MODEL
+    from pipeline.engine.ingest import open_sources
+    from pipeline.job import preflight
+    from pipeline.model.classifier import load_model
+
+    stored = load_model(PACKAGED_MODEL).params
+    src = write_las(tmp_path / "a.las", np.random.default_rng(0).uniform(0, 10, (300, 3)))
+    cfg = _cfg(**{"mcrf.scales": list(stored.scales), "mcrf.m_inference": 3})
+    assert preflight(cfg, open_sources([src], cfg)) == [PACKAGED_MODEL]
