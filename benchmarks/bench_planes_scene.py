@@ -71,9 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     base = PlanesConfig()
     runs = {
         "modified IGMM (default)": base,
-        "modified IGMM, Gaussian (nu 0)": dataclasses.replace(base, nu=0.0),
-        "modified IGMM, no split (split_gap 0)": dataclasses.replace(base, split_gap=0.0),
-        "modified IGMM, no bound (max_rms 0)": dataclasses.replace(base, max_rms=0.0),
+        "modified IGMM, Gaussian (nu 0)": PlanesConfig.from_dict({"nu": 0.0}),
+        "modified IGMM, no split (split_gap 0)": PlanesConfig.from_dict({"split_gap": 0.0}),
+        "modified IGMM, no bound (max_rms 0)": PlanesConfig.from_dict({"max_rms": 0.0}),
         "plain IGMM": dataclasses.replace(base, method="plain"),
         "PCM (eta 2)": dataclasses.replace(base, method="pcm"),
     }
