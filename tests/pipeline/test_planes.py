@@ -48,7 +48,8 @@ def run(city, tmp_path_factory, dask_client):
 
 
 def test_config_round_trip_and_errors() -> None:
-    c = PlanesConfig(method="plain", nu=0.0, split_gap=0.0, min_patches=5)
+    c = PlanesConfig.from_dict({"method": "plain", "nu": 0.0, "split_gap": 0.0, "min_patches": 5})
+    assert c.igmm.nu == 0.0 and c.igmm_params().model == "plain" and c.min_patches == 5
     assert PlanesConfig.from_dict(c.to_dict()) == c
     for bad, word in (
         ({"method": "kmeans"}, "method"),
@@ -56,10 +57,11 @@ def test_config_round_trip_and_errors() -> None:
         ({"min_patches": 0}, "min_patches"),
         ({"nu": -1.0}, "nu"),
         ({"enabled": "yes"}, "enabled"),
-        ({"pcm_eta": 0.0}, "pcm_eta"),
+        ({"pcm_eta": -1.0}, "pcm_eta"),
+        ({"burn_in": 60}, "burn_in"),
     ):
-        with pytest.raises(ConfigError, match=word):
-            PlanesConfig(**bad)
+        with pytest.raises(ConfigError, match=rf"\[planes\] {word} = .* is out of range"):
+            PlanesConfig.from_dict(bad)
 
 
 @pytest.mark.slow
@@ -156,7 +158,9 @@ def test_cluster_patches_rejects_duplicate_ids() -> None:
         cluster_patches(patches, PlanesConfig(), seed=0)
     patches["id"] = np.arange(P)
     for method in ("modified", "plain", "pcm"):
-        res = cluster_patches(patches, PlanesConfig(method=method, sweeps=10, burn_in=2), seed=0)
+        res = cluster_patches(
+            patches, PlanesConfig.from_dict({"method": method, "sweeps": 10, "burn_in": 2}), seed=0
+        )
         assert res["id"].size == 1 and res["patches"].tolist() == [P], method  # one ground
         np.testing.assert_allclose(np.abs(res["normal"][0]), [0, 0, 1], atol=1e-9)
     assert "trace_pcm_cost" in res and res["trace_loglik"].size == 0
