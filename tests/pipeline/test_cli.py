@@ -34,7 +34,7 @@ def test_info_prints_points_bounds_fields_crs(capsys):
 @pytest.mark.parametrize(
     ("flags", "match"),
     [
-        (["--grid", "0"], "[grid] divisions = 0 is out of range; valid: 1..4096"),
+        (["--grid", "0"], "[grid] divisions = 0 is out of range; valid: an integer 1..4096"),
         (["--halo", "-2"], "[grid] halo = -2.0 is out of range"),
         (["--workers", "-1"], "[graph] workers = -1 is out of range"),
         (["--scheduler", "nowhere"], "tcp://HOST:PORT"),

@@ -207,7 +207,9 @@ def test_degenerate_tiles(tmp_path, dask_client):
 def test_bad_supervoxel_config_is_a_config_error(tmp_path):
     from pipeline.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=r"\[supervoxels\] k0=1 must be an integer in 2..256"):
+    with pytest.raises(
+        ConfigError, match=r"\[supervoxels\] k0 = 1 is out of range; valid: an integer 2..256"
+    ):
         JobConfig().replace(**{"supervoxels.k0": 1})
     with pytest.raises(ConfigError, match=r"\[supervoxels\] sigma"):
         JobConfig().replace(**{"supervoxels.sigma": -1.0})

@@ -77,7 +77,6 @@ def test_scaled_extra_bytes_and_mixed_colour_survive(tmp_path, rng, dask_client)
     p = _las(
         tmp_path / "x.las",
         xyz,
-        fmt=6,
         extra=(laspy.ExtraBytesParams("range_m", "int32", scales=[0.01], offsets=[0.0]), rng_m),
         rgb=rng.integers(0, 65535, (400, 3)),
     )
