@@ -2,7 +2,7 @@
 # Entry point of the urbanmodel image; the cluster tests run this same script.
 #   scheduler [dask scheduler options]     a Dask scheduler (default port 8786)
 #   worker ADDRESS [dask worker options]   a Dask worker process with the package
-#   run|demo|info|train|calibrate ...      the urbanmodel command line
+#   run|demo|info|config|train|calibrate   the urbanmodel command line
 #   anything else                          executed as given
 #
 # TLS: with URBANMODEL_TLS_CA_FILE, URBANMODEL_TLS_CERT and URBANMODEL_TLS_KEY set
@@ -58,7 +58,7 @@ case "$cmd" in
             --dashboard-address "${URBANMODEL_DASHBOARD:-:0}" \
             ${tls[@]+"${tls[@]}"} "$@"
         ;;
-    run|demo|info|train|calibrate)
+    run|demo|info|config|train|calibrate)
         exec urbanmodel "$cmd" "$@"
         ;;
     "")

@@ -161,7 +161,7 @@ def test_entrypoint_dispatches_and_rejects_a_bare_worker(tmp_path):
     assert res.stdout.strip() == "hello"
 
 
-@pytest.mark.parametrize("cmd", ["run", "demo", "info", "train", "calibrate"])
+@pytest.mark.parametrize("cmd", ["run", "demo", "info", "config", "train", "calibrate"])
 def test_entrypoint_routes_every_urbanmodel_command(tmp_path, cmd):
     res = _entry(tmp_path, cmd, "a.laz", "--out", "o b")
     assert res.returncode == 0, res.stderr
