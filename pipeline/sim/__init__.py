@@ -1,7 +1,8 @@
 """Synthetic terrestrial LIDAR scans of a city block: the demo scene and test truth.
 
-A fixed city block is ray-cast from several scanner stations the way a
-terrestrial scanner samples a street (thesis ch. 2); every point carries its
+A city block (the fixed one, or one drawn from a layout seed) is ray-cast from
+several scanner stations the way a terrestrial scanner samples a street (thesis
+ch. 2); every point carries its
 ground truth (class, plane, station, scan, ray) for the thesis's ch. 4-6
 algorithms. The modules, in the order they depend on each other:
 
@@ -10,6 +11,8 @@ algorithms. The modules, in the order they depend on each other:
 * :mod:`~pipeline.sim.truth`: the records a scan returns (:class:`SyntheticScan`,
   the plane table, the layout of the objects);
 * :mod:`~pipeline.sim.geometry`: primitive shapes and their ray intersections;
+* :mod:`~pipeline.sim.layout`: what the block holds, the fixed layout and the
+  random one (its parameter ranges);
 * :mod:`~pipeline.sim.scene`: the layout of the block (ground, buildings, trees,
   signboards, pedestrians) and :func:`city_block_layout`;
 * :mod:`~pipeline.sim.raycast`: the scanner, :func:`simulate_city_block`;

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from pipeline.errors import ConfigError
-from workers.params import Params, flag, integer, list_of, number, optional, param
+from workers.params import Params, choice, flag, integer, list_of, number, optional, param
 
 __all__ = ["STATION_SITES", "SceneConfig", "resolve_config"]
 
@@ -55,8 +55,9 @@ class SceneConfig(Params):
     )  # fmt: skip
     stations: int = param(
         4, integer(1, len(STATION_SITES)), unit="stations", source="ch. 2",
-        doc="Scanner stations, taken in order from fixed sites along the streets "
-        "(with 4 every building is seen by a station).",
+        doc="Scanner stations: with the fixed layout taken in order from fixed sites "
+        "along the streets (with 4 every building is seen by a station); with the "
+        "random layout drawn on the roads.",
     )  # fmt: skip
     range_noise: float = param(
         0.01, number(0.0, 0.2), unit="metres",
@@ -80,8 +81,20 @@ class SceneConfig(Params):
     )  # fmt: skip
     seed: int = param(
         0, integer(0, 2**63 - 1), source="beyond the thesis",
-        doc="Seed of every random draw (range noise, crown scattering, colour noise, "
-        "pedestrian walks); the layout of the block is fixed.",
+        doc="Seed of every random draw of a scan (range noise, crown scattering, colour "
+        "noise, pedestrian walks); with `layout = \"random\"` also of the layout unless "
+        "`layout_seed` is given.",
+    )  # fmt: skip
+    layout: str = param(
+        "fixed", choice("fixed", "random"), source="beyond the thesis",
+        doc="Layout of the block: \"fixed\", the one hand-made block (the seed changes "
+        "only noise and pedestrians); \"random\", streets, buildings, trees, signboards, "
+        "ground slope and stations drawn from the layout seed (ranges in "
+        "pipeline.sim.scene), so that scans of different seeds are different places.",
+    )  # fmt: skip
+    layout_seed: int | None = param(
+        None, optional(integer(0, 2**63 - 1)), source="beyond the thesis",
+        doc="Seed of the random layout; absent means `seed`. Ignored by the fixed layout.",
     )  # fmt: skip
     scans_per_station: int | None = param(
         None, optional(integer(1, 8)), unit="scans", source="ch. 2",
@@ -119,7 +132,8 @@ class SceneConfig(Params):
     )  # fmt: skip
     ground_slope: tuple[float, float] = param(
         (0.008, -0.004), list_of(number(-0.01, 0.01), 2, 2), source="beyond the thesis",
-        doc="Ground gradient (dz/dx, dz/dy) (a gently sloped street).",
+        doc="Ground gradient (dz/dx, dz/dy) (a gently sloped street) of the fixed "
+        "layout; the random layout draws its own.",
     )  # fmt: skip
     colour_noise: float = param(
         0.03, number(0.0, 0.5), unit="fraction of full scale", source="beyond the thesis",
@@ -144,6 +158,11 @@ class SceneConfig(Params):
         if self.scans_per_station is not None:
             return int(self.scans_per_station)
         return 2 if self.pedestrians else 1
+
+    @property
+    def effective_layout_seed(self) -> int:
+        """Seed of the random layout (resolves ``layout_seed=None`` to ``seed``)."""
+        return int(self.seed if self.layout_seed is None else self.layout_seed)
 
 
 def resolve_config(config: SceneConfig | None, overrides: dict[str, Any]) -> SceneConfig:

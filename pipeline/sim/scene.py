@@ -1,8 +1,14 @@
 """The layout of the synthetic city block: ground, buildings, trees, signs, pedestrians.
 
-A fixed block of about 120 m x 120 m (local metric frame, x east, y north, z
-up; :attr:`SceneConfig.origin` is added to every output coordinate), built to
-exercise these thesis sections:
+A block of 120 m x 120 m (local metric frame, x east, y north, z up;
+:attr:`SceneConfig.origin` is added to every output coordinate). What it holds
+is a :class:`~pipeline.sim.layout.Plan`: the fixed hand-made block by default
+(``layout = "fixed"``), or one drawn from the layout seed (``layout =
+"random"``, the ranges in :mod:`pipeline.sim.layout`); :class:`Scene` builds
+either with the same builders (:meth:`Scene._add_prism`, ``_add_tree``,
+``_add_sign``), so both get their truth the same way. The fixed block is built
+to exercise these thesis sections (a random block has the same kinds of
+objects, without the staged occlusion):
 
 * ch. 2 (occlusion removal): with ``pedestrians=True`` every station is scanned
   twice (two "times"); pedestrians walk between the two scans, constrained so
@@ -48,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.classes import CLASSES, UNCLASSIFIED
-from pipeline.sim.config import STATION_SITES, SceneConfig, resolve_config
+from pipeline.sim.config import SceneConfig, resolve_config
 from pipeline.sim.geometry import (
     ABSORB,
     Board,
@@ -57,9 +63,16 @@ from pipeline.sim.geometry import (
     Ground,
     Prism,
     Shape,
-    Windows,
     salt_of,
     window_grid,
+)
+from pipeline.sim.layout import (
+    EXTENT,
+    PrismSpec,
+    SignSpec,
+    TreeSpec,
+    fixed_plan,
+    random_plan,
 )
 from pipeline.sim.truth import (
     BuildingTruth,
@@ -78,7 +91,7 @@ MAN_MADE = _CODE["man-made"]
 PATHWAY = _CODE["pathway"]
 TERRAIN = _CODE["terrain"]
 
-_EXTENT = 60.0  # half side of the ground square, metres
+_EXTENT = EXTENT  # half side of the ground square, metres
 # pedestrians are cylinders from this height above the ground: feet, which are
 # within range noise of the ground, would defeat the greater-range rule
 _PED_CLEARANCE = 0.15
@@ -142,61 +155,8 @@ class _Registry:
         return len(self.surfaces) - 1
 
 
-# -------------------------------------------------------------------- layout
-_BOXES: tuple[tuple[str, tuple[float, float], tuple[float, float], float, float, str, Windows], ...] = (
-    # name, centre xy, half sizes, height, rotation (deg), material, windows
-    ("building0", (27.0, 22.0), (11.0, 6.0), 7.0, 0.0, "brick", Windows(1.0, 3.0, 1.5, 3.0, 1.4)),
-    ("building1", (12.5, 20.0), (4.5, 10.0), 12.0, 0.0, "plaster", Windows(1.0, 3.2, 1.6, 3.2, 1.5)),
-    ("building2", (28.0, 46.0), (9.0, 5.0), 18.0, 25.0, "concrete", Windows(1.2, 3.5, 1.8, 2.6, 1.6)),
-    ("building3", (-30.0, -28.0), (12.0, 7.0), 10.0, -30.0, "sandstone", Windows(1.0, 3.0, 1.4, 3.5, 1.2)),
-    ("building4", (16.0, -16.0), (8.0, 6.0), 10.0, 0.0, "panel", Windows(0.8, 3.0, 2.0, 2.0, 1.6)),
-    ("building5", (42.0, -36.0), (8.0, 12.0), 22.0, 12.0, "darkbrick", Windows(1.0, 3.4, 1.7, 2.8, 1.3)),
-)  # fmt: skip
-# name, centre xy, circumradius, sides, height, rotation (deg), material
-_POLYGONS: tuple[tuple[str, tuple[float, float], float, int, float, float, str], ...] = (
-    ("polygon0", (-30.0, 30.0), 9.0, 10, 14.0, 9.0, "white"),
-)
-# name, xy, trunk radius, crown centre height, crown semi-axes (horizontal, vertical)
-_TREES: tuple[tuple[str, tuple[float, float], float, float, float, float], ...] = (
-    ("tree0", (25.0, 12.0), 0.35, 5.5, 3.4, 4.2),  # occludes building0/face0 from station 0
-    ("tree1", (45.0, 10.5), 0.25, 5.0, 2.6, 3.0),
-    ("tree2", (-13.0, 9.0), 0.25, 5.5, 3.0, 3.2),
-    ("tree3", (-45.0, 10.5), 0.30, 6.0, 3.2, 3.5),
-    ("tree4", (-14.0, 42.0), 0.30, 6.5, 3.5, 4.0),
-    ("tree5", (-12.0, -12.0), 0.25, 5.0, 2.8, 3.0),
-    ("tree6", (-52.0, -12.0), 0.30, 5.5, 3.0, 3.2),
-    ("tree7", (-20.0, -52.0), 0.30, 6.0, 3.4, 3.6),
-    ("tree8", (33.0, -10.0), 0.25, 5.0, 2.5, 3.0),
-    ("tree9", (52.0, 30.0), 0.30, 6.0, 3.2, 3.8),
-    ("tree10", (12.0, -45.0), 0.25, 5.0, 2.8, 3.0),
-)
-# name, post xy, board normal azimuth (deg), width, height, bottom above ground
-_SIGNS: tuple[tuple[str, tuple[float, float], float, float, float, float], ...] = (
-    ("sign0", (10.0, -5.8), 180.0, 1.6, 0.9, 2.1),
-    ("sign1", (-5.8, 15.0), 270.0, 1.4, 1.0, 2.2),
-    ("sign2", (-20.0, 5.8), 60.0, 1.8, 0.8, 2.0),
-    ("sign3", (5.8, -40.0), 0.0, 1.2, 1.2, 2.0),
-)
-# pathway regions: centre xy, half length, half width, angle (deg), material;
-# later entries win (roads over sidewalks)
-_PATHS: tuple[tuple[tuple[float, float], float, float, float, str], ...] = (
-    ((0.0, 5.25), 60.0, 1.25, 0.0, "sidewalk"),
-    ((0.0, -5.25), 60.0, 1.25, 0.0, "sidewalk"),
-    ((5.25, 0.0), 60.0, 1.25, 90.0, "sidewalk"),
-    ((-5.25, 0.0), 60.0, 1.25, 90.0, "sidewalk"),
-    ((-14.0, 14.0), 9.5, 1.0, 135.0, "footpath"),
-    ((0.0, 0.0), 60.0, 4.0, 0.0, "road"),
-    ((0.0, 0.0), 60.0, 4.0, 90.0, "road"),
-)
-
-
 def _ground_z(slope: tuple[float, float], x: Any, y: Any) -> Any:
     return slope[0] * np.asarray(x) + slope[1] * np.asarray(y)
-
-
-def _rot(deg: float) -> np.ndarray:
-    a = math.radians(deg)
-    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
 
 
 class Scene:
@@ -204,7 +164,10 @@ class Scene:
 
     def __init__(self, cfg: SceneConfig) -> None:
         self.cfg = cfg
-        g = cfg.ground_slope
+        plan = fixed_plan(cfg) if cfg.layout == "fixed" else random_plan(cfg)
+        self.slope = plan.slope
+        self.paths = plan.paths
+        g = plan.slope
         reg = _Registry([], [], [])
         self.reg = reg
         self.static: list[Shape] = []
@@ -215,95 +178,96 @@ class Scene:
         self.path_materials = {
             name: reg.material(name) for name in ("road", "sidewalk", "footpath", "grass")
         }
-        glass = reg.material("glass")
-        buildings: list[BuildingTruth] = []
-        specs: list[tuple[str, np.ndarray, float, str, Windows | None]] = []
-        for name, c, (hx, hy), h, ang, mat, box_win in _BOXES:
-            local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
-            specs.append((name, local @ _rot(ang).T + np.asarray(c), h, mat, box_win))
-        for name, c, rad, k, h, ang, mat in _POLYGONS:
-            a = np.radians(ang + 360.0 * np.arange(k) / k)
-            v = np.c_[np.cos(a), np.sin(a)] * rad + np.asarray(c)
-            specs.append((name, v, h, mat, None))
-        for name, verts, h, mat, win in specs:
-            m = reg.material(mat)
-            centre = verts.mean(axis=0)
-            z_ref = float(_ground_z(g, centre[0], centre[1]))
-            z_base = float(np.min(_ground_z(g, verts[:, 0], verts[:, 1]))) - 1.0
-            z_top = z_ref + h
-            prism = Prism(verts, z_base, z_top, [], -1)
-            face_ids, recess_ids, side_s, inner_s = [], [], [], []
-            for i in range(len(verts)):
-                n = np.array([prism.nx[i], prism.ny[i], 0.0])
-                pid = reg.plane(n, prism.d[i], MAN_MADE, f"{name}/face{i}")
-                face_ids.append(pid)
-                side_s.append(reg.surface(f"{name}/face{i}", MAN_MADE, pid, m))
-                has = False
-                if win is not None:
-                    _, nc, nr = window_grid(float(prism.length[i]), h, win)
-                    has = nc > 0 and nr > 0
-                if has:
-                    rid = reg.plane(
-                        n, prism.d[i] + cfg.window_depth, MAN_MADE, f"{name}/face{i}/recess"
-                    )
-                    recess_ids.append(rid)
-                    inner_s.append(reg.surface(f"{name}/face{i}/recess", MAN_MADE, rid, glass))
-                    prism.windows[i] = win
-                else:
-                    recess_ids.append(-1)
-                    inner_s.append(ABSORB)
-            roof = reg.plane(np.array([0.0, 0.0, 1.0]), -z_top, MAN_MADE, f"{name}/roof")
-            prism.side_surfaces = np.asarray(side_s, dtype=np.int32)
-            prism.top_surface = reg.surface(f"{name}/roof", MAN_MADE, roof, m)
-            prism.z_ref = z_ref
-            if any(w is not None for w in prism.windows):
-                prism.inner = Prism(verts, z_base, z_top, inner_s, ABSORB, inset=cfg.window_depth)
-            self.static.append(prism)
-            buildings.append(
-                BuildingTruth(
-                    name, verts.copy(), z_base, z_top, tuple(face_ids), tuple(recess_ids), roof
-                )
-            )
-        trees: list[TreeTruth] = []
-        m_trunk, m_crown = reg.material("trunk"), reg.material("crown")
-        for name, (x, y), r, ch, ah, av in _TREES:
-            z = float(_ground_z(g, x, y))
-            s_trunk = reg.surface(f"{name}/trunk", TRUNK, -1, m_trunk)
-            s_crown = reg.surface(f"{name}/crown", VEGETATION, -1, m_crown)
-            self.static.append(Cylinder(x, y, r, z - 0.5, z + ch, s_trunk))
-            crown = Crown((x, y, z + ch), (ah, ah, av), cfg.crown_density, s_crown)
-            crown.salt = salt_of(len(trees), 7)
-            self.static.append(crown)
-            trees.append(
-                TreeTruth(name, (x, y), r, (z - 0.5, z + ch), (x, y, z + ch), (ah, ah, av))
-            )
-        signs: list[SignboardTruth] = []
-        m_front, m_back = reg.material("board_front"), reg.material("board_back")
-        m_metal = reg.material("metal")
-        for name, (x, y), az, w, h, bottom in _SIGNS:
-            z = float(_ground_z(g, x, y))
-            ang = math.radians(az)
-            n = np.array([math.cos(ang), math.sin(ang), 0.0])
-            centre = (x, y, z + bottom + h / 2)
-            pid = reg.plane(n, -float(n @ np.asarray(centre)), MAN_MADE, f"{name}/board")
-            front = reg.surface(f"{name}/board/front", MAN_MADE, pid, m_front)
-            back = reg.surface(f"{name}/board/back", MAN_MADE, pid, m_back)
-            self.static.append(Board(centre, ang, w / 2, h / 2, front, back))
-            post = reg.surface(f"{name}/post", MAN_MADE, -1, m_metal)
-            self.static.append(Cylinder(x, y, 0.05, z - 0.5, z + bottom, post))
-            signs.append(
-                SignboardTruth(
-                    name, centre, (float(n[0]), float(n[1]), 0.0), w, h, pid, (x, y), 0.05
-                )
-            )
-        self.buildings, self.trees, self.signs = buildings, trees, signs
-        st = np.array(STATION_SITES[: cfg.stations], dtype=np.float64)
+        self._glass = reg.material("glass")
+        self.buildings = [self._add_prism(spec) for spec in plan.prisms]
+        self.trees: list[TreeTruth] = []
+        self._m_trunk, self._m_crown = reg.material("trunk"), reg.material("crown")
+        for tree in plan.trees:
+            self.trees.append(self._add_tree(tree))
+        self._m_front, self._m_back = reg.material("board_front"), reg.material("board_back")
+        self._m_metal = reg.material("metal")
+        self.signs = [self._add_sign(sign) for sign in plan.signs]
+        st = plan.sites
         zs = _ground_z(g, st[:, 0], st[:, 1]) + cfg.station_height
         self.stations = np.c_[st, zs]
         self.pedestrians: list[PedestrianTruth] = []
         self.ped_objects: list[list[Shape]] = [[] for _ in range(cfg.n_times)]
         if cfg.pedestrians:
             self._place_pedestrians()
+
+    # ------------------------------------------------------------ builders
+    def _add_prism(self, spec: PrismSpec) -> BuildingTruth:
+        """A building: face, recess (window pane) and roof planes, the prism itself."""
+        reg, g, cfg = self.reg, self.slope, self.cfg
+        name, verts, h, win = spec.name, spec.verts, spec.height, spec.windows
+        m = reg.material(spec.material)
+        centre = verts.mean(axis=0)
+        z_ref = float(_ground_z(g, centre[0], centre[1]))
+        z_base = float(np.min(_ground_z(g, verts[:, 0], verts[:, 1]))) - 1.0
+        z_top = z_ref + h
+        prism = Prism(verts, z_base, z_top, [], -1)
+        face_ids, recess_ids, side_s, inner_s = [], [], [], []
+        for i in range(len(verts)):
+            n = np.array([prism.nx[i], prism.ny[i], 0.0])
+            pid = reg.plane(n, prism.d[i], MAN_MADE, f"{name}/face{i}")
+            face_ids.append(pid)
+            side_s.append(reg.surface(f"{name}/face{i}", MAN_MADE, pid, m))
+            has = False
+            if win is not None:
+                _, nc, nr = window_grid(float(prism.length[i]), h, win)
+                has = nc > 0 and nr > 0
+            if has:
+                rid = reg.plane(
+                    n, prism.d[i] + cfg.window_depth, MAN_MADE, f"{name}/face{i}/recess"
+                )
+                recess_ids.append(rid)
+                inner_s.append(reg.surface(f"{name}/face{i}/recess", MAN_MADE, rid, self._glass))
+                prism.windows[i] = win
+            else:
+                recess_ids.append(-1)
+                inner_s.append(ABSORB)
+        roof = reg.plane(np.array([0.0, 0.0, 1.0]), -z_top, MAN_MADE, f"{name}/roof")
+        prism.side_surfaces = np.asarray(side_s, dtype=np.int32)
+        prism.top_surface = reg.surface(f"{name}/roof", MAN_MADE, roof, m)
+        prism.z_ref = z_ref
+        if any(w is not None for w in prism.windows):
+            prism.inner = Prism(verts, z_base, z_top, inner_s, ABSORB, inset=cfg.window_depth)
+        self.static.append(prism)
+        return BuildingTruth(
+            name, verts.copy(), z_base, z_top, tuple(face_ids), tuple(recess_ids), roof
+        )
+
+    def _add_tree(self, spec: TreeSpec) -> TreeTruth:
+        """A trunk cylinder and an ellipsoidal crown (no planes)."""
+        reg = self.reg
+        name, (x, y), r, ch = spec.name, spec.xy, spec.trunk_radius, spec.crown_height
+        axes = spec.crown_axes
+        z = float(_ground_z(self.slope, x, y))
+        s_trunk = reg.surface(f"{name}/trunk", TRUNK, -1, self._m_trunk)
+        s_crown = reg.surface(f"{name}/crown", VEGETATION, -1, self._m_crown)
+        self.static.append(Cylinder(x, y, r, z - 0.5, z + ch, s_trunk))
+        crown = Crown((x, y, z + ch), axes, self.cfg.crown_density, s_crown)
+        crown.salt = salt_of(len(self.trees), 7)
+        self.static.append(crown)
+        return TreeTruth(name, (x, y), r, (z - 0.5, z + ch), (x, y, z + ch), axes)
+
+    def _add_sign(self, spec: SignSpec) -> SignboardTruth:
+        """A two-sided board (one plane) on a post."""
+        reg = self.reg
+        name, (x, y), w, h, bottom = spec.name, spec.xy, spec.width, spec.height, spec.bottom
+        z = float(_ground_z(self.slope, x, y))
+        ang = math.radians(spec.azimuth)
+        n = np.array([math.cos(ang), math.sin(ang), 0.0])
+        centre = (x, y, z + bottom + h / 2)
+        pid = reg.plane(n, -float(n @ np.asarray(centre)), MAN_MADE, f"{name}/board")
+        front = reg.surface(f"{name}/board/front", MAN_MADE, pid, self._m_front)
+        back = reg.surface(f"{name}/board/back", MAN_MADE, pid, self._m_back)
+        self.static.append(Board(centre, ang, w / 2, h / 2, front, back))
+        post = reg.surface(f"{name}/post", MAN_MADE, -1, self._m_metal)
+        self.static.append(Cylinder(x, y, 0.05, z - 0.5, z + bottom, post))
+        return SignboardTruth(
+            name, centre, (float(n[0]), float(n[1]), 0.0), w, h, pid, (x, y), 0.05
+        )
 
     # ------------------------------------------------------------ pedestrians
     def _place_pedestrians(self) -> None:
@@ -316,7 +280,7 @@ class Scene:
         hits a pedestrian in one scan hits the static background, which lies
         farther, in the others.
         """
-        cfg, g = self.cfg, self.cfg.ground_slope
+        cfg, g = self.cfg, self.slope
         rng = np.random.default_rng([cfg.seed, 3])
         T = cfg.n_times
         st = self.stations
@@ -386,7 +350,7 @@ class Scene:
             tuple(self.signs),
             tuple(self.pedestrians),
             self.stations.copy(),
-            self.cfg.ground_slope,
+            self.slope,
             _EXTENT,
             self.cfg.origin,
         )
@@ -395,7 +359,7 @@ class Scene:
         """Material index and class of ground points from the pathway regions."""
         mat = np.full(x.shape, self.path_materials["grass"], dtype=np.int32)
         cls = np.full(x.shape, TERRAIN, dtype=np.uint8)
-        for (cx, cy), hl, hw, ang, name in _PATHS:
+        for (cx, cy), hl, hw, ang, name in self.paths:
             a = math.radians(ang)
             u = (x - cx) * math.cos(a) + (y - cy) * math.sin(a)
             v = -(x - cx) * math.sin(a) + (y - cy) * math.cos(a)
