@@ -2,9 +2,8 @@
 
 A city block (the fixed one, or one drawn from a layout seed) is ray-cast from
 several scanner stations the way a terrestrial scanner samples a street (thesis
-ch. 2); every point carries its
-ground truth (class, plane, station, scan, ray) for the thesis's ch. 4-6
-algorithms. The modules, in the order they depend on each other:
+ch. 2); every point carries its ground truth (class, plane, station, scan, ray)
+for the thesis's ch. 4-6 algorithms. The modules, in the order they depend on each other:
 
 * :mod:`~pipeline.sim.config`: :class:`SceneConfig`, the declared ``[scene]``
   parameters;

@@ -19,6 +19,10 @@ def test_config_round_trip() -> None:
     assert SceneConfig.from_dict(SceneConfig().to_dict()) == SceneConfig()
     assert cfg.n_times == 2 and SceneConfig().n_times == 1
     assert SceneConfig(scans_per_station=3).n_times == 3
+    rnd = SceneConfig(layout="random", layout_seed=5, seed=9)
+    assert SceneConfig.from_dict(rnd.to_dict()) == rnd
+    assert rnd.effective_layout_seed == 5 and cfg.effective_layout_seed == 9
+    assert SceneConfig().layout == "fixed" and SceneConfig().layout_seed is None
 
 
 @pytest.mark.parametrize(
@@ -36,6 +40,10 @@ def test_config_round_trip() -> None:
         ("origin", (0.0, 0.0)),
         ("origin", (0.0, float("inf"), 0.0)),
         ("seed", -1),
+        ("layout", "curvy"),
+        ("layout", 1),
+        ("layout_seed", -1),
+        ("layout_seed", 1.5),
         ("scans_per_station", 0),
         ("n_pedestrians", 0),
         ("station_height", 10.0),
