@@ -55,6 +55,12 @@ angles in degrees):
   posts and trunks, 15 m apart (the spacing shrinks if the sites do not fit).
   A station on a road sees the ground, its street and whatever faces it.
 
+Why: copying the label of the nearest point of one scan to the points of
+another (scipy cKDTree on xyz, 200 k-point scans) scores OA 0.9997 from seed 1
+to seed 2 of the fixed block -- it measures memorisation -- but 0.587 from
+random layout 11 to 12 and 0.306 from 11 to 13 (about the share of the
+majority class, pathway, 0.60-0.65).
+
 A draw is retried up to its attempts and then dropped (never relaxed), except
 the stations, whose number is the configured one. Names are as in the fixed
 layout (``buildingK``, ``polygon0``, ``treeK``, ``signK``), so plane names are too.

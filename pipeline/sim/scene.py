@@ -390,8 +390,9 @@ def _walk_disjoint(
 def city_block_layout(config: SceneConfig | None = None, **overrides: Any) -> SceneLayout:
     """The objects of the synthetic block (local frame), without casting rays.
 
-    Parameters are those of :func:`simulate_city_block`; only ``stations``,
-    ``station_height``, ``ground_slope``, ``pedestrians``, ``n_pedestrians``,
-    ``pedestrian_step``, ``scans_per_station`` and ``seed`` matter here.
+    Parameters are those of :func:`simulate_city_block`; only ``layout``,
+    ``layout_seed``, ``stations``, ``station_height``, ``ground_slope``,
+    ``pedestrians``, ``n_pedestrians``, ``pedestrian_step``,
+    ``scans_per_station`` and ``seed`` matter here.
     """
     return Scene(resolve_config(config, overrides)).layout()
