@@ -2,7 +2,8 @@
 
     urbanmodel run INPUT... --out DIR [--config FILE] [--grid N | --division-size M]
                    [--halo M] [--scheduler ADDR] [--workers K] [--seed S]
-    urbanmodel demo --out DIR [--points N] [...the run options]
+    urbanmodel demo --out DIR [--points N] [--layout fixed|random] [--layout-seed N]
+                    [...the run options]
     urbanmodel info INPUT...
     urbanmodel config [--config FILE]
     urbanmodel calibrate LABELLED... --out CONFIG [--config FILE] [--plane-dim NAME]
@@ -80,6 +81,16 @@ def _parser() -> argparse.ArgumentParser:
     )
     demo.add_argument(
         "--pedestrians", action="store_true", help="add pedestrians moving between two scans"
+    )
+    demo.add_argument(
+        "--layout",
+        choices=("fixed", "random"),
+        default="fixed",
+        help="the block's layout: the fixed one (default) or one drawn at random from "
+        "--layout-seed (pipeline/sim/layout.py)",
+    )
+    demo.add_argument(
+        "--layout-seed", type=int, metavar="N", help="seed of a random layout (default: --seed)"
     )
     _add_job_options(demo)
     cal = sub.add_parser(
@@ -175,7 +186,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
     cfg = _config(args)
-    scene = SceneConfig(n_points=args.points, pedestrians=args.pedestrians, seed=cfg.seed)
+    scene = SceneConfig(
+        n_points=args.points, pedestrians=args.pedestrians, seed=cfg.seed,
+        layout=args.layout, layout_seed=args.layout_seed,
+    )  # fmt: skip
     _say(f"demo: simulating a city block of ~{args.points} points (seed {cfg.seed})")
     scan = simulate_city_block(scene)
     inputs = write_scans_las(scan, Path(args.out) / "input")

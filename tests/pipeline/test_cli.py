@@ -227,3 +227,27 @@ def test_an_unexpected_error_is_one_line_and_a_crash_file(tmp_path, capsys, monk
     assert "internal error: KeyError" in out and "Traceback" not in out
     crash = next(tmp_path.glob("urbanmodel-crash-*.txt"))
     assert "Traceback" in crash.read_text() and str(crash) in out
+
+
+def test_demo_layout_flags_reach_the_simulator(tmp_path, capsys, monkeypatch):
+    """`demo --layout random --layout-seed N` scans a block drawn from N (issue 18)."""
+    import laspy
+
+    import pipeline.job
+
+    seen = {}
+
+    def fake_run_job(inputs, out, cfg, log=None):
+        seen[out.name] = np.concatenate([laspy.read(p).xyz for p in inputs])
+        return {"timings": {"total": 0.0}, "points_out": 0, "throughput_points_per_s": 0.0}
+
+    monkeypatch.setattr(pipeline.job, "run_job", fake_run_job)
+    for name, flags in [("fixed", []), ("r7", ["--layout", "random", "--layout-seed", "7"]),
+                        ("r7b", ["--layout", "random", "--layout-seed", "7"]),
+                        ("r8", ["--layout", "random", "--layout-seed", "8"])]:  # fmt: skip
+        assert main(["demo", "--out", str(tmp_path / name), "--points", "5000", *flags]) == 0
+    assert not np.array_equal(seen["fixed"], seen["r7"])
+    np.testing.assert_array_equal(seen["r7"], seen["r7b"])  # a layout seed repeats its block
+    assert not np.array_equal(seen["r7"], seen["r8"])
+    assert main(["demo", "--out", str(tmp_path / "bad"), "--layout-seed", "-1"]) == 2
+    assert "[scene] layout_seed = -1 is out of range" in capsys.readouterr().err
