@@ -118,6 +118,9 @@ def _leaves(cls: type[Params], path: tuple[str, ...] = ()) -> list[tuple[tuple[s
     return out
 
 
+_KEY_MAPS: dict[type, dict[str, tuple[str, ...]]] = {}
+
+
 class Section(Params):
     """A TOML table: the section's own declared keys plus its embedded ones, flat."""
 
@@ -125,7 +128,16 @@ class Section(Params):
 
     @classmethod
     def key_map(cls) -> dict[str, tuple[str, ...]]:
-        """TOML key -> attribute path (``("ransac", "tau_factor")`` for an embedded key)."""
+        """TOML key -> attribute path (``("ransac", "tau_factor")`` for an embedded key).
+
+        Derived once per class from its fields (every to_dict/from_dict reads it)."""
+        cached = _KEY_MAPS.get(cls)
+        if cached is None:
+            cached = _KEY_MAPS[cls] = cls._build_key_map()
+        return cached
+
+    @classmethod
+    def _build_key_map(cls) -> dict[str, tuple[str, ...]]:
         out: dict[str, tuple[str, ...]] = {}
         for f in fields(cls):  # type: ignore[arg-type]
             if "valid" in f.metadata:
@@ -471,10 +483,11 @@ class MCRFConfig(Section):
         """``stored`` (a model file's parameters) with this section's inference keys over it."""
         d = stored.to_dict()
         mine = self.params.to_dict()
+        km = self.key_map()
         for dec in self.declarations():
             if not dec.inference:
                 continue
-            path = self.key_map()[dec.name]
+            path = km[dec.name]
             if path == ("model",):
                 if self.model:
                     d["model"] = self.model
