@@ -19,6 +19,7 @@ for the thesis's ch. 4-6 algorithms. The modules, in the order they depend on ea
 """
 
 from pipeline.sim.config import SceneConfig
+from pipeline.sim.draws import OUTSIDE_RANGES, TRAINING_RANGES, draw_scene
 from pipeline.sim.raycast import simulate_city_block
 from pipeline.sim.scene import city_block_layout
 from pipeline.sim.truth import (
@@ -33,6 +34,8 @@ from pipeline.sim.truth import (
 from pipeline.sim.write import scan_las_header, write_scans_las
 
 __all__ = [
+    "OUTSIDE_RANGES",
+    "TRAINING_RANGES",
     "BuildingTruth",
     "PedestrianTruth",
     "PlaneTruth",
@@ -42,6 +45,7 @@ __all__ = [
     "SyntheticScan",
     "TreeTruth",
     "city_block_layout",
+    "draw_scene",
     "scan_las_header",
     "simulate_city_block",
     "write_scans_las",

@@ -135,6 +135,13 @@ class SceneConfig(Params):
         doc="Ground gradient (dz/dx, dz/dy) (a gently sloped street) of the fixed "
         "layout; the random layout draws its own.",
     )  # fmt: skip
+    grass_roughness: float = param(
+        0.0, number(0.0, 0.2), unit="metres", source="beyond the thesis (issues 18, 19)",
+        doc="RMS height of the grass about the ground plane: a fixed height field "
+        "(plane waves of 0.2-3 m wavelength, drawn from the layout seed, 70 % of the "
+        "variance) plus a per-return blade term (30 %); pathways stay smooth. "
+        "0 is a flat lawn.",
+    )  # fmt: skip
     colour_noise: float = param(
         0.03, number(0.0, 0.5), unit="fraction of full scale", source="beyond the thesis",
         doc="Standard deviation of the per-point RGB noise.",

@@ -30,7 +30,7 @@ import numpy as np
 from pipeline.errors import ConfigError
 from pipeline.sim.config import SceneConfig, resolve_config
 from pipeline.sim.geometry import RayBlock, Shape, salt_of
-from pipeline.sim.scene import Scene
+from pipeline.sim.scene import GRASS_FIELD_SHARE, TERRAIN, Scene
 from pipeline.sim.truth import PlaneTruth, SyntheticScan
 
 __all__ = ["simulate_city_block"]
@@ -238,7 +238,16 @@ def simulate_city_block(config: SceneConfig | None = None, **overrides: Any) -> 
             )
             rgb = np.clip(np.rint(mat_rgb[mat] + noise), 0, _FULL16).astype(np.uint16)
             inten = mat_refl[mat] * _FULL16 * (1.0 + 0.05 * rng.normal(0.0, 1.0, n))
-            parts["xyz"].append(o + rng_m[:, None] * d + origin)
+            xyz = o + rng_m[:, None] * d
+            if scene.grass is not None and ground.any():  # rough grass: vertical offsets
+                g_idx = np.flatnonzero(ground)[gc == TERRAIN]
+                dz = scene.grass.height(exact[g_idx, 0], exact[g_idx, 1])
+                blade = cfg.grass_roughness * np.sqrt(1.0 - GRASS_FIELD_SHARE)
+                dz += rng.normal(0.0, blade, g_idx.size)
+                xyz[g_idx, 2] += dz
+                rng_m = rng_m.copy()
+                rng_m[g_idx] = np.linalg.norm(xyz[g_idx] - o, axis=1)
+            parts["xyz"].append(xyz + origin)
             parts["rgb"].append(rgb)
             parts["intensity"].append(np.clip(np.rint(inten), 0, _FULL16).astype(np.uint16))
             parts["cls"].append(cls)

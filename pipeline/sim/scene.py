@@ -36,6 +36,10 @@ Geometry:
   ``"<building>/faceK/recess"``, since all panes of a facade are one geometric
   plane; the reveals are not modelled). Roofs are planes in the table but a
   scanner below them never sees them;
+* grass (``grass_roughness`` > 0) is the ground plane plus a height field
+  (:class:`GrassField`) and a per-return blade term; a return on grass is moved
+  vertically by them (not cast again: they are centimetres), its plane id stays
+  the ground's;
 * tree crowns are ellipsoidal participating media of density
   ``crown_density``; trunks and posts are solid vertical cylinders;
 * signboards are two-sided rectangles (blue front, white back) on a post.
@@ -159,6 +163,42 @@ def _ground_z(slope: tuple[float, float], x: Any, y: Any) -> Any:
     return slope[0] * np.asarray(x) + slope[1] * np.asarray(y)
 
 
+GRASS_WAVES = 16  # plane waves of the grass height field
+GRASS_WAVELENGTHS = (0.2, 3.0)  # metres, log-uniform
+GRASS_FIELD_SHARE = 0.7  # of the variance; the rest is per return (blades)
+
+
+@dataclass(frozen=True)
+class GrassField:
+    """The grass's height above the ground plane: a sum of plane waves.
+
+    ``h(x, y) = a sum_k cos(k_k . (x, y) + phi_k)`` with ``GRASS_WAVES`` waves of
+    log-uniform wavelengths in ``GRASS_WAVELENGTHS``, uniform directions and
+    phases, drawn from the layout seed (so every scan of a block sees the same
+    surface), scaled to an RMS of ``sqrt(GRASS_FIELD_SHARE) * rms``.
+    """
+
+    k: np.ndarray  # (K, 2) wave vectors, rad / m
+    phase: np.ndarray  # (K,)
+    amplitude: float
+
+    @classmethod
+    def draw(cls, seed: int, rms: float) -> GrassField:
+        rng = np.random.default_rng([seed, 7])
+        lo, hi = np.log(GRASS_WAVELENGTHS[0]), np.log(GRASS_WAVELENGTHS[1])
+        lam = np.exp(rng.uniform(lo, hi, GRASS_WAVES))
+        ang = rng.uniform(0.0, 2 * math.pi, GRASS_WAVES)
+        k = (2 * math.pi / lam)[:, None] * np.c_[np.cos(ang), np.sin(ang)]
+        phase = rng.uniform(0.0, 2 * math.pi, GRASS_WAVES)
+        # a sum of K unit cosines of random phase has variance K / 2
+        amp = rms * math.sqrt(GRASS_FIELD_SHARE) / math.sqrt(GRASS_WAVES / 2)
+        return cls(k, phase, amp)
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        arg = np.multiply.outer(x, self.k[:, 0]) + np.multiply.outer(y, self.k[:, 1])
+        return self.amplitude * np.cos(arg + self.phase).sum(axis=-1)
+
+
 class Scene:
     """Layout + registry + ray-castable objects of one configuration."""
 
@@ -178,6 +218,8 @@ class Scene:
         self.path_materials = {
             name: reg.material(name) for name in ("road", "sidewalk", "footpath", "grass")
         }
+        seed = cfg.effective_layout_seed if cfg.layout == "random" else 0
+        self.grass = GrassField.draw(seed, cfg.grass_roughness) if cfg.grass_roughness else None
         self._glass = reg.material("glass")
         self.buildings = [self._add_prism(spec) for spec in plan.prisms]
         self.trees: list[TreeTruth] = []
