@@ -26,6 +26,7 @@ import numpy as np
 import pgeof
 
 from .covariance import csr_eigen, region_covariance
+from .cylinders import CYLINDER_NAMES, cylinder_features
 from .errors import ParameterError, ShapeError
 from .neighbours import Neighbourhoods, knn
 from .normals import orient_mst, orient_up, robust_tls_normals
@@ -367,6 +368,7 @@ def context_features(
     slab_cells: tuple[float, ...] = (),
     slab_heights: tuple[float, ...] = (1.0,),
     spin_scales: tuple[int, ...] = (),
+    cylinder_scales: tuple[int, ...] = (),
 ) -> tuple[np.ndarray, list[str]]:
     """Multi-scale eigen-features and vertical-column features at query points.
 
@@ -396,7 +398,11 @@ def context_features(
       alpha over [0, R] by ``SPIN_BETA_BINS`` bins of |beta| over [0, R]
       (folded: a normal's sign is arbitrary), normalised to sum 1, e.g.
       ``spin_k30_a0_b0`` (the share of the region at the point's own normal
-      line and tangent plane).
+      line and tangent plane);
+    * per k of ``cylinder_scales``: the vertical-cylinder fit of the query
+      point's k-NN region (:func:`workers.cylinders.cylinder_features`: log
+      radius, relative residual and arc share of a circle fitted to its plan),
+      e.g. ``cyl_logr_k30``: a trunk's or a pole's arc against a wall's strip.
 
     Parameters
     ----------
@@ -413,6 +419,7 @@ def context_features(
     slab_cells : tuple of float, each > 0 m, default () (none)
     slab_heights : tuple of float, each > 0 m, default (1.0,)
     spin_scales : tuple of int, each 3..256, default () (none)
+    cylinder_scales : tuple of int, each 3..256, default () (none)
 
     Returns
     -------
@@ -425,7 +432,11 @@ def context_features(
         raise ShapeError(f"xyz must have shape (n, 3), got {p.shape}")
     if q.size and (q.min() < 0 or q.max() >= p.shape[0]):
         raise ShapeError(f"query indices must be in 0..{p.shape[0] - 1}")
-    for key, ks in (("scales", scales), ("spin_scales", spin_scales)):
+    for key, ks in (
+        ("scales", scales),
+        ("spin_scales", spin_scales),
+        ("cylinder_scales", cylinder_scales),
+    ):
         for k in ks:
             if int(k) != k or not 3 <= k <= 256:
                 raise ParameterError(f"{key}: k={k!r} must be an integer in 3..256")
@@ -451,12 +462,15 @@ def context_features(
         names += [
             f"spin_k{k}_a{i}_b{j}" for i in range(SPIN_ALPHA_BINS) for j in range(SPIN_BETA_BINS)
         ]
+    for k in cylinder_scales:
+        names += [f"{n}_k{k}" for n in CYLINDER_NAMES]
     out = np.zeros((q.size, len(names)), dtype=np.float32)
     if q.size == 0 or p.shape[0] == 0:
         return out, names
     j = 0
     pq = p[q]
-    kmax = min(max((*scales, *spin_scales)), p.shape[0]) if scales or spin_scales else 0
+    every_k = (*scales, *spin_scales, *cylinder_scales)
+    kmax = min(max(every_k), p.shape[0]) if every_k else 0
     if near is not None:
         near = np.asarray(near, dtype=np.int64)
         if near.shape[0] != q.size or near.ndim != 2 or near.shape[1] < kmax:
@@ -509,6 +523,9 @@ def context_features(
     for k in spin_scales:
         out[:, j : j + nspin] = _folded_spin(p, pq, region(k), normals.get(int(k)))
         j += nspin
+    for k in cylinder_scales:
+        out[:, j : j + 3] = cylinder_features(p, region(k))
+        j += 3
     np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
     return out, names
 

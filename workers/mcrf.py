@@ -144,6 +144,12 @@ class MCRFParams(Params):
         ":func:`workers.features.context_features`); () = none. k = 10 was chosen on the "
         "Oakland validation block.",
     )  # fmt: skip
+    cylinder_scales: tuple[int, ...] = param(
+        (), _K, unit="points", source="beyond the thesis (issue 18: thin structures)",
+        doc="k of the vertical-cylinder features (:func:`workers.cylinders.cylinder_features`: "
+        "log radius, relative residual and arc share of a circle fitted to the plan of the "
+        "node's k-NN region); () = none.",
+    )  # fmt: skip
     local_term: str = param(
         "mean", choice(*LOCAL_TERMS), source="eq 5-6", inference=True,
         doc='How the local CRF gives a super-voxel\'s P_l (:func:`local_term`): "mid" = the '

@@ -100,12 +100,18 @@ def _context(
     p: np.ndarray, at: np.ndarray, params: MCRFParams, near: np.ndarray | None = None
 ) -> tuple[np.ndarray, list[str]]:
     """The context features (multi-scale eigen, vertical columns) of the points ``at``."""
-    if not (params.scales or params.column_cells or params.slab_cells or params.spin_scales):
+    if not (
+        params.scales
+        or params.column_cells
+        or params.slab_cells
+        or params.spin_scales
+        or params.cylinder_scales
+    ):
         return np.zeros((at.size, 0), np.float32), []
     return context_features(
         p, at, scales=params.scales, cells=params.column_cells, near=near,
         slab_cells=params.slab_cells, slab_heights=params.slab_heights,
-        spin_scales=params.spin_scales,
+        spin_scales=params.spin_scales, cylinder_scales=params.cylinder_scales,
     )  # fmt: skip
 
 
@@ -146,7 +152,16 @@ def _node_inputs(
     point CRF's ``neighbours + 1``); each smaller neighbourhood is a prefix of it.
     """
     kq = min(
-        max((*params.scales, *params.spin_scales, POINT_K, params.neighbours + 1)), p.shape[0]
+        max(
+            (
+                *params.scales,
+                *params.spin_scales,
+                *params.cylinder_scales,
+                POINT_K,
+                params.neighbours + 1,
+            )
+        ),
+        p.shape[0],
     )
     if at.size and kq:
         near = knn(p, k=kq, query=p[at], backend="pgeof").indices.reshape(at.size, kq)
@@ -165,7 +180,7 @@ def _node_inputs(
             p, nb.indptr, nb.indices, p[at], nb.radius, ground_z=ground[at], nrgb=nrgb
         )
     else:
-        plain = MCRFParams(scales=(), column_cells=(), spin_scales=())  # no context features
+        plain = MCRFParams(scales=(), column_cells=(), spin_scales=(), cylinder_scales=())
         onames = feature_names(nrgb is not None, plain)[1]
         ox = np.zeros((0, len(onames)), np.float32)
     return _NodeInputs(ox, onames, cx, cnames, near)

@@ -1,7 +1,10 @@
 """The classifier through the tiled service (thesis ch. 5, the multi-scale CRF; issue 5).
 
-A model is trained once on a small synthetic block (seed 1) with ``train`` on
-the session cluster and run on another block (seed 2): the scores land in
+A model is trained once on a small synthetic block (drawn scene 11, its own
+random layout and sensor, ``pipeline.sim.draw_scene``) with ``train`` on the
+session cluster and run on another block (drawn scene 12: another layout, so
+the score is not memorisation; the nearest-label copy from 11 to 12 is printed
+and bounded far below the model): the scores land in
 ``report.json`` and ``confusion.png``, the labels in ``points.laz``; the
 baselines come from the same file; model files are checked on load; colour
 models refuse inputs without RGB; training refuses inputs it cannot learn
@@ -28,7 +31,7 @@ from pipeline.job import run_job
 from pipeline.model.classifier import MODEL_VERSION, load_model, save_model
 from pipeline.model.classmaps import load_class_map
 from pipeline.model.train import train
-from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
+from pipeline.sim import draw_scene, simulate_city_block, write_scans_las
 
 THESIS = load_class_map("thesis")
 THESIS_CODES = {5, 64, 6, 11, 2}
@@ -71,18 +74,37 @@ def _scores(rep) -> str:
     return f"OA {m['overall_accuracy']:.4f} mIoU {m['miou']:.4f}"
 
 
+TRAIN_SCENE, TEST_SCENE = 11, 12  # draw_scene seeds: two layouts, two sensors
+
+
+def _draw(seed: int):
+    return simulate_city_block(draw_scene(seed, n_points=N_POINTS, stations=4))
+
+
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
-    """Seed 1 (training) and seed 2 (test) synthetic blocks as LAS scans; seed 2 also without RGB."""
+    """Drawn scenes 11 (training) and 12 (test) as LAS scans; 12 also without RGB."""
     d = tmp_path_factory.mktemp("scenes")
-    s1 = write_scans_las(simulate_city_block(SceneConfig(n_points=N_POINTS, seed=1)), d / "s1")
-    s2 = write_scans_las(simulate_city_block(SceneConfig(n_points=N_POINTS, seed=2)), d / "s2")
-    return {"train": s1, "test": s2, "test_no_rgb": [_without_rgb(s2, d / "s2_no_rgb.las")]}
+    a, b = _draw(TRAIN_SCENE), _draw(TEST_SCENE)
+    s1 = write_scans_las(a, d / "s1")
+    s2 = write_scans_las(b, d / "s2")
+    # the sanity baseline: the label of the nearest training point
+    from scipy.spatial import cKDTree
+
+    _, i = cKDTree(a.xyz).query(b.xyz, k=1)
+    nn_oa = float(np.mean(a.classification[i] == b.classification))
+    print(f"\nnearest-label copy {TRAIN_SCENE} -> {TEST_SCENE}: OA {nn_oa:.4f}")
+    return {
+        "train": s1,
+        "test": s2,
+        "test_no_rgb": [_without_rgb(s2, d / "s2_no_rgb.las")],
+        "nn_copy_oa": nn_oa,
+    }
 
 
 @pytest.fixture(scope="module")
 def colour_model(scenes, tmp_path_factory, dask_client):
-    """A colour model trained on seed 1 (``[mcrf] colour = true``)."""
+    """A colour model trained on scene 11 (``[mcrf] colour = true``)."""
     d = tmp_path_factory.mktemp("model")
     path = d / "colour.npz"
     model = train(
@@ -98,7 +120,7 @@ def colour_model(scenes, tmp_path_factory, dask_client):
 
 @pytest.fixture(scope="module")
 def colour_run(scenes, colour_model, tmp_path_factory, dask_client):
-    """The colour model on seed 2 (the file's own model: mcrf)."""
+    """The colour model on scene 12 (the file's own model: mcrf)."""
     out = tmp_path_factory.mktemp("run_mcrf")
     cfg = _cfg(**{"mcrf.model_file": str(colour_model[0])})
     rep = run_job(scenes["test"], out, cfg, client=dask_client, log=_quiet)
@@ -127,9 +149,11 @@ def test_run_scores_the_trained_model(colour_run, scenes):
     m = rep["metrics"]
     assert m["model"] == "mcrf" and m["class_map"] == "thesis"
     assert m["classes"] == list(THESIS.classes) and m["codes"] == list(THESIS.codes)
-    # measured 0.966 (mIoU 0.82) on this 60 k point block; the 1 M point block gives 0.98
-    assert m["overall_accuracy"] >= 0.90, m
-    assert m["miou"] >= 0.60, m
+    # trained on scene 11, scored on scene 12 (another layout and sensor): measured OA
+    # 0.967, mIoU 0.855, against 0.583 for the nearest-label copy
+    assert m["overall_accuracy"] >= 0.93, m
+    assert m["miou"] >= 0.75, m
+    assert m["overall_accuracy"] >= scenes["nn_copy_oa"] + 0.3, (m, scenes["nn_copy_oa"])
     assert set(m["per_class"]) == set(THESIS.classes)
     for name, pc in m["per_class"].items():
         assert pc["support"] > 0, name
@@ -184,8 +208,9 @@ def test_baselines_run_from_the_same_model_file(
     print(f"\nsynthetic colour {kind}: {_scores(rep)}")
     m = rep["metrics"]
     assert m["model"] == kind
-    # measured: lr 0.969, local 0.963, regional 0.967
-    assert m["overall_accuracy"] >= 0.88, m
+    # measured (scene 11 -> 12): lr 0.963, local 0.965, regional 0.962, point 0.986
+    assert m["overall_accuracy"] >= 0.92, m
+    assert m["overall_accuracy"] >= scenes["nn_copy_oa"] + 0.3, m
     assert np.asarray(m["confusion"]).sum() == m["points_evaluated"] > 0
     lab = np.asarray(laspy.read(tmp_path / "points.laz")["label"])
     mcrf = np.asarray(laspy.read(colour_run[1] / "points.laz")["label"])
@@ -418,8 +443,10 @@ def test_cli_train_then_run(scenes, tmp_path, dask_client, capsys):
     with capsys.disabled():
         print(f"\nsynthetic geometry mcrf (CLI): {_scores(rep)}")
     assert rep["state"] == "done" and rep["config"]["mcrf"]["model_file"] == str(model)
-    # geometry only is weaker than colour: measured 0.755 (one block)
-    assert rep["metrics"]["overall_accuracy"] >= 0.65
+    # geometry only is weaker than colour: measured OA 0.909 (mIoU 0.764) from scene 11 to
+    # 12, where the grass is rough (a flat lawn is a road to geometry)
+    assert rep["metrics"]["overall_accuracy"] >= 0.85
+    assert rep["metrics"]["overall_accuracy"] >= scenes["nn_copy_oa"] + 0.25
     assert (out / "confusion.png").is_file() and not (out / "recording.rrd").exists()
 
 
