@@ -422,6 +422,46 @@ def input_warnings(sources: Sequence[Any]) -> list[str]:
     return out
 
 
+def block_stats(gres: GraphResult, states: dict[int, dict[str, Any]]) -> dict[int, dict[str, Any]]:
+    """Per done block (run now or resumed, from its stored state): core points, seconds,
+    the ``mcrf`` stage's seconds and the stages' stats (``BlockContext.stats``); only
+    blocks whose stages reported stats."""
+    out: dict[int, dict[str, Any]] = {}
+    for b in sorted({r.block for r in gres.done} | set(gres.skipped_blocks)):
+        st = states.get(b, {})
+        stats = st.get("stats") or {}
+        if not stats:
+            continue
+        out[b] = {
+            "points": int(st.get("points", 0)),
+            "seconds": float(st.get("seconds", 0.0)),
+            "mcrf_seconds": float(st.get("stage_seconds", {}).get("mcrf", 0.0)),
+            **stats,
+        }
+    return out
+
+
+def refine_summary(per_block: dict[int, dict[str, Any]], core_points: int) -> dict[str, Any]:
+    """The point-level refinement summed over the blocks: points refined and their share
+    of the core points, labels changed, super-voxels selected, seconds and their share
+    of the ``mcrf`` stage's and of the block tasks' seconds."""
+    tot = {
+        k: sum(v.get(k, 0) for v in per_block.values())
+        for k in ("refine_points", "refine_changed", "refine_supervoxels", "refine_seconds")
+    }
+    mcrf_s = sum(v["mcrf_seconds"] for v in per_block.values())
+    block_s = sum(v["seconds"] for v in per_block.values())
+    return {
+        "points": int(tot["refine_points"]),
+        "share": round(tot["refine_points"] / max(core_points, 1), 4),
+        "changed": int(tot["refine_changed"]),
+        "supervoxels": int(tot["refine_supervoxels"]),
+        "seconds": round(float(tot["refine_seconds"]), 4),
+        "share_of_mcrf_seconds": round(tot["refine_seconds"] / max(mcrf_s, 1e-9), 4),
+        "share_of_block_seconds": round(tot["refine_seconds"] / max(block_s, 1e-9), 4),
+    }
+
+
 def _report_base(
     config: JobConfig,
     sources: Sequence[Any],
@@ -456,6 +496,9 @@ def _report_base(
         }
     for name, why in gres.skipped_stages.items():
         stages[name] = {"skipped": why}
+    per_block = block_stats(gres, states)
+    if "mcrf" in stages and any("refine_points" in v for v in per_block.values()):
+        stages["mcrf"]["refine"] = refine_summary(per_block, core_points_done)
     return {
         "urbanmodel": "report/1",
         "config": config.to_dict(),
@@ -479,6 +522,8 @@ def _report_base(
             "failed": len(gres.failed),
             "points_run": done_points,
             "halo_points_run": sum(r.halo_points for r in gres.done),
+            # per block (run now or resumed): its core points, seconds and the stages' stats
+            "stats": {str(b): v for b, v in sorted(per_block.items())},
         },
         "stages": stages,
     }

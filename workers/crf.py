@@ -366,13 +366,16 @@ def crf_marginals(
     params: CRFParams | None = None,
     *,
     bins: np.ndarray | None = None,
+    offset: np.ndarray | None = None,
 ) -> np.ndarray:
     """Node marginals (n, C) of the CRF by loopy BP (softmax when there are no edges).
 
     With ``bins`` (:func:`fit_bins`), ``x`` are the plain features and ``w`` the
     weights of ``expand_bins(x, bins)``: the node scores are then gathered from
     the bins' weights instead of multiplying the (n, D (b + 2)) one-hot matrix
-    (the same scores, 20x less memory and time at inference).
+    (the same scores, 20x less memory and time at inference). ``offset`` (n, C)
+    is added to the log node potentials (a prior per node, e.g. the weighted log
+    posterior of a coarser model, :mod:`workers.refine`; ``-inf`` rules a class out).
     """
     prm = params or CRFParams()
     X, e, F = _check(x, edges, fe)
@@ -381,6 +384,11 @@ def crf_marginals(
         th = _scores(w, np.zeros((0, w.node.shape[1] - 1)), F)[1]
     else:
         node, th = _scores(w, X, F)
+    if offset is not None:
+        off = np.asarray(offset, dtype=np.float64)
+        if off.shape != node.shape:
+            raise ShapeError(f"offset must have shape {node.shape}, got {off.shape}")
+        node = node + off
     if e.shape[0] == 0 or w.edge.shape[2] == 0:
         return np.exp(node - _lse(node, axis=1)[:, None])
     b, _, _ = loopy_bp(

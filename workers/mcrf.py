@@ -42,6 +42,7 @@ from .crf import (
 )
 from .errors import ParameterError, ShapeError
 from .params import Params, choice, integer, list_of, nested, number, param
+from .refine import RefineParams
 
 if TYPE_CHECKING:
     from .mcrf_inputs import BlockInputs
@@ -92,7 +93,8 @@ class MCRFParams(Params):
     regression on the super-voxel features (node potentials only); ``point`` =
     the thesis's point-level CRF baseline without super-voxels (every point a
     node with its own k-NN region features, edges to its ``neighbours``
-    nearest points).
+    nearest points). ``refinement``: the point-level refinement of doubtful
+    super-voxels (:mod:`workers.refine`, beyond the thesis).
     """
 
     SECTION: ClassVar[str] = "mcrf"
@@ -155,10 +157,13 @@ class MCRFParams(Params):
         "edge potentials do not depend on how many points hang off a mid-point, so more "
         'drawn points give local_term = "mean" more votes without changing training.',
     )  # fmt: skip
+    refinement: RefineParams = nested(RefineParams)
 
     def _check(self) -> None:
         if not isinstance(self.crf, CRFParams):
             raise self.invalid("crf", "is not valid; valid: a table of CRF settings")
+        if not isinstance(self.refinement, RefineParams):
+            raise self.invalid("refinement", "is not valid; valid: a table of refine settings")
         if self.bins == 1:
             raise self.invalid("bins", "is out of range; valid: 0 (no bins) or 2..64")
 

@@ -44,6 +44,7 @@ __all__ = [
     "block_inputs",
     "feature_names",
     "point_graph_inputs",
+    "point_subgraph_inputs",
     "point_training_arrays",
     "training_arrays",
 ]
@@ -287,6 +288,69 @@ def point_graph_inputs(
         edges = np.unique(np.sort(np.c_[a[keep], b[keep]], axis=1), axis=0)
     x, names = _node_inputs(p, node_points, g, nrgb, params).features(np.arange(node_points.size))
     return x, names, node_points, edges.astype(np.int64)
+
+
+def point_subgraph_inputs(
+    xyz: np.ndarray,
+    nodes: np.ndarray,
+    *,
+    nrgb: np.ndarray | None,
+    params: MCRFParams,
+    ground: np.ndarray | None = None,
+    ring: bool = False,
+) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
+    """The point-level CRF's inputs on a subset of the points (:mod:`workers.refine`).
+
+    The nodes are ``nodes`` with the features of their own k-NN regions over all
+    the points (as :func:`point_graph_inputs` gives them at inference), joined
+    to those of their ``params.neighbours`` nearest points that are nodes too.
+
+    Parameters
+    ----------
+    xyz : (n, 3) float array
+    nodes : (q,) int array
+        Sorted, unique point indices in 0..n - 1.
+    nrgb : (n, 3) float array or None
+    params : MCRFParams
+    ground : (n,) float array, optional
+        The local ground height of each point (default: computed).
+    ring : bool, default False
+        Also make nodes of the nearest points of ``nodes`` that are not in it (after
+        the q nodes, in point order), joined to the nodes whose neighbours they are.
+
+    Returns
+    -------
+    x : (q + r, F) float32, the nodes' features
+    names : list of str
+    node_points : (q + r,) int64, the point of each node (``nodes`` first)
+    edges : (e, 2) int64, into the nodes, i < j
+    """
+    p = np.asarray(xyz, dtype=np.float64)
+    n = p.shape[0]
+    at = np.asarray(nodes, dtype=np.int64)
+    g = ground if ground is not None else (_ground(p) if n else np.zeros(0))
+    ni = _node_inputs(p, at, g, nrgb, params)
+    kk = min(params.neighbours + 1, n, ni.near.shape[1])
+    nbr = ni.near[:, :kk]
+    lookup = np.full(n, -1, dtype=np.int64)
+    lookup[at] = np.arange(at.size)
+    node_points = at
+    x, names = ni.features(np.arange(at.size))
+    if ring and at.size and kk > 1:
+        outside = np.unique(nbr[lookup[nbr] < 0])
+        if outside.size:
+            rx, _ = _node_inputs(p, outside, g, nrgb, params).features(np.arange(outside.size))
+            lookup[outside] = at.size + np.arange(outside.size)
+            node_points = np.r_[at, outside]
+            x = np.vstack([x, rx])
+    edges = np.zeros((0, 2), np.int64)
+    if at.size and kk > 1:
+        i = np.repeat(np.arange(at.size), kk)
+        j = lookup[nbr.reshape(-1)]
+        ok = (j >= 0) & (j != i)
+        e = np.sort(np.c_[i[ok], j[ok]], axis=1)
+        edges = np.unique(e, axis=0) if e.size else edges
+    return x.astype(np.float32), names, node_points.astype(np.int64), edges.astype(np.int64)
 
 
 def feature_names(colour: bool, params: MCRFParams | None = None) -> tuple[list[str], list[str]]:

@@ -62,6 +62,7 @@ class BlockResult:
     stage_seconds: dict[str, float]
     max_rss_kb: int  # the worker's peak RSS during this block (VmHWM reset at its start)
     start: float = 0.0
+    stats: dict[str, float] = field(default_factory=dict)  # the stages' (BlockContext.stats)
 
 
 @dataclass
@@ -365,6 +366,7 @@ def run_block(
         stage_seconds=stage_seconds,
         max_rss_kb=_peak_rss_kb(reset),
         start=start,
+        stats=dict(ctx.stats),
     )
     store.write_block(
         block,
@@ -376,6 +378,7 @@ def run_block(
             "points": n_core,
             "halo_points": res.halo_points,
             "stage_seconds": stage_seconds,
+            "stats": res.stats,
         },
     )
     return res

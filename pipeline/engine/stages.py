@@ -166,7 +166,10 @@ class BlockContext:
     store), plus whichever of ``rgb``, ``intensity`` and ``truth`` (the
     inputs' classification, the store's ``label``) the store has. Stages add
     their ``provides`` fields (``label`` is the mCRF's predicted class, as in
-    ``points.laz``). ``extras`` carries results that are not per point.
+    ``points.laz``). ``extras`` carries results that are not per point;
+    ``stats`` the block's scalar counts and seconds a stage reports (the ``mcrf``
+    stage's refinement: ``refine_points``, ``refine_seconds``, ...), stored with
+    the block's state and summed in ``report.json``.
     """
 
     block: int
@@ -176,6 +179,7 @@ class BlockContext:
     rng: np.random.Generator
     params: StageParams = field(default_factory=StageParams)
     extras: Extras = field(default_factory=Extras)
+    stats: dict[str, float] = field(default_factory=dict)
 
     @property
     def divisions(self) -> tuple[int, int]:
@@ -371,7 +375,12 @@ def _nrgb(ctx: BlockContext) -> np.ndarray | None:
 
 
 def _mcrf(ctx: BlockContext) -> dict[str, np.ndarray]:
-    """The mCRF (ch. 5): class index, confidence and LAS code of every point."""
+    """The mCRF (ch. 5): class index, confidence and LAS code of every point.
+
+    With ``[mcrf] refine`` the doubtful super-voxels' points are refined by the
+    point-level CRF (:func:`pipeline.model.classifier.refine_block`); its counts
+    over the core points and its seconds go to ``ctx.stats``.
+    """
     run = ctx.params.mcrf
     if run is None:
         raise StageError("stage 'mcrf' has no classifier settings (StageParams.mcrf)")
@@ -382,7 +391,7 @@ def _mcrf(ctx: BlockContext) -> dict[str, np.ndarray]:
     assert sv is not None  # needs_extras, checked with the chain
     lab, conf, P = classify_block(
         model, ctx.fields["xyz"], sv, nrgb=_nrgb(ctx), rng=ctx.rng, where=f"block {ctx.block}",
-        eigen=ctx.extras.supervoxel_eigen,
+        eigen=ctx.extras.supervoxel_eigen, stats=ctx.stats, core=ctx.fields["core"],
     )  # fmt: skip
     codes = np.asarray(model.class_map.codes, dtype=np.uint8)
     cls = np.where(lab >= 0, codes[np.maximum(lab, 0)], UNCLASSIFIED).astype(np.uint8)

@@ -21,6 +21,10 @@ The point-level CRF baseline (``model = "point"``, thesis 5.5) has no
 super-voxels (:func:`workers.mcrf_inputs.point_graph_inputs`). Models without
 it (written before it existed) still load; asking them for ``point`` is an
 error that says to retrain.
+
+With ``[mcrf] refine = true`` the points of doubtful super-voxels are
+classified again by the point-level CRF with the super-voxel posteriors as
+priors (:mod:`workers.refine`, beyond the thesis; :func:`refine_block`).
 """
 
 from __future__ import annotations
@@ -49,7 +53,14 @@ from workers.mcrf import (
     fit_mcrf,
     inference_params,
 )
-from workers.mcrf_inputs import BlockInputs, block_inputs, point_graph_inputs
+from workers.mcrf_inputs import (
+    BlockInputs,
+    block_inputs,
+    point_graph_inputs,
+    point_subgraph_inputs,
+)
+from workers.neighbours import knn
+from workers.refine import point_posteriors, refine_marginals, refined_points, select_supervoxels
 from workers.supervoxels import Supervoxels
 
 __all__ = [
@@ -59,6 +70,7 @@ __all__ = [
     "classify_block",
     "fit_model",
     "load_model",
+    "refine_block",
     "save_model",
 ]
 
@@ -286,22 +298,131 @@ def classify_block(
     rng: np.random.Generator,
     where: str = "block",
     eigen: EigenFeatures | None = None,
+    stats: dict[str, Any] | None = None,
+    core: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per point: model class index (-1 none), confidence, and per super-voxel marginals.
 
     With the point-level CRF (``model = "point"``) the marginals returned are
-    those of the points, shape (n, C).
+    those of the points, shape (n, C). With ``[mcrf] refine`` the labels and
+    confidences of the refined points are the refinement's (:func:`refine_block`;
+    the marginals stay the super-voxels'), and ``stats``, when given, receives its
+    counts (over the ``core`` points when given) and seconds.
     """
     if model.params.model == "point":
         return _classify_points(model, xyz, nrgb=nrgb if model.colour else None, where=where)
+    nrgb_m = nrgb if model.colour else None
     bi = block_inputs(
-        xyz, sv, nrgb=nrgb if model.colour else None, params=inference_params(model.params),
-        rng=rng, eigen=eigen,
+        xyz, sv, nrgb=nrgb_m, params=inference_params(model.params), rng=rng, eigen=eigen,
     )  # fmt: skip
     check_features(model, bi, where)
-    return classify_supervoxels(
+    lab, conf, P = classify_supervoxels(
         bi, sv, xyz.shape[0], model.params, model.submodels, model.class_map.n_classes
     )
+    if model.params.refinement.refine:
+        lab, conf, st = refine_block(
+            model, xyz, sv, lab, conf, P, nrgb=nrgb_m, eigen=eigen, where=where, core=core
+        )
+        if stats is not None:
+            stats.update(st)
+    return lab, conf, P
+
+
+def refine_block(
+    model: ClassifierModel,
+    xyz: np.ndarray,
+    sv: Supervoxels,
+    label: np.ndarray,
+    confidence: np.ndarray,
+    P: np.ndarray,
+    *,
+    nrgb: np.ndarray | None,
+    eigen: EigenFeatures | None = None,
+    where: str = "block",
+    core: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """The point-level refinement of a block's super-voxel labels (:mod:`workers.refine`).
+
+    Parameters
+    ----------
+    model : ClassifierModel
+        With its point-level CRF (``model.point``).
+    xyz : (n, 3) float array
+    sv : Supervoxels
+    label, confidence : (n,) arrays
+        The super-voxel classification (eq 5-12).
+    P : (m, C) float array
+        The super-voxel posteriors.
+    nrgb : (n, 3) float array or None
+        Normalised RGB when the model uses colour.
+    eigen : EigenFeatures, optional
+        The super-voxels' eigenvalues (the linearity criterion).
+    where : str
+    core : (n,) bool array, optional
+        The points the counts are over (default: all).
+
+    Returns
+    -------
+    label : (n,) int64
+    confidence : (n,) float32
+    stats : dict
+        ``refine_points`` (points refined), ``refine_changed`` (of them, points
+        whose label changed), ``refine_supervoxels`` (super-voxels selected) and
+        ``refine_seconds``.
+    """
+    t0 = time.perf_counter()
+    if model.point is None:
+        raise InputError(
+            f"{where}: [mcrf] refine needs the model's point-level CRF; this model was "
+            "trained before it existed: retrain it with `urbanmodel train`"
+        )
+    prm = model.params
+    rp = prm.refinement
+    n = xyz.shape[0]
+    lab = np.asarray(label, dtype=np.int64).copy()
+    conf = np.asarray(confidence, dtype=np.float32).copy()
+    stats: dict[str, Any] = {
+        "refine_points": 0, "refine_changed": 0, "refine_supervoxels": 0,
+        "refine_seconds": 0.0,
+    }  # fmt: skip
+    if n == 0 or sv.n_supervoxels == 0:
+        stats["refine_seconds"] = round(time.perf_counter() - t0, 6)
+        return lab, conf, stats
+    p = np.asarray(xyz, dtype=np.float64)
+    kk = min(prm.neighbours + 1, n)
+    edges = np.zeros((0, 2), np.int64)
+    if rp.refine_boundary and kk > 1:
+        near = knn(p, k=kk, backend="pgeof").indices.reshape(n, kk)
+        edges = np.c_[np.repeat(np.arange(n), kk), near.reshape(-1)]
+    sel = select_supervoxels(
+        P, sv.indptr, sv.members, lab, edges, rp, primary=sv.primary,
+        eigenvalues=eigen.eigenvalues if eigen is not None else None,
+    )  # fmt: skip
+    pts = refined_points(sel.supervoxels, sv.indptr, sv.members, n)
+    if pts.size:
+        x, names, nodes, e = point_subgraph_inputs(
+            p, pts, nrgb=nrgb, params=prm, ring=rp.refine_ring
+        )
+        if tuple(names) != model.point_names:
+            raise InputError(
+                f"{where}: the model's point features are {list(model.point_names)}; this "
+                f"block has {names} (use a model trained with the same [mcrf] colour setting)"
+            )
+        prior = np.full((nodes.size, P.shape[1]), 1.0 / P.shape[1])
+        prior[: pts.size] = point_posteriors(P, sv.indptr, sv.members, pts)
+        fixed = None
+        if nodes.size > pts.size:
+            fixed = np.r_[np.full(pts.size, -1, np.int64), lab[nodes[pts.size :]]]
+        M = refine_marginals(model.point, x, e, prior, rp, prm.crf, fixed=fixed)[: pts.size]
+        new = M.argmax(axis=1)
+        counted = np.ones(pts.size, bool) if core is None else np.asarray(core)[pts]
+        stats["refine_changed"] = int(((new != lab[pts]) & counted).sum())
+        stats["refine_points"] = int(counted.sum())
+        lab[pts] = new
+        conf[pts] = M.max(axis=1).astype(np.float32)
+    stats["refine_supervoxels"] = sel.counts["selected"]
+    stats["refine_seconds"] = round(time.perf_counter() - t0, 6)
+    return lab, conf, stats
 
 
 def _classify_points(

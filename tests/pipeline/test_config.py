@@ -211,8 +211,14 @@ def test_inference_keys_apply_over_a_stored_model():
     assert got.scales == (5,), "a training key keeps the model's value"
     assert MCRFConfig().inference_params(stored).model == stored.model  # "" = the file's own
     assert set(MCRFConfig.inference_keys()) == {
-        "model", "m_inference", "local_term", "bp_iterations", "bp_damping"
+        "model", "m_inference", "local_term", "bp_iterations", "bp_damping", "refine",
+        "refine_margin", "refine_boundary", "refine_mixed", "refine_linear", "refine_weight",
+        "refine_ring",
     }  # fmt: skip
+    # the refinement's keys apply over a model file's values, so any model runs with it
+    ref = MCRFConfig.from_dict({"refine": True, "refine_weight": 0.5}).inference_params(stored)
+    assert ref.refinement.refine and ref.refinement.refine_weight == 0.5
+    assert not MCRFConfig().inference_params(ref).refinement.refine
     conflicts = sec.training_conflicts(stored)
     assert conflicts == ["scales = [7] (the model's: [5])"]
     assert MCRFConfig().training_conflicts(stored) == []  # defaults never conflict
