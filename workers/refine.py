@@ -80,34 +80,46 @@ class RefineParams(Params):
         0.5, number(0, 1), source="beyond the thesis (benchmarks/bench_refine.py)",
         inference=True,
         doc="A super-voxel whose posterior margin (top1 - top2) is below this is refined; "
-        "0 = no margin criterion.",
+        "0 = no margin criterion. The mCRF's posteriors are sharp: at 0.5 it picks under 1 % "
+        "of the super-voxels of the validation scenes, and alone it closes little of the gap "
+        "(OA 0.9785 -> 0.9797 at 0.3 on layout 22), but with the mixed votes it raises "
+        "layout 22's mIoU from 0.9321 (0) to 0.9379 (0.5; 0.9 gives the same).",
     )  # fmt: skip
     refine_boundary: bool = param(
-        True, flag(), source="beyond the thesis (benchmarks/bench_refine.py)", inference=True,
+        False, flag(), source="beyond the thesis (benchmarks/bench_refine.py)", inference=True,
         doc="Refine the super-voxels that share a k-NN edge of their points with a "
-        "super-voxel of another label (class boundaries).",
+        "super-voxel of another label (class boundaries; a k-NN query over all points). "
+        "Off: on top of the mixed votes it raised the refined share from 0.17 to 0.22 "
+        "(layout 22) for +0.0001 OA and +0.0004 mIoU.",
     )  # fmt: skip
     refine_mixed: bool = param(
         True, flag(), source="beyond the thesis (benchmarks/bench_refine.py)", inference=True,
         doc="Refine the super-voxels some of whose members take another label by eq 5-12 "
-        "(mixed member votes).",
+        "(mixed member votes): the criterion that matters (alone it picks 17 % of the "
+        "points and gives nearly all of the gain, benchmarks/README.md).",
     )  # fmt: skip
     refine_linear: float = param(
         0.0, number(0, 1), source="beyond the thesis (benchmarks/bench_refine.py)",
         inference=True,
         doc="Refine the super-voxels whose linearity (l1 - l2) / l1 is at least this "
-        "(thin shapes: trunks, poles, wires); 0 = off.",
+        "(thin shapes: trunks, poles, wires); 0 = off (at 0.9 it added nothing on the "
+        "validation scenes: mIoU 0.9395 against 0.9428 without, layout 22).",
     )  # fmt: skip
     refine_weight: float = param(
-        1.0, number(0, 100), source="beyond the thesis (benchmarks/bench_refine.py)",
+        0.0, number(0, 100), source="beyond the thesis (benchmarks/bench_refine.py)",
         inference=True,
         doc="w of the prior: a refined point's node potential is the point CRF's unary "
-        "score + w log P_sv; 0 = the point CRF alone on the refined points.",
+        "score + w log P_sv; 0 = the point CRF alone on the refined points. Every w > 0 "
+        "tried lowered the validation scores (layout 22 mIoU: w = 0 0.943, 0.1 0.926, "
+        "0.25 0.920, 0.5 0.897, 1 0.885, 2 0.869): the mCRF's posteriors are confident "
+        "where they are wrong, so the prior only chooses which points are refined.",
     )  # fmt: skip
     refine_ring: bool = param(
         False, flag(), source="beyond the thesis (benchmarks/bench_refine.py)", inference=True,
         doc="Join the unrefined k-NN neighbours of refined points to their CRF as fixed "
-        "boundary nodes (clamped to their super-voxel label); false = leave them out.",
+        "boundary nodes (clamped to their super-voxel label); false = leave them out "
+        "(fixed, they lowered layout 22's mIoU from 0.9379 to 0.9333, the trunks' IoU "
+        "from 0.72 to 0.70, and cost the features of the ring's points).",
     )  # fmt: skip
 
 

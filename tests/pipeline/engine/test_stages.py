@@ -11,6 +11,7 @@ from pipeline.engine.stages import (
 )
 from pipeline.engine.tiling import Grid
 from pipeline.errors import StageError
+from workers.refine import RefineParams
 
 
 def test_chain_skips_stages_whose_inputs_are_absent():
@@ -91,35 +92,48 @@ def _probabilities(block, overrides):
                 "division": np.zeros(n, np.int64), "pid": np.arange(n)},
         rng=np.random.default_rng(0), params=stage_params(cfg, ["xyz", "rgb"]),
     )  # fmt: skip
-    return run_chain(stages, ctx)["sv_probability"]
+    out = run_chain(stages, ctx)
+    # the super-voxel marginals and the labels (the refinement changes the labels only)
+    return out["sv_probability"], out["label"]
+
+
+#: the refinement's keys are tested with it on (``mcrf.refine`` itself against off)
+REFINE_ON = {"mcrf.refine": True}
+INFERENCE_OVERRIDES = [
+    ({}, {"mcrf.model": "lr"}),
+    ({}, {"mcrf.m_inference": 2}),
+    ({}, {"mcrf.local_term": "mid"}),
+    ({}, {"mcrf.bp_iterations": 2}),
+    ({}, {"mcrf.bp_damping": 0.0}),
+    ({"mcrf.refine": False}, {"mcrf.refine": True}),
+    (REFINE_ON, {"mcrf.refine_margin": 1.0}),
+    (REFINE_ON, {"mcrf.refine_boundary": not RefineParams().refine_boundary}),
+    (REFINE_ON, {"mcrf.refine_mixed": not RefineParams().refine_mixed}),
+    (REFINE_ON, {"mcrf.refine_linear": 0.5}),
+    (REFINE_ON, {"mcrf.refine_weight": 20.0}),
+    (REFINE_ON, {"mcrf.refine_ring": not RefineParams().refine_ring}),
+]
 
 
 @pytest.mark.parametrize(
-    "override",
-    [
-        {"mcrf.model": "lr"},
-        {"mcrf.m_inference": 2},
-        {"mcrf.local_term": "mid"},
-        {"mcrf.bp_iterations": 2},
-        {"mcrf.bp_damping": 0.0},
-    ],
-    ids=lambda o: next(iter(o)),
+    ("base_keys", "override"), INFERENCE_OVERRIDES, ids=lambda o: next(iter(o), "default")
 )
-def test_each_inference_time_key_changes_the_result(block, override):
+def test_each_inference_time_key_changes_the_result(block, base_keys, override):
     from pipeline.config import MCRFConfig
 
     assert next(iter(override)).split(".")[1] in MCRFConfig.inference_keys()
-    base = _probabilities(block, {})
-    again = _probabilities(block, {})
-    np.testing.assert_array_equal(base, again)  # the same config and seed: the same result
-    got = _probabilities(block, override)
-    assert got.shape[0] == base.shape[0]
-    assert not np.array_equal(got, base), f"{override} changed nothing"
+    base = _probabilities(block, base_keys)
+    again = _probabilities(block, base_keys)
+    for a, b in zip(base, again, strict=True):  # the same config and seed: the same result
+        np.testing.assert_array_equal(a, b)
+    got = _probabilities(block, {**base_keys, **override})
+    assert got[1].shape == base[1].shape
+    same = got[0].shape == base[0].shape and np.array_equal(got[0], base[0])
+    assert not (same and np.array_equal(got[1], base[1])), f"{override} changed nothing"
 
 
 def test_every_inference_time_key_is_tested():
     from pipeline.config import MCRFConfig
 
-    assert set(MCRFConfig.inference_keys()) == {
-        "model", "m_inference", "local_term", "bp_iterations", "bp_damping"
-    }  # fmt: skip
+    tested = {next(iter(o)).split(".")[1] for _, o in INFERENCE_OVERRIDES}
+    assert set(MCRFConfig.inference_keys()) == tested
