@@ -152,15 +152,20 @@ def main(argv: list[str] | None = None) -> int:
             for name, r in rows.items():
                 if not name.startswith("mcrf+refine"):
                     continue
-                gap_oa = (r["oa"] - sv["oa"]) / max(pt["oa"] - sv["oa"], 1e-12)
-                gap_miou = (r["miou"] - sv["miou"]) / max(pt["miou"] - sv["miou"], 1e-12)
-                r["gap_closed_oa"] = gap_oa
-                r["gap_closed_miou"] = gap_miou
+                d_oa, d_miou = pt["oa"] - sv["oa"], pt["miou"] - sv["miou"]
+                r["gap_closed_oa"] = (r["oa"] - sv["oa"]) / d_oa if d_oa > 0 else None
+                r["gap_closed_miou"] = (r["miou"] - sv["miou"]) / d_miou if d_miou > 0 else None
                 r["cost_vs_point"] = r["refine_s"] / max(pt["mcrf_s"], 1e-12)
                 r["share_of_job"] = r["refine_s"] / WORKERS / max(r["total_s"], 1e-12)
+                gap = (
+                    f"closes {r['gap_closed_oa']:.2f} of the OA gap and "
+                    f"{r['gap_closed_miou']:.2f} of the mIoU gap to the point CRF"
+                    if d_oa > 0 and d_miou > 0
+                    else "the point CRF is not above the mCRF here"
+                )
                 print(
-                    f"{layout} {name}: closes {gap_oa:.2f} of the OA gap and "
-                    f"{gap_miou:.2f} of the mIoU gap to the point CRF; refinement seconds = "
+                    f"{layout} {name}: {gap}; against the mCRF OA {r['oa'] - sv['oa']:+.4f} "
+                    f"mIoU {r['miou'] - sv['miou']:+.4f}; refinement seconds = "
                     f"{r['cost_vs_point']:.2f} x the point CRF's mcrf stage, "
                     f"{r['share_of_job']:.3f} of the job's wall time (goal <= 0.20)",
                     flush=True,

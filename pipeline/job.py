@@ -228,6 +228,12 @@ def _run_locked(
     timings["graph"] = time.perf_counter() - t
 
     report = _report_base(config, sources, store, ing.reused, gres)
+    if (ref := report["stages"].get("mcrf", {}).get("refine")) is not None:
+        say(
+            f"mcrf refine: {ref['points']} points ({100 * ref['share']:.1f} %) refined by the "
+            f"point-level CRF, {ref['changed']} changed, {ref['seconds']:.2f} s "
+            f"({100 * ref['share_of_block_seconds']:.1f} % of the block tasks' seconds)"
+        )
     if gres.failed:
         report["state"] = "failed"
         report["failed_blocks"] = {str(k): v for k, v in sorted(gres.failed.items())}

@@ -71,10 +71,14 @@ class RefineParams(Params):
 
     SECTION: ClassVar[str] = "mcrf"
     refine: bool = param(
-        False, flag(), source="beyond the thesis (issue 18)", inference=True,
+        True, flag(), source="beyond the thesis (issue 18, benchmarks/bench_refine.py)",
+        inference=True,
         doc="Refine the points of doubtful super-voxels with the point-level CRF, the "
-        "super-voxel posteriors as priors (workers.refine); only with model = \"mcrf\", "
-        '"local", "regional" or "lr".',
+        "super-voxel posteriors as priors (workers.refine); not with model = \"point\". On "
+        "by default: on the validation scenes it raised the mCRF's OA / mIoU from "
+        "0.9795 / 0.850 to 0.9957 / 0.930 (random layout 22), 0.9789 / 0.830 to "
+        "0.9952 / 0.910 (layout 23) and 0.9768 / 0.788 to 0.9768 / 0.791 (Oakland part3_am), "
+        "refining 17 %, 14 % and 5 % of the points.",
     )  # fmt: skip
     refine_margin: float = param(
         0.5, number(0, 1), source="beyond the thesis (benchmarks/bench_refine.py)",
@@ -83,14 +87,15 @@ class RefineParams(Params):
         "0 = no margin criterion. The mCRF's posteriors are sharp: at 0.5 it picks under 1 % "
         "of the super-voxels of the validation scenes, and alone it closes little of the gap "
         "(OA 0.9785 -> 0.9797 at 0.3 on layout 22), but with the mixed votes it raises "
-        "layout 22's mIoU from 0.9321 (0) to 0.9379 (0.5; 0.9 gives the same).",
+        "layout 22's mIoU from 0.9321 (0) to 0.9379 (0.5; 0.9 gives the same; w = 0).",
     )  # fmt: skip
     refine_boundary: bool = param(
         False, flag(), source="beyond the thesis (benchmarks/bench_refine.py)", inference=True,
         doc="Refine the super-voxels that share a k-NN edge of their points with a "
         "super-voxel of another label (class boundaries; a k-NN query over all points). "
         "Off: on top of the mixed votes it raised the refined share from 0.17 to 0.22 "
-        "(layout 22) for +0.0001 OA and +0.0004 mIoU.",
+        "(layout 22, w = 0) for +0.0001 OA and +0.0004 mIoU, and on Oakland from 0.05 to "
+        "0.10 for +0.0006 OA and +0.0017 mIoU (w = 0.5).",
     )  # fmt: skip
     refine_mixed: bool = param(
         True, flag(), source="beyond the thesis (benchmarks/bench_refine.py)", inference=True,
@@ -103,23 +108,24 @@ class RefineParams(Params):
         inference=True,
         doc="Refine the super-voxels whose linearity (l1 - l2) / l1 is at least this "
         "(thin shapes: trunks, poles, wires); 0 = off (at 0.9 it added nothing on the "
-        "validation scenes: mIoU 0.9395 against 0.9428 without, layout 22).",
+        "validation scenes: mIoU 0.9395 against 0.9428 without, layout 22, w = 0).",
     )  # fmt: skip
     refine_weight: float = param(
-        0.0, number(0, 100), source="beyond the thesis (benchmarks/bench_refine.py)",
+        0.25, number(0, 100), source="beyond the thesis (benchmarks/bench_refine.py)",
         inference=True,
         doc="w of the prior: a refined point's node potential is the point CRF's unary "
-        "score + w log P_sv; 0 = the point CRF alone on the refined points. Every w > 0 "
-        "tried lowered the validation scores (layout 22 mIoU: w = 0 0.943, 0.1 0.926, "
-        "0.25 0.920, 0.5 0.897, 1 0.885, 2 0.869): the mCRF's posteriors are confident "
-        "where they are wrong, so the prior only chooses which points are refined.",
+        "score + w log P_sv; 0 = the point CRF alone on the refined points. The largest "
+        "mean validation mIoU gain among the w that lower neither OA nor mIoU on any "
+        "validation scene: mIoU layout 22 / 23 / Oakland part3_am at w = 0 0.939 / 0.926 / "
+        "0.7835 (below the mCRF's 0.7879 on Oakland, whose point CRF is weak), 0.25 "
+        "0.930 / 0.910 / 0.7914, 0.5 0.907 / 0.885 / 0.7942, 1 (Oakland) 0.7921.",
     )  # fmt: skip
     refine_ring: bool = param(
         False, flag(), source="beyond the thesis (benchmarks/bench_refine.py)", inference=True,
         doc="Join the unrefined k-NN neighbours of refined points to their CRF as fixed "
         "boundary nodes (clamped to their super-voxel label); false = leave them out "
-        "(fixed, they lowered layout 22's mIoU from 0.9379 to 0.9333, the trunks' IoU "
-        "from 0.72 to 0.70, and cost the features of the ring's points).",
+        "(fixed, at w = 0 they lowered layout 22's mIoU from 0.9379 to 0.9333, the trunks' "
+        "IoU from 0.72 to 0.70, and cost the features of the ring's points).",
     )  # fmt: skip
 
 

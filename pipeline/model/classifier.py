@@ -374,7 +374,8 @@ def refine_block(
     if model.point is None:
         raise InputError(
             f"{where}: [mcrf] refine needs the model's point-level CRF; this model was "
-            "trained before it existed: retrain it with `urbanmodel train`"
+            "trained before it existed: retrain it with `urbanmodel train`, or run without "
+            "the refinement ([mcrf] refine = false)"
         )
     prm = model.params
     rp = prm.refinement

@@ -216,9 +216,9 @@ def test_inference_keys_apply_over_a_stored_model():
         "refine_ring",
     }  # fmt: skip
     # the refinement's keys apply over a model file's values, so any model runs with it
-    ref = MCRFConfig.from_dict({"refine": True, "refine_weight": 0.5}).inference_params(stored)
-    assert ref.refinement.refine and ref.refinement.refine_weight == 0.5
-    assert not MCRFConfig().inference_params(ref).refinement.refine
+    ref = MCRFConfig.from_dict({"refine": False, "refine_weight": 0.5}).inference_params(stored)
+    assert not ref.refinement.refine and ref.refinement.refine_weight == 0.5
+    assert MCRFConfig().inference_params(ref).refinement.refine  # on by default
     conflicts = sec.training_conflicts(stored)
     assert conflicts == ["scales = [7] (the model's: [5])"]
     assert MCRFConfig().training_conflicts(stored) == []  # defaults never conflict

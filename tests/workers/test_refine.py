@@ -102,7 +102,7 @@ def test_selection_criteria_counts():
     lab = np.array([0, 0, 0, 0, 1, 1, 1, 0])  # point 7 takes another label (mixed votes)
     edges = np.array([[0, 1], [3, 4], [6, 7]])  # sv 1 -- sv 2 cross a class boundary
     eig = np.array([[1.0, 0.5, 0.1], [1.0, 0.9, 0.1], [1.0, 0.01, 0.0], [1.0, 1.0, 1.0]])
-    prm = RefineParams(refine=True, refine_margin=0.3, refine_linear=0.9)
+    prm = RefineParams(refine=True, refine_margin=0.3, refine_boundary=True, refine_linear=0.9)
     sel = select_supervoxels(P, ip, mb, lab, edges, prm, primary=primary, eigenvalues=eig)
     assert sel.counts == {"margin": 1, "boundary": 2, "mixed": 1, "linear": 1, "selected": 3}
     assert sel.supervoxels.tolist() == [False, True, True, True]

@@ -47,8 +47,8 @@ def scan():
 def refined_run(scan, tmp_path_factory, dask_client):
     d = tmp_path_factory.mktemp("refine")
     scans = write_scans_las(scan, d / "in")
-    rep = run_job(scans, d / "out", _cfg(**{"mcrf.refine": True}), client=dask_client,
-                  log=lambda m: None)  # fmt: skip
+    assert JobConfig().mcrf.params.refinement.refine  # on by default
+    rep = run_job(scans, d / "out", _cfg(), client=dask_client, log=lambda m: None)
     return rep, d / "out"
 
 
@@ -86,7 +86,7 @@ def test_every_point_still_has_a_label(refined_run):
 
 def test_without_refinement_nothing_is_reported(scan, tmp_path, dask_client):
     scans = write_scans_las(scan, tmp_path / "in")
-    cfg = _cfg(**{"grid.divisions": 32, "grid.block": 32})  # one block: quick
+    cfg = _cfg(**{"grid.divisions": 32, "grid.block": 32, "mcrf.refine": False})  # one block
     rep = run_job(scans, tmp_path / "out", cfg, client=dask_client, log=lambda m: None)
     assert "refine" not in rep["stages"]["mcrf"]
     assert rep["blocks"]["stats"] == {}
@@ -95,7 +95,7 @@ def test_without_refinement_nothing_is_reported(scan, tmp_path, dask_client):
 # ------------------------------------------------------------- one block
 @pytest.fixture(scope="module")
 def block(scan):
-    """A 20 m x 20 m crop of the scene, its super-voxels and the mCRF's labels."""
+    """A 20 m x 20 m crop of the scene, its super-voxels and the mCRF's labels (unrefined)."""
     xyz = np.asarray(scan.xyz, dtype=np.float64)
     c = np.median(xyz[:, :2], axis=0)
     keep = (np.abs(xyz[:, :2] - c) < 10.0).all(axis=1)
@@ -105,6 +105,8 @@ def block(scan):
     w, nrm, sal = supervoxel_features(p, sv, PointFeatureParams())
     eigen = EigenFeatures(w, nrm, sv.radius, sal)
     model = load_model(PACKAGED_MODEL)
+    off = dataclasses.replace(model.params.refinement, refine=False)  # the mCRF's own labels
+    model = dataclasses.replace(model, params=dataclasses.replace(model.params, refinement=off))
     nrgb = normalised_rgb(rgb)
     lab, conf, P = classify_block(model, p, sv, nrgb=nrgb, rng=np.random.default_rng(1),
                                   eigen=eigen)  # fmt: skip
