@@ -430,8 +430,9 @@ def input_warnings(sources: Sequence[Any]) -> list[str]:
 
 def block_stats(gres: GraphResult, states: dict[int, dict[str, Any]]) -> dict[int, dict[str, Any]]:
     """Per done block (run now or resumed, from its stored state): core points, seconds,
-    the ``mcrf`` stage's seconds and the stages' stats (``BlockContext.stats``); only
-    blocks whose stages reported stats."""
+    the ``mcrf`` stage's seconds and the stages' stats (``BlockContext.stats``; with the
+    refinement also its share of the block's core points); only blocks whose stages
+    reported stats."""
     out: dict[int, dict[str, Any]] = {}
     for b in sorted({r.block for r in gres.done} | set(gres.skipped_blocks)):
         st = states.get(b, {})
@@ -444,6 +445,8 @@ def block_stats(gres: GraphResult, states: dict[int, dict[str, Any]]) -> dict[in
             "mcrf_seconds": float(st.get("stage_seconds", {}).get("mcrf", 0.0)),
             **stats,
         }
+        if "refine_points" in stats:
+            out[b]["refine_share"] = round(stats["refine_points"] / max(out[b]["points"], 1), 4)
     return out
 
 
@@ -528,8 +531,9 @@ def _report_base(
             "failed": len(gres.failed),
             "points_run": done_points,
             "halo_points_run": sum(r.halo_points for r in gres.done),
-            # per block (run now or resumed): its core points, seconds and the stages' stats
-            "stats": {str(b): v for b, v in sorted(per_block.items())},
         },
+        # per block (run now or resumed): its core points, seconds and the stages' stats
+        # (beside "blocks", whose counts are the same for the same config and seed)
+        "block_stats": {str(b): v for b, v in sorted(per_block.items())},
         "stages": stages,
     }

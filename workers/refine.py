@@ -32,8 +32,13 @@ super-voxels are in doubt:
    :func:`workers.crf.crf_marginals` (eq 5-11).
 
 The rest keep their super-voxel label. The defaults were chosen on the
-validation scenes of ``benchmarks/bench_refine.py`` (random layouts 22 and 23,
-the model trained on layout 21; ``benchmarks/README.md``).
+validation scenes of ``benchmarks/bench_refine.py`` (random layouts 22 and 23
+with the model trained on layout 21, and the Oakland validation block
+part3_am with the model trained on part3_an; ``benchmarks/README.md``): mixed
+votes and margin < 0.5 select 14-17 % of the synthetic points and 5 % of
+Oakland's, and w = 0.25 raised OA / mIoU from 0.9795 / 0.850 to 0.9957 / 0.930
+(layout 22; the point CRF alone 0.9961 / 0.898) while keeping Oakland's OA
+and raising its mIoU (0.788 -> 0.791, where the point CRF alone reaches 0.635).
 """
 
 from __future__ import annotations

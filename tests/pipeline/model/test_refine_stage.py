@@ -56,10 +56,11 @@ def test_the_stage_reports_the_refined_share_and_seconds_per_block(refined_run):
     rep, out = refined_run
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk["stages"]["mcrf"]["refine"] == rep["stages"]["mcrf"]["refine"]
-    per_block = rep["blocks"]["stats"]
+    per_block = rep["block_stats"]
     assert len(per_block) == rep["blocks"]["run"] > 1
     for b in per_block.values():
         assert 0 <= b["refine_points"] <= b["points"]
+        assert b["refine_share"] == pytest.approx(b["refine_points"] / b["points"], abs=1e-4)
         assert 0 <= b["refine_changed"] <= b["refine_points"]
         assert 0 <= b["refine_seconds"] <= b["mcrf_seconds"] <= b["seconds"]
     summed = rep["stages"]["mcrf"]["refine"]
@@ -89,7 +90,7 @@ def test_without_refinement_nothing_is_reported(scan, tmp_path, dask_client):
     cfg = _cfg(**{"grid.divisions": 32, "grid.block": 32, "mcrf.refine": False})  # one block
     rep = run_job(scans, tmp_path / "out", cfg, client=dask_client, log=lambda m: None)
     assert "refine" not in rep["stages"]["mcrf"]
-    assert rep["blocks"]["stats"] == {}
+    assert rep["block_stats"] == {}
 
 
 # ------------------------------------------------------------- one block
@@ -167,3 +168,20 @@ def test_refinement_through_classify_block_fills_the_stats(block):
     assert 0 < stats["refine_points"] <= core.sum()
     assert stats["refine_seconds"] > 0
     assert 0 < stats["refine_changed"] <= (new != lab).sum()  # only core points counted
+
+
+def test_a_model_without_the_point_crf_is_refused_on_the_empty_block_of_the_dry_run():
+    from pipeline.errors import InputError
+    from workers.supervoxels import Supervoxels
+
+    model = dataclasses.replace(load_model(PACKAGED_MODEL), point=None)
+    z = np.zeros(0, np.int64)
+    empty = Supervoxels(z, np.zeros(0), z, np.zeros(1, np.int64), z, z)
+    with pytest.raises(InputError, match=r"retrain it .*\(\[mcrf\] refine = false\)"):
+        classify_block(_with(model), np.zeros((0, 3)), empty, nrgb=np.zeros((0, 3)),
+                       rng=np.random.default_rng(0), where="block 0")  # fmt: skip
+    lab, _, _ = classify_block(
+        _with(model, refine=False), np.zeros((0, 3)), empty, nrgb=np.zeros((0, 3)),
+        rng=np.random.default_rng(0),
+    )  # fmt: skip
+    assert lab.shape == (0,)
