@@ -30,7 +30,8 @@ For each test scene the script prints, in one run:
   score far below every model;
 * the project's models through the whole service (``run_job``), one run per
   inference model of ``--kinds`` (``mcrf``, ``point``, ``lr``, ``local``,
-  ``regional``: the same weights), for each model file: ``--model`` files (by
+  ``regional``: the same weights; ``mcrf/norefine`` is the mCRF without the
+  point-level refinement, ``[mcrf] refine = false``), for each model file: ``--model`` files (by
   default the two packaged ones, colour and geometry-only), or with
   ``--train-here`` a colour and a geometry model trained on the training
   scenes (one ``train`` job over all of them, each scene at its own origin);
@@ -221,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="parameter ranges of the test scenes")  # fmt: skip
     ap.add_argument("--model", type=Path, nargs="+", help="model files (default: packaged)")
     ap.add_argument("--train-here", action="store_true", help="train colour + geometry here")
-    ap.add_argument("--kinds", nargs="+", default=["mcrf", "point", "lr"])
+    ap.add_argument("--kinds", nargs="+", default=["mcrf", "mcrf/norefine", "point", "lr"],
+                    help="inference models; KIND/norefine: with [mcrf] refine = false")  # fmt: skip
     ap.add_argument("--no-hgb", action="store_true", help="skip the boosted baseline")
     ap.add_argument("--hgb-train", type=int, default=300_000, help="HGB training points")
     ap.add_argument("--config", nargs="*", default=[], help="extra KEY=VALUE job settings")
@@ -312,16 +314,18 @@ def main(argv: list[str] | None = None) -> int:
             for path in models:
                 m = load_model(path)
                 tag = "colour" if m.colour else "geometry"
-                for kind in args.kinds:
+                for spec in args.kinds:
+                    kind, _, variant = spec.partition("/")  # "mcrf/norefine": refine off
                     out = work / "out"
                     shutil.rmtree(out, ignore_errors=True)
-                    cfg = JobConfig().replace(
-                        **{**quiet, "mcrf.model_file": str(path), "mcrf.model": kind}
-                    )
+                    kw = {**quiet, "mcrf.model_file": str(path), "mcrf.model": kind}
+                    if variant == "norefine":
+                        kw["mcrf.refine"] = False
+                    cfg = JobConfig().replace(**kw)
                     rep = run_job(sc["files"], out, cfg, client=client, log=lambda m: None)
                     conf = np.asarray(rep["metrics"]["confusion"])
                     add(
-                        f"{kind}-{tag}",
+                        f"{spec}-{tag}",
                         lay,
                         conf,
                         f"{path.name}, graph {rep['timings']['graph']:.1f} s",

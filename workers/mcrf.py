@@ -147,10 +147,13 @@ class MCRFParams(Params):
         "Oakland validation block.",
     )  # fmt: skip
     cylinder_scales: tuple[int, ...] = param(
-        (), _K, unit="points", source="beyond the thesis (issue 18: thin structures)",
+        (10,), _K, unit="points", source="beyond the thesis (issue 18: thin structures)",
         doc="k of the vertical-cylinder features (:func:`workers.cylinders.cylinder_features`: "
         "log radius, relative residual and arc share of a circle fitted to the plan of the "
-        "node's k-NN region); () = none.",
+        "node's k-NN region); () = none. k = 10 was chosen on the validation seeds 201-203 "
+        "(per-point boosted probe, geometry only, trained on seeds 101-104): mIoU 0.923 -> "
+        "0.933, trunk IoU 0.690 -> 0.734 (k = 30: 0.930 / 0.720). A model file written "
+        "without this key has none.",
     )  # fmt: skip
     local_term: str = param(
         "mean", choice(*LOCAL_TERMS), source="eq 5-6", inference=True,

@@ -186,7 +186,8 @@ def _load_cached(path: str, _mtime: int) -> ClassifierModel:
 
     return ClassifierModel(
         class_map=ClassMap.from_dict(meta["class_map"]),
-        params=MCRFParams.from_dict(meta["params"]),
+        # a file written before the cylinder features existed has none (not the default)
+        params=MCRFParams.from_dict({"cylinder_scales": [], **meta["params"]}),
         colour=bool(meta["colour"]),
         region_names=tuple(meta["region_names"]),
         point_names=tuple(meta["point_names"]),
