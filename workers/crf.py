@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 import numba
 import numpy as np
 from scipy.optimize import minimize
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -292,6 +292,7 @@ def loopy_bp(
     damping: float = 0.5,
     tol: float = 1e-4,
     edge_beliefs: bool = True,
+    forest: bool | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Sum-product loopy belief propagation in the log domain (eq 5-11).
 
@@ -311,6 +312,9 @@ def loopy_bp(
     edge_beliefs : bool, default True
         Also compute the pairwise marginals (training needs them, inference
         does not).
+    forest : bool, optional
+        Whether the graph has no cycle (default: found out here); training, which
+        runs BP on one graph at every L-BFGS step, finds it out once.
 
     Returns
     -------
@@ -331,7 +335,7 @@ def loopy_bp(
     # directed edge C exps, a C x C product and C logs
     th_max = th.reshape(E, -1).max(axis=1) if E else np.zeros(0)
     psi = np.exp(th - th_max[:, None, None])
-    if E and _is_forest(n, e):
+    if E and (_is_forest(n, e) if forest is None else forest):
         # on a tree, BP without damping is exact after (diameter + 1) sweeps; the
         # damping that loopy graphs need would only slow it down (the local model's
         # graphs are stars: 3 sweeps instead of about 15)
@@ -397,6 +401,155 @@ def _unpack(theta: np.ndarray, C: int, D1: int, F: int) -> CRFWeights:
     return CRFWeights(node, 0.5 * (lam + lam.transpose(1, 0, 2)))
 
 
+class _Design:
+    """The node design matrix [X, one-hot bins of X, 1] of eq 5-9 without its dense form.
+
+    With ``bins`` (:func:`fit_bins`), the weights are those of ``expand_bins(X, bins)``
+    plus a bias, but the (n, D (b + 2)) one-hot matrix is never built: the bins are a
+    sparse (n, D (b + 1)) matrix with one 1 per feature and row, so the node scores and
+    their gradient cost O(n D C) instead of O(n D b C) in memory traffic (the dense
+    product was most of the training time, ``benchmarks/README.md``, bench_train).
+    """
+
+    def __init__(self, X: np.ndarray, bins: np.ndarray | None) -> None:
+        self.X = np.ascontiguousarray(X, dtype=np.float64)
+        n, D = self.X.shape
+        B = np.zeros((D, 0)) if bins is None else np.asarray(bins, dtype=np.float64)
+        if B.ndim != 2 or B.shape[0] != D:
+            raise ShapeError(f"bins must have shape ({D}, b), got {B.shape}")
+        self.D = D
+        self.nb = B.shape[1] + 1 if B.shape[1] else 0
+        self.width = D + D * self.nb + 1
+        self.S: csr_matrix | None = None
+        self.ST: csr_matrix | None = None
+        if self.nb:
+            col = np.empty((n, D), dtype=np.int64)
+            for d in range(D):
+                col[:, d] = np.searchsorted(B[d], self.X[:, d], side="right") + d * self.nb
+            ptr = np.arange(0, n * D + 1, D, dtype=np.int64)
+            self.S = csr_matrix((np.ones(n * D), col.reshape(-1), ptr), shape=(n, D * self.nb))
+            self.ST = self.S.T.tocsr()
+
+    def scores(self, wn: np.ndarray) -> np.ndarray:
+        """(n, C) node scores of the weights ``wn`` (C, width)."""
+        D = self.D
+        s = self.X @ wn[:, :D].T + wn[:, -1]
+        if self.S is not None:
+            s += self.S @ wn[:, D:-1].T
+        return s
+
+    def grad(self, r: np.ndarray) -> np.ndarray:
+        """(C, width): the design's transpose times ``r`` (n, C)."""
+        D = self.D
+        g = np.empty((r.shape[1], self.width))
+        g[:, :D] = r.T @ self.X
+        if self.ST is not None:
+            g[:, D:-1] = (self.ST @ r).T
+        g[:, -1] = r.sum(axis=0)
+        return g
+
+
+def _edge_scores(F: np.ndarray, edge: np.ndarray) -> np.ndarray:
+    """theta_e(a, b) = lambda_ab . f_e (eqs 5-7, 5-8): (E, C, C), one matrix product."""
+    C = edge.shape[0]
+    if edge.shape[2] == 0 or F.shape[0] == 0:
+        return np.zeros((F.shape[0], C, C))
+    return (F @ edge.reshape(C * C, -1).T).reshape(F.shape[0], C, C)
+
+
+class _Objective:
+    """The negative log-likelihood (eq 5-10) and its gradient, per node, for L-BFGS.
+
+    What does not depend on the weights is computed once: the design matrix of
+    the node features, the one-hot labels, the data's feature counts (the
+    gradient's first term, eq 5-10) and whether the graph is a forest (BP's
+    schedule, :func:`loopy_bp`).
+    """
+
+    def __init__(
+        self,
+        X: np.ndarray,
+        y: np.ndarray,
+        e: np.ndarray,
+        F: np.ndarray,
+        C: int,
+        prm: CRFParams,
+        with_edges: bool,
+        bins: np.ndarray | None = None,
+    ) -> None:
+        self.design = _Design(X, bins)
+        self.y, self.e, self.C, self.prm = y, e, C, prm
+        self.with_edges = with_edges
+        self.F = np.ascontiguousarray(F if with_edges else F[:, :0])
+        self.n = self.design.X.shape[0]
+        self.Y = np.eye(C)[y]
+        self.data_node = self.design.grad(self.Y)
+        E = e.shape[0]
+        self.pl = not with_edges or E == 0 or prm.training == "pl"
+        self.forest = bool(E) and not self.pl and _is_forest(self.n, e)
+        if not self.pl:
+            pair = y[e[:, 0]] * C + y[e[:, 1]]  # the data's label pair on each edge
+            cnt = np.zeros((C * C, self.F.shape[1]))
+            for k in range(self.F.shape[1]):
+                cnt[:, k] = np.bincount(pair, weights=self.F[:, k], minlength=C * C)
+            self.data_edge = cnt.reshape(C, C, -1)
+            self.deg = np.bincount(e.reshape(-1), minlength=self.n)
+
+    def size(self) -> int:
+        C = self.C
+        return C * self.design.width + C * C * self.F.shape[1]
+
+    def __call__(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        n, C, y, e, prm = self.n, self.C, self.y, self.e, self.prm
+        Fd = self.F.shape[1]
+        w = _unpack(theta, C, self.design.width, Fd)
+        node = self.design.scores(w.node)
+        th = _edge_scores(self.F, w.edge)
+        g_edge = np.zeros((C, C, Fd))
+        if self.pl:
+            s = node.copy()
+            if self.with_edges and e.shape[0]:
+                # P(y_i | y_j for j in N(i)): add theta_e(c, y_j) over the node's edges
+                np.add.at(s, e[:, 0], th[np.arange(e.shape[0]), :, y[e[:, 1]]])
+                np.add.at(s, e[:, 1], th[np.arange(e.shape[0]), y[e[:, 0]], :])
+            lz = _lse(s, axis=1)
+            ll = float(np.sum(s[np.arange(n), y] - lz))
+            r = self.Y - np.exp(s - lz[:, None])  # d ll / d s
+            g_node = self.design.grad(r)
+            if self.with_edges and e.shape[0]:
+                # d ll / d edge[a, b, f] = sum over directed (i, j): r_i[a] 1[y_j = b] F_e[f]
+                ii = np.r_[e[:, 0], e[:, 1]]
+                jj = np.r_[e[:, 1], e[:, 0]]
+                Fe2 = np.r_[self.F, self.F]
+                for lab in range(C):
+                    sel = y[jj] == lab
+                    if sel.any():
+                        g_edge[:, lab, :] = r[ii[sel]].T @ Fe2[sel]
+        else:  # Bethe likelihood: log Z from the BP beliefs at their fixed point
+            b, be, _ = loopy_bp(
+                node, e, th, iterations=prm.bp_iterations, damping=prm.bp_damping,
+                tol=prm.bp_tol, forest=self.forest,
+            )  # fmt: skip
+            E = e.shape[0]
+            tiny = 1e-300
+            u = -np.sum(be * th) - np.sum(b * node)
+            h = -np.sum(be * np.log(be + tiny)) + np.sum(
+                (self.deg - 1)[:, None] * b * np.log(b + tiny)
+            )
+            logz = -(u - h)
+            data = float(
+                np.sum(node[np.arange(n), y]) + np.sum(th[np.arange(E), y[e[:, 0]], y[e[:, 1]]])
+            )
+            ll = data - logz
+            g_node = self.data_node - self.design.grad(b)
+            g_edge = self.data_edge - (be.reshape(E, C * C).T @ self.F).reshape(C, C, Fd)
+        g_edge = 0.5 * (g_edge + g_edge.transpose(1, 0, 2))  # the symmetric tie
+        var = prm.prior_sigma**2
+        loss = -ll + 0.5 * float(theta @ theta) / var
+        grad = -np.r_[g_node.reshape(-1), g_edge.reshape(-1)] + theta / var
+        return loss / max(n, 1), grad / max(n, 1)
+
+
 def _objective(
     theta: np.ndarray,
     X: np.ndarray,
@@ -407,57 +560,8 @@ def _objective(
     prm: CRFParams,
     with_edges: bool,
 ) -> tuple[float, np.ndarray]:
-    n, D = X.shape
-    D1 = D + 1
-    Fd = F.shape[1] if with_edges else 0
-    w = _unpack(theta, C, D1, Fd)
-    X1 = np.c_[X, np.ones(n)]
-    node, th = _scores(w, X, F if with_edges else F[:, :0])
-    Y = np.eye(C)[y]
-    g_node = np.zeros((C, D1))
-    g_edge = np.zeros((C, C, Fd))
-    if not with_edges or e.shape[0] == 0 or prm.training == "pl":
-        s = node.copy()
-        if with_edges and e.shape[0]:
-            # P(y_i | y_j for j in N(i)): add theta_e(c, y_j) over the node's edges
-            np.add.at(s, e[:, 0], th[np.arange(e.shape[0]), :, y[e[:, 1]]])
-            np.add.at(s, e[:, 1], th[np.arange(e.shape[0]), y[e[:, 0]], :])
-        lz = _lse(s, axis=1)
-        ll = float(np.sum(s[np.arange(n), y] - lz))
-        r = Y - np.exp(s - lz[:, None])  # d ll / d s
-        g_node = r.T @ X1
-        if with_edges and e.shape[0]:
-            # d ll / d edge[a, b, f] = sum over directed (i, j): r_i[a] 1[y_j = b] F_e[f]
-            ii = np.r_[e[:, 0], e[:, 1]]
-            jj = np.r_[e[:, 1], e[:, 0]]
-            Fe2 = np.r_[F, F]
-            for lab in range(C):
-                sel = y[jj] == lab
-                if sel.any():
-                    g_edge[:, lab, :] = r[ii[sel]].T @ Fe2[sel]
-    else:  # Bethe likelihood: log Z from the BP beliefs at their fixed point
-        b, be, _ = loopy_bp(
-            node, e, th, iterations=prm.bp_iterations, damping=prm.bp_damping, tol=prm.bp_tol
-        )
-        E = e.shape[0]
-        deg = np.bincount(e.reshape(-1), minlength=n)
-        tiny = 1e-300
-        u = -np.sum(be * th) - np.sum(b * node)
-        h = -np.sum(be * np.log(be + tiny)) + np.sum((deg - 1)[:, None] * b * np.log(b + tiny))
-        logz = -(u - h)
-        data = float(
-            np.sum(node[np.arange(n), y]) + np.sum(th[np.arange(E), y[e[:, 0]], y[e[:, 1]]])
-        )
-        ll = data - logz
-        g_node = (Y - b).T @ X1
-        emp = np.zeros((E, C, C))
-        emp[np.arange(E), y[e[:, 0]], y[e[:, 1]]] = 1.0
-        g_edge = np.einsum("eab,ef->abf", emp - be, F)
-    g_edge = 0.5 * (g_edge + g_edge.transpose(1, 0, 2))  # the symmetric tie
-    var = prm.prior_sigma**2
-    loss = -ll + 0.5 * float(theta @ theta) / var
-    grad = -np.r_[g_node.reshape(-1), g_edge.reshape(-1)] + theta / var
-    return loss / max(n, 1), grad / max(n, 1)
+    """One evaluation of :class:`_Objective` (the loss and gradient L-BFGS sees)."""
+    return _Objective(X, y, e, F, C, prm, with_edges)(theta)
 
 
 def fit_crf(
@@ -469,6 +573,7 @@ def fit_crf(
     *,
     params: CRFParams | None = None,
     with_edges: bool = True,
+    bins: np.ndarray | None = None,
 ) -> tuple[CRFWeights, dict[str, Any]]:
     """Fit a pairwise CRF (or, ``with_edges=False``, a logistic regression) by eq 5-10.
 
@@ -484,10 +589,15 @@ def fit_crf(
     n_classes : int, >= 2
     params : CRFParams, optional
     with_edges : bool, default True
+    bins : (D, b) float array, optional
+        Quantile bin edges of ``x`` (:func:`fit_bins`): the node features are then
+        ``expand_bins(x, bins)`` (the weights' layout), without building that
+        one-hot matrix (:class:`_Design`).
 
     Returns
     -------
-    (CRFWeights, info) with ``info`` = L-BFGS iterations, final loss, success flag.
+    (CRFWeights, info) with ``info`` = L-BFGS iterations, objective evaluations,
+    final loss, success flag.
     """
 
     prm = params or CRFParams()
@@ -503,19 +613,21 @@ def fit_crf(
     if X.shape[0] == 0:
         raise ShapeError("fit_crf needs at least one labelled node")
     yy = yy.astype(np.int64)
-    D1 = X.shape[1] + 1
-    Fd = F.shape[1] if with_edges else 0
-    theta0 = np.zeros(C * D1 + C * C * Fd)
+    obj = _Objective(X, yy, e, F, C, prm, with_edges, bins)
     res = minimize(
-        _objective,
-        theta0,
-        args=(X, yy, e, F, C, prm, with_edges),
+        obj,
+        np.zeros(obj.size()),
         jac=True,
         method="L-BFGS-B",
         options={"maxiter": prm.max_iter},
     )
-    w = _unpack(res.x, C, D1, Fd)
-    return w, {"iterations": int(res.nit), "loss": float(res.fun), "success": bool(res.success)}
+    w = _unpack(res.x, C, obj.design.width, obj.F.shape[1])
+    return w, {
+        "iterations": int(res.nit),
+        "evaluations": int(res.nfev),
+        "loss": float(res.fun),
+        "success": bool(res.success),
+    }
 
 
 # ------------------------------------------------------------ node features

@@ -33,7 +33,6 @@ from .crf import (
     CRFWeights,
     crf_marginals,
     edge_features,
-    expand_bins,
     fit_bins,
     fit_bounds,
     fit_crf,
@@ -421,9 +420,10 @@ def fit_submodel(
     mean, std = fit_standardiser(x)
     z = standardise(x, mean, std)
     bins = fit_bins(z, params.bins)
+    # the node features are expand_bins(z, bins), without building the one-hot matrix
     w, _ = fit_crf(
-        expand_bins(z, bins), y, edges, edge_features(z, edges), n_classes, params=params.crf,
-        with_edges=with_edges,
+        z, y, edges, edge_features(z, edges), n_classes, params=params.crf,
+        with_edges=with_edges, bins=bins,
     )  # fmt: skip
     return SubModel(w, mean, std, bins, fit_bounds(x))
 

@@ -280,3 +280,28 @@ def test_standardise_clips_to_the_training_range():
     assert np.isneginf(lo0).all() and np.isposinf(hi0).all()
     with pytest.raises(ShapeError):
         W.fit_bounds(np.zeros(3))
+
+
+@pytest.mark.parametrize("training", ["bp", "pl"])
+def test_binned_training_is_the_one_hot_objective_without_the_matrix(training):
+    # fit_crf(z, bins=b) fits the weights of expand_bins(z, b) from a sparse design
+    rng = np.random.default_rng(5)
+    n, D, C = 400, 4, 3
+    z = rng.normal(size=(n, D))
+    y = rng.integers(0, C, n)
+    e = W.knn_edges(rng.normal(size=(n, 3)), 3)
+    b = W.fit_bins(z, 5)
+    F = W.edge_features(z, e)
+    prm = W.CRFParams(training=training)
+    dense = W.expand_bins(z, b)
+    theta = 0.2 * rng.normal(size=C * (dense.shape[1] + 1) + C * C * F.shape[1])
+    a = W._objective(theta, dense, y, e, F, C, prm, True)
+    o = W._Objective(z, y, e, F, C, prm, True, b)(theta)
+    assert o[0] == pytest.approx(a[0], rel=1e-12)
+    np.testing.assert_allclose(o[1], a[1], rtol=1e-10, atol=1e-14)
+    w1, _ = W.fit_crf(dense, y, e, F, C, params=prm)
+    w2, info = W.fit_crf(z, y, e, F, C, params=prm, bins=b)
+    assert w2.node.shape == w1.node.shape and info["evaluations"] >= info["iterations"]
+    # the same objective to rounding; L-BFGS carries the rounding a little further
+    np.testing.assert_allclose(w2.node, w1.node, atol=1e-4)
+    np.testing.assert_allclose(w2.edge, w1.edge, atol=1e-4)
