@@ -23,6 +23,7 @@ baselines need no other training.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -49,6 +50,9 @@ if TYPE_CHECKING:
 __all__ = [
     "LOCAL_TERMS",
     "MODELS",
+    "SUBMODELS",
+    "FitMap",
+    "FitTask",
     "LocalGraph",
     "MCRFModels",
     "MCRFParams",
@@ -57,7 +61,10 @@ __all__ = [
     "classify_supervoxels",
     "combine",
     "fit_mcrf",
+    "fit_sequential",
     "fit_submodel",
+    "fit_task",
+    "fit_tasks",
     "inference_params",
     "local_graph",
     "local_term",
@@ -65,6 +72,7 @@ __all__ = [
     "stack_graphs",
     "submodel_marginals",
     "supervoxel_marginals",
+    "training_sets",
 ]
 
 MODELS = ("mcrf", "local", "regional", "lr", "point")
@@ -488,6 +496,99 @@ def stack_graphs(parts: list[Graph]) -> Graph:
     return x[keep].astype(np.float64), y[keep], new[e]
 
 
+@dataclass(frozen=True)
+class FitTask:
+    """One sub-model's fit (eq 5-10): which sub-model, on which stacked training set.
+
+    Attributes
+    ----------
+    name : {"regional", "regional_lr", "local", "point"}
+        The :class:`MCRFModels` field it fills.
+    graph : {"region", "local", "point"}
+        The training set (:func:`training_sets`).
+    with_edges : bool
+        False: a logistic regression.
+    """
+
+    name: str
+    graph: str
+    with_edges: bool
+
+
+SUBMODELS = (
+    FitTask("regional", "region", True),
+    FitTask("regional_lr", "region", False),
+    FitTask("local", "local", True),
+    FitTask("point", "point", True),
+)
+
+#: Fits ``tasks`` on the stacked ``sets`` and yields (task name, SubModel) as they finish,
+#: in any order: :func:`fit_sequential`, or a driver's parallel one.
+FitMap = Callable[
+    [list[FitTask], dict[str, Graph], int, MCRFParams], Iterable[tuple[str, SubModel]]
+]
+
+
+def training_sets(
+    region: list[Graph],
+    points: list[Graph],
+    point_graph: list[Graph] | None = None,
+) -> dict[str, Graph]:
+    """The stacked labelled training sets of the sub-models (:func:`stack_graphs`).
+
+    Returns
+    -------
+    dict
+        ``region`` (super-voxels), ``local`` (the local graphs) and, given
+        ``point_graph``, ``point`` (the point CRF's star graphs): (x, y, edges).
+    """
+    out = {"region": stack_graphs(region), "local": stack_graphs(points)}
+    if point_graph:
+        out["point"] = stack_graphs(point_graph)
+    return out
+
+
+def fit_tasks(sets: dict[str, Graph], params: MCRFParams | None = None) -> list[FitTask]:
+    """The sub-model fits the training sets allow, the costliest first.
+
+    The local CRF needs a labelled local node (else it is the regional one, see
+    :func:`fit_mcrf`), the point CRF a labelled point node. The cost of a fit is
+    taken as its nodes plus its edges times the BP sweeps per L-BFGS step
+    (``bp_iterations`` on a loopy graph, 3 on the local and point CRFs' star
+    graphs, 0 for the logistic regression): longest first, so that parallel fits
+    finish together (ties: the declared order).
+    """
+    prm = params or MCRFParams()
+    todo = [t for t in SUBMODELS if t.graph in sets and sets[t.graph][0].shape[0]]
+
+    def cost(t: FitTask) -> int:
+        x, _, e = sets[t.graph]
+        if not t.with_edges or e.shape[0] == 0:
+            return int(x.shape[0])
+        sweeps = 3 if t.graph in ("local", "point") else prm.crf.bp_iterations
+        return int(x.shape[0] + sweeps * e.shape[0])
+
+    return sorted(todo, key=lambda t: -cost(t))
+
+
+def fit_task(task: FitTask, graph: Graph, n_classes: int, params: MCRFParams) -> SubModel:
+    """Fit one sub-model (:func:`fit_submodel`) on its stacked training set.
+
+    The unit a driver may run in parallel: a pure function of its arguments, so
+    the sub-model is the same wherever it runs.
+    """
+    x, y, edges = graph
+    return fit_submodel(x, y, edges, n_classes, params, with_edges=task.with_edges)
+
+
+def fit_sequential(
+    tasks: list[FitTask], sets: dict[str, Graph], n_classes: int, params: MCRFParams
+) -> Iterator[tuple[str, SubModel]]:
+    """The fits one after the other, in this process (the :data:`FitMap` default)."""
+    for t in tasks:
+        yield t.name, fit_task(t, sets[t.graph], n_classes, params)
+
+
 def fit_mcrf(
     region: list[Graph],
     points: list[Graph],
@@ -495,6 +596,7 @@ def fit_mcrf(
     params: MCRFParams,
     *,
     point_graph: list[Graph] | None = None,
+    fit: FitMap | None = None,
 ) -> tuple[MCRFModels, dict[str, Any]]:
     """Fit the regional CRF, its logistic regression, the local CRF (eq 5-10) and,
     given ``point_graph``, the point-level CRF baseline.
@@ -506,6 +608,10 @@ def fit_mcrf(
         graphs (:mod:`workers.mcrf_inputs`); labels < 0 are unlabelled.
     n_classes : int
     params : MCRFParams
+    fit : FitMap, optional
+        Runs the sub-models' fits (:func:`fit_tasks`); default
+        :func:`fit_sequential`. The fits are independent, so a driver may run
+        them in parallel: each is a pure function (:func:`fit_task`).
 
     Returns
     -------
@@ -522,28 +628,26 @@ def fit_mcrf(
         No labelled super-voxel.
     """
     C = int(n_classes)
-    xr, yr, er = stack_graphs(region)
-    xp, yp, ep = stack_graphs(points)
+    sets = training_sets(region, points, point_graph)
+    xr, yr, er = sets["region"]
     if xr.shape[0] == 0:
         raise ShapeError("fit_mcrf needs at least one labelled super-voxel")
     present = np.bincount(yr, minlength=C)
-    regional = fit_submodel(xr, yr, er, C, params, with_edges=True)
-    regional_lr = fit_submodel(xr, yr, er, C, params, with_edges=False)
-    local = fit_submodel(xp, yp, ep, C, params, with_edges=True) if xp.shape[0] else regional
-    point = None
-    n_pt = 0
-    if point_graph:
-        xq, yq, eq = stack_graphs(point_graph)
-        n_pt = int(xq.shape[0])
-        point = fit_submodel(xq, yq, eq, C, params, with_edges=True) if n_pt else None
+    tasks = fit_tasks(sets, params)
+    got = dict((fit or fit_sequential)(tasks, sets, C, params))
+    missing = sorted({t.name for t in tasks} - set(got))
+    if missing:
+        raise ShapeError(f"the fit returned no sub-model {missing}")
     counts = {
         "supervoxels": int(xr.shape[0]),
-        "local_nodes": int(xp.shape[0]),
-        "point_crf_nodes": n_pt,
+        "local_nodes": int(sets["local"][0].shape[0]),
+        "point_crf_nodes": int(sets["point"][0].shape[0]) if "point" in sets else 0,
         "regional_edges": int(er.shape[0]),
         "class_counts": present,
     }
-    return MCRFModels(regional, regional_lr, local, point), counts
+    regional = got["regional"]
+    models = MCRFModels(regional, got["regional_lr"], got.get("local", regional), got.get("point"))
+    return models, counts
 
 
 # -------------------------------------------------------------- inference

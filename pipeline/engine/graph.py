@@ -48,7 +48,7 @@ from pipeline.errors import (
 from pipeline.model.classifier import load_model
 from pipeline.model.classmaps import load_class_map
 
-__all__ = ["BlockResult", "GraphResult", "read_block", "run_block", "run_graph"]
+__all__ = ["BlockResult", "GraphResult", "Progress", "read_block", "run_block", "run_graph"]
 
 FAIL_ENV = "URBANMODEL_FAIL_BLOCKS"  # testing hook: comma-separated block ids that raise
 
@@ -382,20 +382,37 @@ def run_block(
 
 
 # ------------------------------------------------------------------ driver
-class _Progress:
-    def __init__(self, total: int, enabled: bool, stream: Any = None) -> None:
+class Progress:
+    """A progress bar on stderr: redrawn every 0.5 s on a terminal, every 10 s in a log
+    file, or every ``every`` s.
+
+    ``label`` names what is counted (``blocks``; ``fit`` for the training's
+    sub-model fits, :func:`pipeline.model.train.train`), ``note`` what just finished.
+    """
+
+    def __init__(
+        self,
+        total: int,
+        enabled: bool,
+        stream: Any = None,
+        *,
+        label: str = "blocks",
+        every: float | None = None,
+    ) -> None:
         self.total = total
         self.enabled = enabled and total > 0
         self.stream = stream or sys.stderr
+        self.label = label
+        self.every = every
         self.n = 0
         self.t0 = time.perf_counter()
         self.last = 0.0
 
-    def step(self, failed: int) -> None:
+    def step(self, failed: int = 0, note: str = "") -> None:
         self.n += 1
         now = time.perf_counter()
         tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        every = 0.5 if tty else 10.0  # a log file gets a line every 10 s, not a bar
+        every = self.every if self.every is not None else (0.5 if tty else 10.0)
         if not self.enabled or (now - self.last < every and self.n < self.total):
             return
         self.last = now
@@ -403,9 +420,11 @@ class _Progress:
         bar = "#" * int(30 * frac)
         rate = self.n / max(now - self.t0, 1e-9)
         eta = (self.total - self.n) / rate if rate > 0 else 0.0
-        msg = f"\rblocks [{bar:<30}] {self.n}/{self.total} {rate:5.1f}/s eta {eta:5.0f}s" + (
+        msg = f"\r{self.label} [{bar:<30}] {self.n}/{self.total} {rate:5.1f}/s eta {eta:5.0f}s" + (
             f" failed {failed}" if failed else ""
         )
+        if note:
+            msg += f" {note}"
         self.stream.write(msg)
         if self.n == self.total:
             self.stream.write("\n")
@@ -456,7 +475,7 @@ def run_graph(
     off = store.offsets()
     spans = {b: store.grid.block_divisions(b) for b in todo}
     todo.sort(key=lambda b: (-int(off[spans[b][1]] - off[spans[b][0]]), b))
-    progress = _Progress(len(todo), config.graph.progress)
+    progress = Progress(len(todo), config.graph.progress)
     if todo:
         from distributed import as_completed
 

@@ -41,6 +41,7 @@ from pipeline.model.classmaps import ClassMap
 from workers.crf import CRFWeights
 from workers.features import EigenFeatures
 from workers.mcrf import (
+    FitMap,
     MCRFModels,
     MCRFParams,
     SubModel,
@@ -338,6 +339,7 @@ def fit_model(
     config: dict[str, Any],
     info: dict[str, Any],
     point_graph: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+    fit: FitMap | None = None,
 ) -> ClassifierModel:
     """Fit the regional CRF, its logistic regression, the local CRF (eq 5-10) and,
     given ``point_graph``, the point-level CRF baseline (:func:`workers.mcrf.fit_mcrf`).
@@ -355,6 +357,9 @@ def fit_model(
         The feature names (:func:`workers.mcrf_inputs.feature_names`).
     config, info : dict
         Stored in the model file; ``info`` gains the training counts and the fit time.
+    fit : FitMap, optional
+        Runs the sub-models' fits (default: one after the other here;
+        :func:`pipeline.model.train.cluster_fit`: as tasks on a Dask cluster).
 
     Returns
     -------
@@ -372,7 +377,7 @@ def fit_model(
             "no labelled super-voxel to train on: the inputs' labels do not match the class "
             f"map {class_map.name!r} (its input codes: {sorted(class_map.mapping)[:20]})"
         )
-    subs, counts = fit_mcrf(region, points, C, params, point_graph=point_graph)
+    subs, counts = fit_mcrf(region, points, C, params, point_graph=point_graph, fit=fit)
     present = counts.pop("class_counts")
     info = {
         **info,

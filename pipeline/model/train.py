@@ -6,7 +6,12 @@ compute the classifier's features and graphs on the workers (stage
 ``mcrf_train``). The driver gathers every block's super-voxel and local nodes,
 keeps the labelled ones (the class map decides which input codes are which
 class; other codes are ignored) and fits the regional CRF, its logistic
-regression and the local CRF with L-BFGS, then writes the model file.
+regression, the local CRF and the point-level CRF with L-BFGS, then writes the
+model file. The four fits are independent: they run as four tasks on the same
+cluster (:func:`cluster_fit`, the training sets scattered once, largest first),
+with a progress line per finished sub-model; each fit is a pure function
+(:func:`workers.mcrf.fit_task`), so the weights are those of the sequential
+fit (``tests/pipeline/model/test_train_fit.py``).
 """
 
 from __future__ import annotations
@@ -14,21 +19,76 @@ from __future__ import annotations
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+import uuid
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from distributed import as_completed
+
 from pipeline.config import JobConfig, as_plain
 from pipeline.engine.cluster import dask_client
-from pipeline.engine.graph import plan_blocks, raise_for_failures, run_graph
+from pipeline.engine.graph import Progress, plan_blocks, raise_for_failures, run_graph
 from pipeline.engine.ingest import ingest, open_sources
 from pipeline.engine.outdir import OutputLock, check_out_dir
 from pipeline.errors import InputError
 from pipeline.model.classifier import ClassifierModel, fit_model, save_model
 from pipeline.model.classmaps import load_class_map
+from workers.mcrf import FitMap, FitTask, MCRFParams, SubModel, fit_task
 from workers.mcrf_inputs import feature_names
 
-__all__ = ["train"]
+__all__ = ["cluster_fit", "train"]
+
+
+def cluster_fit(client: Any, *, progress: bool = True, stream: Any = None) -> FitMap:
+    """A :data:`workers.mcrf.FitMap` that runs the sub-model fits as tasks on ``client``.
+
+    Each training set is scattered once (the regional CRF and its logistic
+    regression share one); the fits are submitted largest first (the order of
+    :func:`workers.mcrf.fit_tasks`), so the longest starts at once and the others
+    fill the remaining workers. A progress bar (``fit [###...] k/n``, on
+    ``stream``, default stderr) names each sub-model as it finishes; ``progress``
+    False turns it off. A failed fit raises its error here.
+    """
+
+    def run(
+        tasks: list[FitTask],
+        sets: dict[str, Any],
+        n_classes: int,
+        params: MCRFParams,
+    ) -> Iterator[tuple[str, SubModel]]:
+        bar = Progress(len(tasks), progress, stream, label="fit", every=0.0)
+        token = uuid.uuid4().hex[:12]  # two trainings on one scheduler never share keys
+        data = {
+            g: client.scatter([sets[g]], hash=False)[0] for g in sorted({t.graph for t in tasks})
+        }
+        futures = [
+            client.submit(
+                fit_task,
+                t,
+                data[t.graph],
+                n_classes,
+                params,
+                key=f"fit-{t.name}-{token}",
+                pure=False,
+                priority=len(tasks) - i,
+            )
+            for i, t in enumerate(tasks)
+        ]
+        names = {f.key: t.name for f, t in zip(futures, tasks, strict=True)}
+        t0 = time.perf_counter()
+        try:
+            for fut in as_completed(futures):
+                sm = fut.result()  # a failed fit raises its own error
+                bar.step(note=f"{names[fut.key]} {time.perf_counter() - t0:.0f} s")
+                yield names[fut.key], sm
+        finally:
+            for f in futures:
+                f.release()
+            for d in data.values():
+                d.release()
+
+    return run
 
 
 def train(
@@ -90,10 +150,24 @@ def _train_locked(
         stages.insert(0, "normalised_rgb")
     cfg = config.replace(**{"graph.stages": stages})
     if client is not None:
-        gres = run_graph(store, cfg, client, log=say)
-    else:
-        with dask_client(cfg, say) as c:
-            gres = run_graph(store, cfg, c, log=say)
+        return _graph_and_fit(inputs, out, config, cfg, store, cmap, say, t0, client)
+    with dask_client(cfg, say) as c:
+        return _graph_and_fit(inputs, out, config, cfg, store, cmap, say, t0, c)
+
+
+def _graph_and_fit(
+    inputs: Sequence[str | os.PathLike[str]],
+    out: Path,
+    config: JobConfig,
+    cfg: JobConfig,
+    store: Any,
+    cmap: Any,
+    say: Callable[[str], None],
+    t0: float,
+    client: Any,
+) -> ClassifierModel:
+    """The block graph, then the sub-models' fits on the same cluster."""
+    gres = run_graph(store, cfg, client, log=say)
     raise_for_failures(gres, store.path)
     region, points, point_graph = [], [], []
     for b in plan_blocks(store):
@@ -144,6 +218,7 @@ def _train_locked(
         },
         info=info,
         point_graph=point_graph,
+        fit=cluster_fit(client, progress=config.graph.progress),
     )
     save_model(out, model)
     say(
