@@ -28,6 +28,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .crf import (
     CRFParams,
@@ -71,6 +73,7 @@ __all__ = [
     "point_labels",
     "stack_graphs",
     "submodel_marginals",
+    "subsample_stars",
     "supervoxel_marginals",
     "training_sets",
 ]
@@ -155,6 +158,13 @@ class MCRFParams(Params):
         "mean", choice(*LOCAL_TERMS), source="eq 5-6", inference=True,
         doc='How the local CRF gives a super-voxel\'s P_l (:func:`local_term`): "mid" = the '
         'mid-point\'s marginal (the thesis), "mean" = the geometric mean over its local nodes.',
+    )  # fmt: skip
+    train_nodes: int = param(
+        0, integer(0, 1_000_000_000), unit="nodes", source="eq 5-10 (subsampling: beyond the thesis)",
+        doc="Most labelled nodes the local and point-level CRFs train on: a larger training set "
+        "keeps a random share of its star graphs (a super-voxel's mid-point with its drawn "
+        "points, a seed with its nearest points), the same share of each class's stars, every "
+        "class kept (:func:`subsample_stars`); 0 = all. The regional graph is never subsampled.",
     )  # fmt: skip
     m_inference: int = param(
         8, integer(0, 64), unit="points", source="beyond the thesis", inference=True,
@@ -529,12 +539,74 @@ FitMap = Callable[
 ]
 
 
+def subsample_stars(graph: Graph, max_nodes: int, rng: np.random.Generator) -> Graph:
+    """At most about ``max_nodes`` nodes of ``graph``, kept by whole connected components.
+
+    The local and point CRFs' training graphs are forests of small stars (a
+    super-voxel's mid-point and its drawn points; a seed and its nearest points),
+    so their likelihood (eq 5-10) is a sum over the stars: a random subset of the
+    stars is an unbiased sample of it. The stars are drawn per class of their
+    first node (the mid-point or seed), the same share of each class (the class
+    frequencies, which the node potentials' biases learn, are kept) and at least
+    one star per class; a class seen only off the first nodes keeps one star that
+    holds it.
+
+    Parameters
+    ----------
+    graph : (x (n, D), y (n,), edges (E, 2))
+        A stacked training set (:func:`stack_graphs`).
+    max_nodes : int
+        0 or ``n <= max_nodes``: ``graph`` itself.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    (x, y, edges) of the kept nodes, in their order, edges renumbered.
+    """
+    x, y, e = graph
+    n = x.shape[0]
+    if max_nodes <= 0 or n <= max_nodes:
+        return graph
+    k, comp = connected_components(
+        coo_matrix((np.ones(e.shape[0]), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False
+    )
+    first = np.full(k, n, dtype=np.int64)
+    np.minimum.at(first, comp, np.arange(n, dtype=np.int64))
+    cls = y[first]
+    share = max_nodes / n
+    keep_c = np.zeros(k, dtype=bool)
+    for c in np.unique(cls):
+        idx = np.flatnonzero(cls == c)
+        m = max(1, round(share * idx.size))
+        keep_c[rng.choice(idx, size=m, replace=False)] = True
+    keep = keep_c[comp]
+    for c in np.setdiff1d(np.unique(y), np.unique(y[keep])):  # only off the first nodes
+        keep_c[comp[np.flatnonzero(y == c)[0]]] = True
+        keep = keep_c[comp]
+    new = np.cumsum(keep) - 1
+    e2 = e[keep[e[:, 0]]]  # both ends of an edge are in one component
+    return x[keep], y[keep], new[e2]
+
+
 def training_sets(
     region: list[Graph],
     points: list[Graph],
     point_graph: list[Graph] | None = None,
+    *,
+    train_nodes: int = 0,
+    seed: int = 0,
 ) -> dict[str, Graph]:
     """The stacked labelled training sets of the sub-models (:func:`stack_graphs`).
+
+    Parameters
+    ----------
+    region, points, point_graph : list of (x, y, edges)
+        See :func:`fit_mcrf`.
+    train_nodes : int, default 0
+        ``MCRFParams.train_nodes``: the local and point sets are subsampled to
+        about this many nodes (:func:`subsample_stars`); 0 = all.
+    seed : int, default 0
+        Seeds the subsampling (the job's seed): the same sets for the same seed.
 
     Returns
     -------
@@ -542,9 +614,13 @@ def training_sets(
         ``region`` (super-voxels), ``local`` (the local graphs) and, given
         ``point_graph``, ``point`` (the point CRF's star graphs): (x, y, edges).
     """
-    out = {"region": stack_graphs(region), "local": stack_graphs(points)}
+    rng = np.random.default_rng(int(seed))
+    out = {
+        "region": stack_graphs(region),
+        "local": subsample_stars(stack_graphs(points), train_nodes, rng),
+    }
     if point_graph:
-        out["point"] = stack_graphs(point_graph)
+        out["point"] = subsample_stars(stack_graphs(point_graph), train_nodes, rng)
     return out
 
 
@@ -597,6 +673,7 @@ def fit_mcrf(
     *,
     point_graph: list[Graph] | None = None,
     fit: FitMap | None = None,
+    seed: int = 0,
 ) -> tuple[MCRFModels, dict[str, Any]]:
     """Fit the regional CRF, its logistic regression, the local CRF (eq 5-10) and,
     given ``point_graph``, the point-level CRF baseline.
@@ -608,10 +685,13 @@ def fit_mcrf(
         graphs (:mod:`workers.mcrf_inputs`); labels < 0 are unlabelled.
     n_classes : int
     params : MCRFParams
+        ``bins``, ``crf`` and ``train_nodes`` apply.
     fit : FitMap, optional
         Runs the sub-models' fits (:func:`fit_tasks`); default
         :func:`fit_sequential`. The fits are independent, so a driver may run
         them in parallel: each is a pure function (:func:`fit_task`).
+    seed : int, default 0
+        Seeds the subsampling of the local and point sets (``train_nodes``).
 
     Returns
     -------
@@ -628,7 +708,7 @@ def fit_mcrf(
         No labelled super-voxel.
     """
     C = int(n_classes)
-    sets = training_sets(region, points, point_graph)
+    sets = training_sets(region, points, point_graph, train_nodes=params.train_nodes, seed=seed)
     xr, yr, er = sets["region"]
     if xr.shape[0] == 0:
         raise ShapeError("fit_mcrf needs at least one labelled super-voxel")

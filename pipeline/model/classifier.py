@@ -340,6 +340,7 @@ def fit_model(
     info: dict[str, Any],
     point_graph: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
     fit: FitMap | None = None,
+    seed: int = 0,
 ) -> ClassifierModel:
     """Fit the regional CRF, its logistic regression, the local CRF (eq 5-10) and,
     given ``point_graph``, the point-level CRF baseline (:func:`workers.mcrf.fit_mcrf`).
@@ -360,6 +361,8 @@ def fit_model(
     fit : FitMap, optional
         Runs the sub-models' fits (default: one after the other here;
         :func:`pipeline.model.train.cluster_fit`: as tasks on a Dask cluster).
+    seed : int, default 0
+        The job's seed: it seeds the subsampling of ``params.train_nodes``.
 
     Returns
     -------
@@ -377,7 +380,7 @@ def fit_model(
             "no labelled super-voxel to train on: the inputs' labels do not match the class "
             f"map {class_map.name!r} (its input codes: {sorted(class_map.mapping)[:20]})"
         )
-    subs, counts = fit_mcrf(region, points, C, params, point_graph=point_graph, fit=fit)
+    subs, counts = fit_mcrf(region, points, C, params, point_graph=point_graph, fit=fit, seed=seed)
     present = counts.pop("class_counts")
     info = {
         **info,

@@ -219,6 +219,7 @@ def _graph_and_fit(
         info=info,
         point_graph=point_graph,
         fit=cluster_fit(client, progress=config.graph.progress),
+        seed=config.seed,
     )
     save_model(out, model)
     say(

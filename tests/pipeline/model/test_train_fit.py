@@ -104,3 +104,46 @@ def test_fit_tasks_put_the_costliest_first_and_skip_empty_sets(graphs):
                                 3, _params())  # fmt: skip
     assert models.local is models.regional and models.point is None
     assert counts["local_nodes"] == 0 and counts["point_crf_nodes"] == 0
+
+
+def test_subsampling_keeps_whole_stars_and_every_class():
+    # 300 stars of 5 nodes (a centre and 4 leaves); class 3 only on one star's leaf
+    rng = np.random.default_rng(0)
+    n_star, m = 300, 5
+    centre = np.repeat(np.arange(n_star) * m, m - 1)
+    leaf = (np.arange(n_star)[:, None] * m + np.arange(1, m)).reshape(-1)
+    e = np.c_[centre, leaf]
+    y = np.repeat(rng.choice(3, n_star, p=[0.7, 0.25, 0.05]), m)
+    y[7 * m + 2] = 3
+    x = np.c_[np.arange(n_star * m, dtype=float), y]
+    xs, ys, es = M.subsample_stars((x, y, e), 300, np.random.default_rng(1))
+    assert set(ys) == {0, 1, 2, 3}
+    assert 250 <= ys.size <= 400 and ys.size % m == 0  # whole stars only
+    np.testing.assert_array_equal(ys, xs[:, 1])  # rows stay together
+    assert es.shape[0] == ys.size // m * (m - 1) and es.max() < ys.size
+    # an edge joins the same nodes as before: a centre and a leaf of one star
+    orig = xs[:, 0].astype(int)
+    assert (
+        (orig[es[:, 1]] - orig[es[:, 0]] >= 1) & (orig[es[:, 1]] // m == orig[es[:, 0]] // m)
+    ).all()
+    # the class shares of the centres stay within a star of the full set's
+    full = np.bincount(y[::m], minlength=3)[:3] / n_star
+    kept = np.bincount(ys[::m], minlength=4)[:3] / (ys.size // m)
+    assert np.abs(full - kept).max() < 0.03
+    same = M.subsample_stars((x, y, e), 300, np.random.default_rng(1))
+    np.testing.assert_array_equal(same[0], xs)
+    assert M.subsample_stars((x, y, e), 0, np.random.default_rng(1))[0] is x
+
+
+def test_train_nodes_subsample_the_local_and_point_sets_only(graphs):
+    region, points, pt = graphs
+    full = M.training_sets(region, points, pt)
+    sub = M.training_sets(region, points, pt, train_nodes=full["local"][0].shape[0] // 2, seed=3)
+    assert sub["region"][0].shape == full["region"][0].shape
+    for k in ("local", "point"):
+        assert sub[k][0].shape[0] < 0.7 * full[k][0].shape[0]
+        assert set(np.unique(sub[k][1])) == set(np.unique(full[k][1]))
+    prm = M.MCRFParams(**{**_params().to_dict(), "crf": _params().crf, "train_nodes": 500})
+    _, counts = M.fit_mcrf(region, points, 3, prm, point_graph=pt, seed=3)
+    assert counts["local_nodes"] < full["local"][0].shape[0]
+    assert counts["supervoxels"] == full["region"][0].shape[0]
