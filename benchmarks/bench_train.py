@@ -22,6 +22,12 @@ OA of the run (on its own training scan, a check that the model learnt what
 the old one did, not a test score) is printed for the new model and, with
 ``--score-old``, for the old one.
 
+3. ``--subsample R`` (instead of 1 and 2): the accuracy check of ``[mcrf]
+   train_ratio``: per size, a model trained with all nodes and one with
+   ``train_ratio = R``, both run on a held-out scan of the same layout (seed
+   102): train time, OA and mIoU of each (``--full-model FILE``: the first
+   one already trained on the same scan, not timed again).
+
 One ``LocalCluster(n_workers=2, threads_per_worker=1)`` with the job's worker
 settings (``worker_environ``) serves the new code; the old code's subprocess
 starts its own with the same settings (its workers must import its modules).
@@ -71,12 +77,12 @@ if __name__ == "__main__":
 """
 
 
-def _scene(n: int, folder: Path) -> list[Path]:
+def _scene(n: int, folder: Path, seed: int = 101) -> list[Path]:
     from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
     if folder.exists() and any(folder.glob("*.las")):
         return sorted(folder.glob("*.las"))
-    cfg = SceneConfig(n_points=n, layout="random", layout_seed=101, seed=101)
+    cfg = SceneConfig(n_points=n, layout="random", layout_seed=101, seed=seed)
     return write_scans_las(simulate_city_block(cfg), folder)
 
 
@@ -109,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--old", default="", help="the 'before' revision (default: merge base)")
     ap.add_argument("--no-old", action="store_true", help="skip the before measurement")
     ap.add_argument("--score-old", action="store_true", help="also run the old model")
+    ap.add_argument("--subsample", type=float, default=0, help="accuracy check of train_ratio")
+    ap.add_argument("--full-model", type=Path, help="with --subsample: the all-nodes model")
     ap.add_argument("--workdir", type=Path, help="scans and outputs (default: a temp dir)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
@@ -118,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from pipeline.config import JobConfig
     from pipeline.job import run_job, worker_environ
+    from pipeline.model.classifier import load_model
     from pipeline.model.train import train
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_train_"))
@@ -137,6 +146,37 @@ def main(argv: list[str] | None = None) -> int:
     res: dict[str, Any] = {"after": head, "before": rev[:10], "sizes": {}}
     quiet = lambda _m: None  # noqa: E731
     try:
+        if args.subsample:
+            for n in [int(float(v)) for v in args.points.split(",")]:
+                scans = _scene(n, work / f"scan_{n}")
+                test = _scene(n, work / f"scan_{n}_test", seed=102)
+                for tn in (0.0, args.subsample):
+                    model = work / f"model_{n}_ratio{tn}.npz"
+                    c = JobConfig().replace(**{**CFG, "mcrf.train_ratio": tn})
+                    t = time.perf_counter()
+                    if tn == 0 and args.full_model:
+                        model = args.full_model
+                        m = load_model(model)
+                    else:
+                        m = train(scans, model, c, client=client, log=quiet,
+                                  work_dir=work / f"train_{n}_ratio{tn}")  # fmt: skip
+                    dt = time.perf_counter() - t
+                    rep = run_job(test, work / f"test_{n}_ratio{tn}", JobConfig().replace(
+                        **{**CFG, "mcrf.model_file": str(model)}), client=client, log=quiet)  # fmt: skip
+                    mt = rep["metrics"]
+                    res["sizes"].setdefault(n, {})[tn] = {
+                        "train_s": dt, "fit_s": m.info["fit_seconds"],
+                        "local_nodes": m.info["local_nodes"],
+                        "point_crf_nodes": m.info["point_crf_nodes"],
+                        "oa": mt["overall_accuracy"], "miou": mt["miou"],
+                    }  # fmt: skip
+                    print(f"{n:>9,} train_ratio {tn:>4}: train {dt:6.1f} s (fit "
+                          f"{m.info['fit_seconds']:6.1f} s, local {m.info['local_nodes']}, "
+                          f"point {m.info['point_crf_nodes']}) held-out OA "
+                          f"{mt['overall_accuracy']:.4f} mIoU {mt['miou']:.4f}", flush=True)  # fmt: skip
+            if args.json:
+                args.json.write_text(json.dumps(res, indent=1))
+            return 0
         # warm-up, not timed: both codes' numba caches and the workers' imports
         small = _scene(20_000, work / "scan_warmup")
         train(small, work / "warm.npz", JobConfig().replace(**CFG), client=client, log=quiet,

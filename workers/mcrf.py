@@ -23,6 +23,7 @@ baselines need no other training.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -159,12 +160,13 @@ class MCRFParams(Params):
         doc='How the local CRF gives a super-voxel\'s P_l (:func:`local_term`): "mid" = the '
         'mid-point\'s marginal (the thesis), "mean" = the geometric mean over its local nodes.',
     )  # fmt: skip
-    train_nodes: int = param(
-        0, integer(0, 1_000_000_000), unit="nodes", source="eq 5-10 (subsampling: beyond the thesis)",
-        doc="Most labelled nodes the local and point-level CRFs train on: a larger training set "
-        "keeps a random share of its star graphs (a super-voxel's mid-point with its drawn "
-        "points, a seed with its nearest points), the same share of each class's stars, every "
-        "class kept (:func:`subsample_stars`); 0 = all. The regional graph is never subsampled.",
+    train_ratio: float = param(
+        0.0, number(0), unit="nodes per super-voxel", source="eq 5-10 (subsampling: beyond the thesis)",
+        doc="Training: the local and point-level CRFs train on at most this many labelled nodes "
+        "per labelled super-voxel (their full sets have about m + 1 = 5): a larger set keeps a "
+        "random share of its star graphs (a super-voxel's mid-point with its drawn points, a "
+        "seed with its nearest points), the same share of each class's stars, every class kept "
+        "(workers.mcrf.subsample_stars); 0 = all. The regional graph is never subsampled.",
     )  # fmt: skip
     m_inference: int = param(
         8, integer(0, 64), unit="points", source="beyond the thesis", inference=True,
@@ -593,7 +595,7 @@ def training_sets(
     points: list[Graph],
     point_graph: list[Graph] | None = None,
     *,
-    train_nodes: int = 0,
+    train_ratio: float = 0.0,
     seed: int = 0,
 ) -> dict[str, Graph]:
     """The stacked labelled training sets of the sub-models (:func:`stack_graphs`).
@@ -602,9 +604,10 @@ def training_sets(
     ----------
     region, points, point_graph : list of (x, y, edges)
         See :func:`fit_mcrf`.
-    train_nodes : int, default 0
-        ``MCRFParams.train_nodes``: the local and point sets are subsampled to
-        about this many nodes (:func:`subsample_stars`); 0 = all.
+    train_ratio : float, default 0
+        ``MCRFParams.train_ratio``: the local and point sets are subsampled to
+        about this many nodes per labelled super-voxel (:func:`subsample_stars`);
+        0 = all.
     seed : int, default 0
         Seeds the subsampling (the job's seed): the same sets for the same seed.
 
@@ -615,12 +618,11 @@ def training_sets(
         ``point_graph``, ``point`` (the point CRF's star graphs): (x, y, edges).
     """
     rng = np.random.default_rng(int(seed))
-    out = {
-        "region": stack_graphs(region),
-        "local": subsample_stars(stack_graphs(points), train_nodes, rng),
-    }
+    out = {"region": stack_graphs(region)}
+    cap = math.ceil(train_ratio * out["region"][0].shape[0]) if train_ratio > 0 else 0
+    out["local"] = subsample_stars(stack_graphs(points), cap, rng)
     if point_graph:
-        out["point"] = subsample_stars(stack_graphs(point_graph), train_nodes, rng)
+        out["point"] = subsample_stars(stack_graphs(point_graph), cap, rng)
     return out
 
 
@@ -685,13 +687,13 @@ def fit_mcrf(
         graphs (:mod:`workers.mcrf_inputs`); labels < 0 are unlabelled.
     n_classes : int
     params : MCRFParams
-        ``bins``, ``crf`` and ``train_nodes`` apply.
+        ``bins``, ``crf`` and ``train_ratio`` apply.
     fit : FitMap, optional
         Runs the sub-models' fits (:func:`fit_tasks`); default
         :func:`fit_sequential`. The fits are independent, so a driver may run
         them in parallel: each is a pure function (:func:`fit_task`).
     seed : int, default 0
-        Seeds the subsampling of the local and point sets (``train_nodes``).
+        Seeds the subsampling of the local and point sets (``train_ratio``).
 
     Returns
     -------
@@ -708,7 +710,7 @@ def fit_mcrf(
         No labelled super-voxel.
     """
     C = int(n_classes)
-    sets = training_sets(region, points, point_graph, train_nodes=params.train_nodes, seed=seed)
+    sets = training_sets(region, points, point_graph, train_ratio=params.train_ratio, seed=seed)
     xr, yr, er = sets["region"]
     if xr.shape[0] == 0:
         raise ShapeError("fit_mcrf needs at least one labelled super-voxel")

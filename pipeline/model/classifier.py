@@ -362,7 +362,7 @@ def fit_model(
         Runs the sub-models' fits (default: one after the other here;
         :func:`pipeline.model.train.cluster_fit`: as tasks on a Dask cluster).
     seed : int, default 0
-        The job's seed: it seeds the subsampling of ``params.train_nodes``.
+        The job's seed: it seeds the subsampling of ``params.train_ratio``.
 
     Returns
     -------

@@ -135,15 +135,16 @@ def test_subsampling_keeps_whole_stars_and_every_class():
     assert M.subsample_stars((x, y, e), 0, np.random.default_rng(1))[0] is x
 
 
-def test_train_nodes_subsample_the_local_and_point_sets_only(graphs):
+def test_train_ratio_subsamples_the_local_and_point_sets_only(graphs):
     region, points, pt = graphs
     full = M.training_sets(region, points, pt)
-    sub = M.training_sets(region, points, pt, train_nodes=full["local"][0].shape[0] // 2, seed=3)
+    assert full["local"][0].shape[0] > 4 * full["region"][0].shape[0]
+    sub = M.training_sets(region, points, pt, train_ratio=2.0, seed=3)
     assert sub["region"][0].shape == full["region"][0].shape
     for k in ("local", "point"):
         assert sub[k][0].shape[0] < 0.7 * full[k][0].shape[0]
         assert set(np.unique(sub[k][1])) == set(np.unique(full[k][1]))
-    prm = M.MCRFParams(**{**_params().to_dict(), "crf": _params().crf, "train_nodes": 500})
+    prm = M.MCRFParams(**{**_params().to_dict(), "crf": _params().crf, "train_ratio": 2.0})
     _, counts = M.fit_mcrf(region, points, 3, prm, point_graph=pt, seed=3)
     assert counts["local_nodes"] < full["local"][0].shape[0]
     assert counts["supervoxels"] == full["region"][0].shape[0]
