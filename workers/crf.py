@@ -433,7 +433,7 @@ class _Design:
     def scores(self, wn: np.ndarray) -> np.ndarray:
         """(n, C) node scores of the weights ``wn`` (C, width)."""
         D = self.D
-        s = np.einsum("nd,cd->nc", self.X, wn[:, :D]) + wn[:, -1]
+        s = self.X @ wn[:, :D].T + wn[:, -1]
         if self.S is not None:
             s += self.S @ wn[:, D:-1].T
         return s
@@ -442,11 +442,25 @@ class _Design:
         """(C, width): the design's transpose times ``r`` (n, C)."""
         D = self.D
         g = np.empty((r.shape[1], self.width))
-        g[:, :D] = np.einsum("nc,nd->cd", r, self.X)
+        g[:, :D] = _at_b(r, self.X)
         if self.ST is not None:
             g[:, D:-1] = (self.ST @ r).T
         g[:, -1] = r.sum(axis=0)
         return g
+
+
+@numba.njit(cache=True, nogil=True)
+def _at_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # pragma: no cover (compiled)
+    """A^T B for A (n, k) and B (n, f), summed over the rows in their order."""
+    n, k = a.shape
+    f = b.shape[1]
+    out = np.zeros((k, f))
+    for i in range(n):
+        for c in range(k):
+            v = a[i, c]
+            for j in range(f):
+                out[c, j] += v * b[i, j]
+    return out
 
 
 def _edge_scores(F: np.ndarray, edge: np.ndarray) -> np.ndarray:
@@ -454,7 +468,7 @@ def _edge_scores(F: np.ndarray, edge: np.ndarray) -> np.ndarray:
     C = edge.shape[0]
     if edge.shape[2] == 0 or F.shape[0] == 0:
         return np.zeros((F.shape[0], C, C))
-    return np.einsum("ef,kf->ek", F, edge.reshape(C * C, -1)).reshape(F.shape[0], C, C)
+    return (F @ edge.reshape(C * C, -1).T).reshape(F.shape[0], C, C)
 
 
 class _Objective:
@@ -465,11 +479,12 @@ class _Objective:
     gradient's first term, eq 5-10) and whether the graph is a forest (BP's
     schedule, :func:`loopy_bp`).
 
-    The products over nodes and edges are ``einsum`` loops, not BLAS: their sums
-    run in one order whatever BLAS's thread count, so a fit gives the same bits in
-    the driver (BLAS on all cores) and on a Dask worker (one thread), and a
-    multi-threaded BLAS on a busy machine was many times slower for these thin
-    products (a (5, n) x (n, 58) product: 4 s against einsum's 0.03 s).
+    The sums over the nodes and edges (the gradient's A^T B products) are a
+    compiled loop in one order (:func:`_at_b`), not BLAS, whose multi-threaded
+    products over a long axis change their last bits with the thread count: a
+    fit then gives the same bits in the driver (BLAS on all cores) and on a Dask
+    worker (one thread). The products over a short axis (the scores) are BLAS:
+    the same bits at any thread count (checked, benchmarks/README.md).
     """
 
     def __init__(
@@ -530,7 +545,7 @@ class _Objective:
                 for lab in range(C):
                     sel = y[jj] == lab
                     if sel.any():
-                        g_edge[:, lab, :] = np.einsum("ec,ef->cf", r[ii[sel]], Fe2[sel])
+                        g_edge[:, lab, :] = _at_b(r[ii[sel]], Fe2[sel])
         else:  # Bethe likelihood: log Z from the BP beliefs at their fixed point
             b, be, _ = loopy_bp(
                 node, e, th, iterations=prm.bp_iterations, damping=prm.bp_damping,
@@ -548,9 +563,7 @@ class _Objective:
             )
             ll = data - logz
             g_node = self.data_node - self.design.grad(b)
-            g_edge = self.data_edge - np.einsum("ek,ef->kf", be.reshape(E, C * C), self.F).reshape(
-                C, C, Fd
-            )
+            g_edge = self.data_edge - _at_b(be.reshape(E, C * C), self.F).reshape(C, C, Fd)
         g_edge = 0.5 * (g_edge + g_edge.transpose(1, 0, 2))  # the symmetric tie
         var = prm.prior_sigma**2
         loss = -ll + 0.5 * float(theta @ theta) / var
