@@ -23,17 +23,20 @@ baselines need no other training.
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .crf import (
     CRFParams,
     CRFWeights,
     crf_marginals,
     edge_features,
-    expand_bins,
     fit_bins,
     fit_bounds,
     fit_crf,
@@ -51,6 +54,9 @@ if TYPE_CHECKING:
 __all__ = [
     "LOCAL_TERMS",
     "MODELS",
+    "SUBMODELS",
+    "FitMap",
+    "FitTask",
     "LocalGraph",
     "MCRFModels",
     "MCRFParams",
@@ -59,14 +65,19 @@ __all__ = [
     "classify_supervoxels",
     "combine",
     "fit_mcrf",
+    "fit_sequential",
     "fit_submodel",
+    "fit_task",
+    "fit_tasks",
     "inference_params",
     "local_graph",
     "local_term",
     "point_labels",
     "stack_graphs",
     "submodel_marginals",
+    "subsample_stars",
     "supervoxel_marginals",
+    "training_sets",
 ]
 
 MODELS = ("mcrf", "local", "regional", "lr", "point")
@@ -159,6 +170,14 @@ class MCRFParams(Params):
         "mean", choice(*LOCAL_TERMS), source="eq 5-6", inference=True,
         doc='How the local CRF gives a super-voxel\'s P_l (:func:`local_term`): "mid" = the '
         'mid-point\'s marginal (the thesis), "mean" = the geometric mean over its local nodes.',
+    )  # fmt: skip
+    train_ratio: float = param(
+        0.0, number(0), unit="nodes per super-voxel", source="eq 5-10 (subsampling: beyond the thesis)",
+        doc="Training: the local and point-level CRFs train on at most this many labelled nodes "
+        "per labelled super-voxel (their full sets have about m + 1 = 5): a larger set keeps a "
+        "random share of its star graphs (a super-voxel's mid-point with its drawn points, a "
+        "seed with its nearest points), the same share of each class's stars, every class kept "
+        "(workers.mcrf.subsample_stars); 0 = all. The regional graph is never subsampled.",
     )  # fmt: skip
     m_inference: int = param(
         8, integer(0, 64), unit="points", source="beyond the thesis", inference=True,
@@ -435,9 +454,10 @@ def fit_submodel(
     mean, std = fit_standardiser(x)
     z = standardise(x, mean, std)
     bins = fit_bins(z, params.bins)
+    # the node features are expand_bins(z, bins), without building the one-hot matrix
     w, _ = fit_crf(
-        expand_bins(z, bins), y, edges, edge_features(z, edges), n_classes, params=params.crf,
-        with_edges=with_edges,
+        z, y, edges, edge_features(z, edges), n_classes, params=params.crf,
+        with_edges=with_edges, bins=bins,
     )  # fmt: skip
     return SubModel(w, mean, std, bins, fit_bounds(x))
 
@@ -502,6 +522,165 @@ def stack_graphs(parts: list[Graph]) -> Graph:
     return x[keep].astype(np.float64), y[keep], new[e]
 
 
+@dataclass(frozen=True)
+class FitTask:
+    """One sub-model's fit (eq 5-10): which sub-model, on which stacked training set.
+
+    Attributes
+    ----------
+    name : {"regional", "regional_lr", "local", "point"}
+        The :class:`MCRFModels` field it fills.
+    graph : {"region", "local", "point"}
+        The training set (:func:`training_sets`).
+    with_edges : bool
+        False: a logistic regression.
+    """
+
+    name: str
+    graph: str
+    with_edges: bool
+
+
+SUBMODELS = (
+    FitTask("regional", "region", True),
+    FitTask("regional_lr", "region", False),
+    FitTask("local", "local", True),
+    FitTask("point", "point", True),
+)
+
+#: Fits ``tasks`` on the stacked ``sets`` and yields (task name, SubModel) as they finish,
+#: in any order: :func:`fit_sequential`, or a driver's parallel one.
+FitMap = Callable[
+    [list[FitTask], dict[str, Graph], int, MCRFParams], Iterable[tuple[str, SubModel]]
+]
+
+
+def subsample_stars(graph: Graph, max_nodes: int, rng: np.random.Generator) -> Graph:
+    """At most about ``max_nodes`` nodes of ``graph``, kept by whole connected components.
+
+    The local and point CRFs' training graphs are forests of small stars (a
+    super-voxel's mid-point and its drawn points; a seed and its nearest points),
+    so their likelihood (eq 5-10) is a sum over the stars: a random subset of the
+    stars is an unbiased sample of it. The stars are drawn per class of their
+    first node (the mid-point or seed), the same share of each class (the class
+    frequencies, which the node potentials' biases learn, are kept) and at least
+    one star per class; a class seen only off the first nodes keeps one star that
+    holds it.
+
+    Parameters
+    ----------
+    graph : (x (n, D), y (n,), edges (E, 2))
+        A stacked training set (:func:`stack_graphs`).
+    max_nodes : int
+        0 or ``n <= max_nodes``: ``graph`` itself.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    (x, y, edges) of the kept nodes, in their order, edges renumbered.
+    """
+    x, y, e = graph
+    n = x.shape[0]
+    if max_nodes <= 0 or n <= max_nodes:
+        return graph
+    k, comp = connected_components(
+        coo_matrix((np.ones(e.shape[0]), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False
+    )
+    first = np.full(k, n, dtype=np.int64)
+    np.minimum.at(first, comp, np.arange(n, dtype=np.int64))
+    cls = y[first]
+    share = max_nodes / n
+    keep_c = np.zeros(k, dtype=bool)
+    for c in np.unique(cls):
+        idx = np.flatnonzero(cls == c)
+        m = max(1, round(share * idx.size))
+        keep_c[rng.choice(idx, size=m, replace=False)] = True
+    keep = keep_c[comp]
+    for c in np.setdiff1d(np.unique(y), np.unique(y[keep])):  # only off the first nodes
+        keep_c[comp[np.flatnonzero(y == c)[0]]] = True
+        keep = keep_c[comp]
+    new = np.cumsum(keep) - 1
+    e2 = e[keep[e[:, 0]]]  # both ends of an edge are in one component
+    return x[keep], y[keep], new[e2]
+
+
+def training_sets(
+    region: list[Graph],
+    points: list[Graph],
+    point_graph: list[Graph] | None = None,
+    *,
+    train_ratio: float = 0.0,
+    seed: int = 0,
+) -> dict[str, Graph]:
+    """The stacked labelled training sets of the sub-models (:func:`stack_graphs`).
+
+    Parameters
+    ----------
+    region, points, point_graph : list of (x, y, edges)
+        See :func:`fit_mcrf`.
+    train_ratio : float, default 0
+        ``MCRFParams.train_ratio``: the local and point sets are subsampled to
+        about this many nodes per labelled super-voxel (:func:`subsample_stars`);
+        0 = all.
+    seed : int, default 0
+        Seeds the subsampling (the job's seed): the same sets for the same seed.
+
+    Returns
+    -------
+    dict
+        ``region`` (super-voxels), ``local`` (the local graphs) and, given
+        ``point_graph``, ``point`` (the point CRF's star graphs): (x, y, edges).
+    """
+    rng = np.random.default_rng(int(seed))
+    out = {"region": stack_graphs(region)}
+    cap = math.ceil(train_ratio * out["region"][0].shape[0]) if train_ratio > 0 else 0
+    out["local"] = subsample_stars(stack_graphs(points), cap, rng)
+    if point_graph:
+        out["point"] = subsample_stars(stack_graphs(point_graph), cap, rng)
+    return out
+
+
+def fit_tasks(sets: dict[str, Graph], params: MCRFParams | None = None) -> list[FitTask]:
+    """The sub-model fits the training sets allow, the costliest first.
+
+    The local CRF needs a labelled local node (else it is the regional one, see
+    :func:`fit_mcrf`), the point CRF a labelled point node. The cost of a fit is
+    taken as its nodes plus its edges times the BP sweeps per L-BFGS step
+    (``bp_iterations`` on a loopy graph, 3 on the local and point CRFs' star
+    graphs, 0 for the logistic regression): longest first, so that parallel fits
+    finish together (ties: the declared order).
+    """
+    prm = params or MCRFParams()
+    todo = [t for t in SUBMODELS if t.graph in sets and sets[t.graph][0].shape[0]]
+
+    def cost(t: FitTask) -> int:
+        x, _, e = sets[t.graph]
+        if not t.with_edges or e.shape[0] == 0:
+            return int(x.shape[0])
+        sweeps = 3 if t.graph in ("local", "point") else prm.crf.bp_iterations
+        return int(x.shape[0] + sweeps * e.shape[0])
+
+    return sorted(todo, key=lambda t: -cost(t))
+
+
+def fit_task(task: FitTask, graph: Graph, n_classes: int, params: MCRFParams) -> SubModel:
+    """Fit one sub-model (:func:`fit_submodel`) on its stacked training set.
+
+    The unit a driver may run in parallel: a pure function of its arguments, so
+    the sub-model is the same wherever it runs.
+    """
+    x, y, edges = graph
+    return fit_submodel(x, y, edges, n_classes, params, with_edges=task.with_edges)
+
+
+def fit_sequential(
+    tasks: list[FitTask], sets: dict[str, Graph], n_classes: int, params: MCRFParams
+) -> Iterator[tuple[str, SubModel]]:
+    """The fits one after the other, in this process (the :data:`FitMap` default)."""
+    for t in tasks:
+        yield t.name, fit_task(t, sets[t.graph], n_classes, params)
+
+
 def fit_mcrf(
     region: list[Graph],
     points: list[Graph],
@@ -509,6 +688,8 @@ def fit_mcrf(
     params: MCRFParams,
     *,
     point_graph: list[Graph] | None = None,
+    fit: FitMap | None = None,
+    seed: int = 0,
 ) -> tuple[MCRFModels, dict[str, Any]]:
     """Fit the regional CRF, its logistic regression, the local CRF (eq 5-10) and,
     given ``point_graph``, the point-level CRF baseline.
@@ -520,6 +701,13 @@ def fit_mcrf(
         graphs (:mod:`workers.mcrf_inputs`); labels < 0 are unlabelled.
     n_classes : int
     params : MCRFParams
+        ``bins``, ``crf`` and ``train_ratio`` apply.
+    fit : FitMap, optional
+        Runs the sub-models' fits (:func:`fit_tasks`); default
+        :func:`fit_sequential`. The fits are independent, so a driver may run
+        them in parallel: each is a pure function (:func:`fit_task`).
+    seed : int, default 0
+        Seeds the subsampling of the local and point sets (``train_ratio``).
 
     Returns
     -------
@@ -536,28 +724,26 @@ def fit_mcrf(
         No labelled super-voxel.
     """
     C = int(n_classes)
-    xr, yr, er = stack_graphs(region)
-    xp, yp, ep = stack_graphs(points)
+    sets = training_sets(region, points, point_graph, train_ratio=params.train_ratio, seed=seed)
+    xr, yr, er = sets["region"]
     if xr.shape[0] == 0:
         raise ShapeError("fit_mcrf needs at least one labelled super-voxel")
     present = np.bincount(yr, minlength=C)
-    regional = fit_submodel(xr, yr, er, C, params, with_edges=True)
-    regional_lr = fit_submodel(xr, yr, er, C, params, with_edges=False)
-    local = fit_submodel(xp, yp, ep, C, params, with_edges=True) if xp.shape[0] else regional
-    point = None
-    n_pt = 0
-    if point_graph:
-        xq, yq, eq = stack_graphs(point_graph)
-        n_pt = int(xq.shape[0])
-        point = fit_submodel(xq, yq, eq, C, params, with_edges=True) if n_pt else None
+    tasks = fit_tasks(sets, params)
+    got = dict((fit or fit_sequential)(tasks, sets, C, params))
+    missing = sorted({t.name for t in tasks} - set(got))
+    if missing:
+        raise ShapeError(f"the fit returned no sub-model {missing}")
     counts = {
         "supervoxels": int(xr.shape[0]),
-        "local_nodes": int(xp.shape[0]),
-        "point_crf_nodes": n_pt,
+        "local_nodes": int(sets["local"][0].shape[0]),
+        "point_crf_nodes": int(sets["point"][0].shape[0]) if "point" in sets else 0,
         "regional_edges": int(er.shape[0]),
         "class_counts": present,
     }
-    return MCRFModels(regional, regional_lr, local, point), counts
+    regional = got["regional"]
+    models = MCRFModels(regional, got["regional_lr"], got.get("local", regional), got.get("point"))
+    return models, counts
 
 
 # -------------------------------------------------------------- inference
