@@ -1,5 +1,7 @@
 """The multi-scale CRF (thesis ch. 5, eqs 5-6, 5-12): local graphs, P_l, point labels, params."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -174,7 +176,7 @@ def test_fit_mcrf_and_classify_a_two_class_block():
     )
     assert models.regional_lr.weights.edge.shape[2] == 0 and models.point is not None
     for kind in ("mcrf", "local", "regional", "lr"):
-        p = M.MCRFParams(**{**prm.to_dict(), "model": kind, "crf": prm.crf})
+        p = dataclasses.replace(prm, model=kind)
         bi2 = block_inputs(
             xyz, sv, nrgb=None, params=M.inference_params(p), rng=np.random.default_rng(1)
         )

@@ -36,9 +36,13 @@ def test_point_graph_inputs_hand_built():
 
 
 def test_feature_names_follow_the_context_features():
-    r0, p0 = feature_names(False, MCRFParams(scales=(), column_cells=(), spin_scales=()))
+    r0, p0 = feature_names(
+        False, MCRFParams(scales=(), column_cells=(), spin_scales=(), cylinder_scales=())
+    )
     assert r0 == p0 and "nr" not in r0 and r0[-2:] == ["log_radius", "log_count"]
-    rc, _ = feature_names(True, MCRFParams(scales=(), column_cells=(), spin_scales=()))
+    rc, _ = feature_names(
+        True, MCRFParams(scales=(), column_cells=(), spin_scales=(), cylinder_scales=())
+    )
     assert {"nr", "ng", "nb"} <= set(rc)
     r1, _ = feature_names(False, MCRFParams(scales=(10,), column_cells=(), spin_scales=(10,)))
     assert r1[: len(r0)] == r0 and len(r1) > len(r0)
