@@ -45,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, help="work folder (default: a temporary one)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "oakland_report.md")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--no-baselines", action="store_true",
+                    help="skip the nearest-label copy and the boosted baseline")  # fmt: skip
     args = ap.parse_args(argv)
     files = sorted(args.data.glob("oakland_part*.xyz_label_conf"))
     if not files:
@@ -116,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 + f" ({pts / max(secs, 1e-9) / 1e3:.0f} k points/s incl. job overhead)"
             )
+        if not args.no_baselines:
+            res["models"].update(_baselines(by, tests, model.class_map))
     finally:
         client.close()
         cluster.close()
@@ -143,6 +147,12 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "Anchor: a published random-forest result on this split, OA 0.931-0.933, mIoU 0.51-0.54;"
         " the issue's goal: OA >= 0.95, mIoU >= 0.60.",
+        "",
+        "`nn-copy`: each point takes the label of the nearest training point (the blocks are "
+        "in their own local frames, so this is the sanity floor). `hgb`: scikit-learn's "
+        "HistGradientBoosting (the bench extra) on the project's per-point features (the "
+        "point-level CRF's node features, `workers.mcrf_inputs.point_graph_inputs`), fitted on "
+        f"`{TRAIN}` with at most 20 k points per class; no job overhead in its points/s.",
     ]
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -151,6 +161,79 @@ def main(argv: list[str] | None = None) -> int:
     if args.workdir is None:
         shutil.rmtree(work, ignore_errors=True)
     return 0
+
+
+def _read(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    a = np.loadtxt(path, usecols=(0, 1, 2, 3))
+    return a[:, :3], a[:, 3].astype(np.int64)
+
+
+def _baselines(by: dict[str, Path], tests: list[str], cmap: Any) -> dict[str, Any]:
+    """Nearest-label copy and HistGradientBoosting on per-point features, as rows."""
+    from scipy.spatial import cKDTree
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from workers.mcrf import MCRFParams
+    from workers.mcrf_inputs import point_graph_inputs
+    from workers.metrics import classification_report, confusion_matrix
+
+    prm = MCRFParams(neighbours=0)
+
+    def feats(xyz: np.ndarray) -> np.ndarray:
+        return point_graph_inputs(xyz, None, nrgb=None, params=prm)[0]
+
+    xyz, code = _read(by[TRAIN])
+    y = cmap.index_of(code)
+    rng = np.random.default_rng(0)
+    take = np.concatenate(
+        [
+            rng.choice(k, size=min(k.size, 20_000), replace=False)
+            for k in (np.flatnonzero(y == c) for c in range(cmap.n_classes))
+            if k.size
+        ]
+    )
+    t = time.perf_counter()
+    x = feats(xyz)
+    clf = HistGradientBoostingClassifier(max_iter=200, early_stopping=False, random_state=0)
+    clf.fit(x[take], y[take])
+    fit_s = time.perf_counter() - t
+    tree = cKDTree(xyz)
+    out: dict[str, Any] = {}
+    for name in ("nn-copy", "hgb"):
+        rows, total, secs, pts = {}, None, 0.0, 0
+        for block in [VALID, *tests]:
+            bx, bc = _read(by[block])
+            truth = cmap.index_of(bc)
+            t = time.perf_counter()
+            if name == "hgb":
+                pred = clf.predict(feats(bx)).astype(np.int64)
+            else:
+                pred = y[tree.query(bx, k=1)[1]]
+            dt = time.perf_counter() - t
+            conf = confusion_matrix(truth, pred, cmap.n_classes)
+            r = classification_report(conf, cmap.classes)
+            rows[block] = {"oa": r.overall_accuracy, "miou": r.miou}
+            if block != VALID:
+                total = conf if total is None else total + conf
+                secs += dt
+                pts += bx.shape[0]
+        assert total is not None
+        r = classification_report(total, cmap.classes)
+        d = r.to_dict()
+        out[name] = {
+            "valid": rows[VALID],
+            "test": {**{k: v for k, v in d.items() if k != "confusion"}, "iou": list(r.iou)},
+            "confusion": total.tolist(),
+            "per_block": rows,
+            "test_seconds": secs,
+            "test_points": pts,
+            **({"fit_seconds": fit_s} if name == "hgb" else {}),
+        }
+        print(
+            f"{name:9s} valid OA {rows[VALID]['oa']:.4f} mIoU {rows[VALID]['miou']:.4f} | "
+            f"test OA {r.overall_accuracy:.4f} mIoU {r.miou:.4f}"
+        )
+    return out
 
 
 if __name__ == "__main__":

@@ -56,7 +56,12 @@ def _add_job_options(p: argparse.ArgumentParser) -> None:
         "--workers", type=int, metavar="K", help="local worker processes (0 = one per core)"
     )
     p.add_argument("--seed", type=int, help="job seed")
-    p.add_argument("--model", type=Path, help="classifier model (default: the packaged one)")
+    p.add_argument(
+        "--model",
+        type=Path,
+        help="classifier model file, or a packaged model's name: default, geometry, oakland5 "
+        "(default: the packaged one that fits the inputs)",
+    )
     p.add_argument(
         "--class-map", metavar="NAME|FILE", help="class map: thesis, oakland5 or a TOML file"
     )

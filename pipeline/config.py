@@ -460,7 +460,9 @@ class MCRFConfig(Section):
     model_file: str = param(
         "", text(), source="ch. 5",
         doc='A model written by urbanmodel train (.npz); "" = the packaged one that fits '
-        "the inputs (with colour features when they have RGB).",
+        "the inputs (with colour features when they have RGB); \"default\", \"geometry\" "
+        "or \"oakland5\" (trained on Oakland part3_an, for mobile-mapping scans) name a "
+        "packaged model.",
     )  # fmt: skip
     model: str = param(
         "", choice("", *MODELS), source="5.5", inference=True,

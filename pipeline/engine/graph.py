@@ -89,16 +89,29 @@ MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
 # features for inputs with RGB, on geometry alone for inputs without (Oakland, ...)
 PACKAGED_MODEL = MODELS_DIR / "default.npz"
 PACKAGED_MODEL_GEOMETRY = MODELS_DIR / "default_geometry.npz"
+PACKAGED_MODEL_OAKLAND = MODELS_DIR / "oakland5.npz"
+# ``[mcrf] model_file`` names of the packaged models (a file of that name wins)
+PACKAGED_NAMES = {
+    "default": PACKAGED_MODEL,
+    "geometry": PACKAGED_MODEL_GEOMETRY,
+    "oakland5": PACKAGED_MODEL_OAKLAND,
+}
 
 
 def model_path(config: JobConfig, store_fields: Sequence[str] | None = None) -> Path:
     """The classifier's model file: ``[mcrf] model_file``, else the packaged one.
 
     Without a model file the packaged model that fits the inputs is used: the
-    colour one when they have RGB, the geometry-only one when they do not.
+    colour one when they have RGB, the geometry-only one when they do not. A
+    packaged model's name (``default``, ``geometry``, ``oakland5``: trained on
+    Oakland's ``part3_an`` for mobile-mapping scans) picks it, unless a file of
+    that name exists.
     """
-    if config.mcrf.model_file:
-        return Path(config.mcrf.model_file).resolve()
+    name = config.mcrf.model_file
+    if name:
+        if name in PACKAGED_NAMES and not Path(name).exists():
+            return PACKAGED_NAMES[name]
+        return Path(name).resolve()
     if store_fields is not None and "rgb" not in store_fields:
         return PACKAGED_MODEL_GEOMETRY
     return PACKAGED_MODEL
