@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -179,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         # warm-up, not timed: both codes' numba caches and the workers' imports
         small = _scene(20_000, work / "scan_warmup")
+        for d in ("train_warmup", "warm_old.npz.work"):
+            shutil.rmtree(work / d, ignore_errors=True)
         train(small, work / "warm.npz", JobConfig().replace(**CFG), client=client, log=quiet,
               work_dir=work / "train_warmup")  # fmt: skip
         if old_src is not None:
@@ -187,9 +190,11 @@ def main(argv: list[str] | None = None) -> int:
             scans = _scene(n, work / f"scan_{n}")
             row: dict[str, Any] = {}
             model = work / f"model_{n}.npz"
-            for p in (model, work / f"model_{n}.npz.work"):
-                if p.is_file():
-                    p.unlink()
+            # a fresh store and output folder each time: no block is resumed
+            for p in (model, work / f"model_{n}_old.npz"):
+                p.unlink(missing_ok=True)
+            for d in ("train_{}", "run_{}", "run_{}_old", "model_{}_old.npz.work"):
+                shutil.rmtree(work / d.format(n), ignore_errors=True)
             t = time.perf_counter()
             m = train(scans, model, JobConfig().replace(**CFG), client=client, log=quiet,
                       work_dir=work / f"train_{n}")  # fmt: skip
