@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -316,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
                 tag = "colour" if m.colour else "geometry"
                 for spec in args.kinds:
                     kind, _, variant = spec.partition("/")  # "mcrf/norefine": refine off
-                    out = work / "out"
+                    out = work / f"out_{os.getpid()}"  # one per process: benches may share work
                     shutil.rmtree(out, ignore_errors=True)
                     kw = {**quiet, "mcrf.model_file": str(path), "mcrf.model": kind}
                     if variant == "norefine":

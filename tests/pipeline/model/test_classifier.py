@@ -369,13 +369,25 @@ def test_packaged_model_without_rgb_is_the_geometry_one(scenes, tmp_path, dask_c
         "skipped": "the inputs have no rgb"
     }
     m = rep["metrics"]
-    # (the packaged models are trained on the 1 M point block; on this 60 k block the
-    # geometry one measured OA 0.40 only, so no accuracy bound here)
+    # the packaged models are trained on drawn scenes 101-104 (150-400 k points each); scene
+    # 12 is another place, and sparser (60 k points) than any of them: measured OA 0.9805 (mIoU 0.918;
+    # the fixed-layout model of before gave 0.668)
     print(f"\nsynthetic packaged geometry (no RGB): {_scores(rep)}")
+    assert m["overall_accuracy"] >= 0.95, m
+    assert m["overall_accuracy"] >= scenes["nn_copy_oa"] + 0.25, m
     assert m["class_map"] == "thesis" and m["points_evaluated"] == _n_points(scenes["test"])
     las = laspy.read(tmp_path / "points.laz")
     assert len(las.points) == rep["points_in"]
     assert set(np.unique(las.classification).tolist()) <= THESIS_CODES | {UNCLASSIFIED}
+
+
+def test_packaged_colour_model_on_a_place_it_never_saw(scenes, tmp_path, dask_client):
+    rep = run_job(scenes["test"], tmp_path, _cfg(), client=dask_client, log=_quiet)
+    m = rep["metrics"]
+    print(f"\nsynthetic packaged colour: {_scores(rep)}")
+    # measured OA 0.9875 (mIoU 0.945) on scene 12 (not a training scene, sparser than them)
+    assert m["overall_accuracy"] >= 0.96, m
+    assert m["overall_accuracy"] >= scenes["nn_copy_oa"] + 0.3, m
 
 
 # ---------------------------------------------------------- training errors

@@ -3,6 +3,7 @@ sequential fit, the costliest fit first, a progress bar that can be turned off."
 
 from __future__ import annotations
 
+import dataclasses
 import io
 
 import numpy as np
@@ -144,7 +145,7 @@ def test_train_ratio_subsamples_the_local_and_point_sets_only(graphs):
     for k in ("local", "point"):
         assert sub[k][0].shape[0] < 0.7 * full[k][0].shape[0]
         assert set(np.unique(sub[k][1])) == set(np.unique(full[k][1]))
-    prm = M.MCRFParams(**{**_params().to_dict(), "crf": _params().crf, "train_ratio": 2.0})
+    prm = dataclasses.replace(_params(), train_ratio=2.0)
     _, counts = M.fit_mcrf(region, points, 3, prm, point_graph=pt, seed=3)
     assert counts["local_nodes"] < full["local"][0].shape[0]
     assert counts["supervoxels"] == full["region"][0].shape[0]
