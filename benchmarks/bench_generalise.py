@@ -223,10 +223,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="parameter ranges of the test scenes")  # fmt: skip
     ap.add_argument("--model", type=Path, nargs="+", help="model files (default: packaged)")
     ap.add_argument("--train-here", action="store_true", help="train colour + geometry here")
-    ap.add_argument("--kinds", nargs="+", default=["mcrf", "mcrf/norefine", "point", "lr"],
+    ap.add_argument("--kinds", nargs="*", default=["mcrf", "mcrf/norefine", "point", "lr"],
                     help="inference models; KIND/norefine: with [mcrf] refine = false")  # fmt: skip
     ap.add_argument("--no-hgb", action="store_true", help="skip the boosted baseline")
-    ap.add_argument("--hgb-train", type=int, default=300_000, help="HGB training points")
+    # 120 k: at most 6 k points per class and training scene (four scenes). Chosen on the
+    # validation seeds: with 300 k (15 k per class and scene) the boosted trees all but
+    # dropped the rare classes (seed 301 trunk IoU 0.004, vegetation 0.455, against
+    # 0.509 and 0.979 with 120 k; validation seed 201 with 120 k: 0.756 and 0.990)
+    ap.add_argument("--hgb-train", type=int, default=120_000, help="HGB training points")
     ap.add_argument("--config", nargs="*", default=[], help="extra KEY=VALUE job settings")
     ap.add_argument("--workdir", type=Path, help="scenes and outputs (default: temporary)")
     ap.add_argument("--json", type=Path)
