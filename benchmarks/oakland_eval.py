@@ -45,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, help="work folder (default: a temporary one)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "oakland_report.md")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--valid-only", action="store_true",
+                    help="score the validation block only (for choices: the protocol)")  # fmt: skip
     ap.add_argument("--no-baselines", action="store_true",
                     help="skip the nearest-label copy and the boosted baseline")  # fmt: skip
     args = ap.parse_args(argv)
@@ -54,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     by = {f.name.split("_", 1)[1].split(".")[0]: f for f in files}
     tests = [k for k in sorted(by) if k not in (TRAIN, VALID)]
+    if args.valid_only:
+        tests = []
 
     import dask
     from distributed import Client, LocalCluster
@@ -97,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
                     total = conf if total is None else total + conf
                     pts += rep["points_out"]
                 shutil.rmtree(out, ignore_errors=True)
-            assert total is not None
+            if total is None:  # --valid-only: report the validation block in the test columns
+                total = np.asarray(rep["metrics"]["confusion"], dtype=np.int64)
             r = classification_report(total, model.class_map.classes)
             d = r.to_dict()
             res["models"][kind] = {
@@ -217,7 +222,8 @@ def _baselines(by: dict[str, Path], tests: list[str], cmap: Any) -> dict[str, An
                 total = conf if total is None else total + conf
                 secs += dt
                 pts += bx.shape[0]
-        assert total is not None
+        if total is None:  # --valid-only
+            total = conf
         r = classification_report(total, cmap.classes)
         d = r.to_dict()
         out[name] = {

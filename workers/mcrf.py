@@ -158,13 +158,16 @@ class MCRFParams(Params):
         "Oakland validation block.",
     )  # fmt: skip
     cylinder_scales: tuple[int, ...] = param(
-        (10,), _K, unit="points", source="beyond the thesis (issue 18: thin structures)",
+        (), _K, unit="points", source="beyond the thesis (issue 18: thin structures)",
         doc="k of the vertical-cylinder features (:func:`workers.cylinders.cylinder_features`: "
         "log radius, relative residual and arc share of a circle fitted to the plan of the "
-        "node's k-NN region); () = none. k = 10 was chosen on the validation seeds 201-203 "
-        "(per-point boosted probe, geometry only, trained on seeds 101-104): mIoU 0.923 -> "
-        "0.933, trunk IoU 0.690 -> 0.734 (k = 30: 0.930 / 0.720). A model file written "
-        "without this key has none.",
+        "node's k-NN region); () = none. Off by default: on the Oakland validation block "
+        "(mCRF + refinement, trained on part3_an) k = 10 lowered OA 0.977 -> 0.967 and mIoU "
+        "0.791 -> 0.748, while on the simulator's validation seeds "
+        "201-203 (a per-point boosted probe, geometry only) it raised mIoU 0.923 -> 0.933 and "
+        "trunk IoU 0.690 -> 0.734; the real block decides. The packaged simulator models "
+        "(default, geometry) were trained with k = 10 and carry it in their files. A model "
+        "file written without this key has none.",
     )  # fmt: skip
     local_term: str = param(
         "mean", choice(*LOCAL_TERMS), source="eq 5-6", inference=True,
