@@ -52,6 +52,7 @@ from workers.params import (
     param,
     text,
 )
+from workers.patch_support import SupportParams
 from workers.pcm import PcmParams
 from workers.ransac_planes import RansacParams
 from workers.supervoxels import SupervoxelParams
@@ -408,6 +409,7 @@ class RansacConfig(Section):
         "one plane per fixed voxel over all points whatever their class.",
     )  # fmt: skip
     params: RansacParams = embed(RansacParams, exclude=("sigma",))
+    support: SupportParams = embed(SupportParams, prefix="support_")
     hansen: HansenParams = embed(
         HansenParams, exclude=("ransac",), rename={"min_fraction": "voxel_fraction"}
     )

@@ -176,6 +176,14 @@ def patches_summary(patches: dict[str, np.ndarray], points_planar: int | None) -
         "points_per_patch": round(inl / n, 2) if n else None,
         "median_rms_m": round(float(np.median(patches["rms"])), 5) if n else None,
         "median_area_m2": round(float(np.median(patches["area"])), 4) if n else None,
+        **(
+            {
+                "median_tau_m": round(float(np.median(patches["tau"])), 5) if n else None,
+                "merged_supports": int(np.count_nonzero(patches["level"] > 0)),
+            }
+            if "tau" in patches
+            else {}
+        ),
         "by_class": dict(
             zip(
                 *(a.tolist() for a in np.unique(patches["class"], return_counts=True)),
@@ -221,6 +229,12 @@ def write_patches(
                 "rms": np.round(patches["rms"][sl], 5).tolist(),
                 "area": np.round(patches["area"][sl], 5).tolist(),
                 "hypotheses": patches["hypotheses"][sl].tolist(),
+                # the inlier threshold and the support's quadtree level (workers.patch_support)
+                **(
+                    {"tau": np.round(patches["tau"][sl], 5).tolist(),
+                     "level": patches["level"][sl].tolist()}
+                    if "tau" in patches else {}
+                ),
                 "rectangle": np.round(patches["rectangle"][sl], 4).tolist(),
             }  # fmt: skip
             h0 = int(hptr[lo])

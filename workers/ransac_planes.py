@@ -42,6 +42,7 @@ import numba
 import numpy as np
 
 from .divisions import grouped_points
+from .errors import ParameterError, ShapeError
 from .params import Params, integer, number, param
 from .plane_geometry import orient_planes
 
@@ -294,12 +295,13 @@ def _score_kernel(
     nrm: np.ndarray,
     off: np.ndarray,
     ok: np.ndarray,
-    tau2: float,
+    tau2: np.ndarray,
     cnt: np.ndarray,
     rss: np.ndarray,
 ) -> None:  # pragma: no cover - compiled; tested through ransac_planes
-    """Inliers and their summed squared distance (eq 5-15) of each hypothesis
-    (s, b) over the points ``q[start[s]:start[s] + size[s]]``."""
+    """Inliers (within each point's own tau, eq 5-15) and their summed squared
+    distances over tau^2 of each hypothesis (s, b) over the points
+    ``q[start[s]:start[s] + size[s]]``."""
     S, B = ok.shape
     for s in numba.prange(S):
         a = start[s]
@@ -313,9 +315,9 @@ def _score_kernel(
             for i in range(a, e):
                 t = q[i, 0] * nx + q[i, 1] * ny + q[i, 2] * nz + d
                 t *= t
-                if t < tau2:
+                if t < tau2[i]:
                     c += 1
-                    r += t
+                    r += t / tau2[i]
             cnt[s, b] = c
             rss[s, b] = r
 
@@ -327,9 +329,10 @@ def _score(
     nrm: np.ndarray,
     off: np.ndarray,
     ok: np.ndarray,
-    tau: float,
+    tau: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Inlier counts and summed squared distances (S, B) of each segment's hypotheses.
+    """Inlier counts and summed squared distances over tau^2 (S, B) of each segment's
+    hypotheses (``tau``: each point's threshold).
 
     A compiled loop: the vectorised form (an (N, B) distance matrix reduced with
     ``np.bincount``) was 20x slower and needs chunks to bound its memory.
@@ -340,7 +343,8 @@ def _score(
     if S:
         _score_kernel(
             np.ascontiguousarray(q), start.astype(np.int64), size.astype(np.int64),
-            np.ascontiguousarray(nrm), np.ascontiguousarray(off), ok, tau * tau, cnt, rss,
+            np.ascontiguousarray(nrm), np.ascontiguousarray(off), ok,
+            np.ascontiguousarray(tau * tau), cnt, rss,
         )  # fmt: skip
     return cnt, rss
 
@@ -352,7 +356,7 @@ def _refit_kernel(
     size: np.ndarray,
     nrm: np.ndarray,
     off: np.ndarray,
-    tau: float,
+    tau: np.ndarray,
     refits: int,
     inl: np.ndarray,
     n_out: np.ndarray,
@@ -362,7 +366,7 @@ def _refit_kernel(
     rms_out: np.ndarray,
 ) -> None:  # pragma: no cover - compiled; tested through ransac_planes
     """Per segment: ``refits`` least-squares refits of the plane (n, d) to its
-    inliers within tau, each refit's inliers feeding the next, then the last
+    inliers within their tau, each refit's inliers feeding the next, then the last
     inliers (``inl``), their own least-squares plane, centroid, count and RMS
     distance to it."""
     S = start.shape[0]
@@ -377,7 +381,7 @@ def _refit_kernel(
             sx = sy = sz = 0.0
             for i in range(a, e):
                 t = q[i, 0] * nx + q[i, 1] * ny + q[i, 2] * nz + d
-                ok = abs(t) < tau
+                ok = abs(t) < tau[i]
                 inl[i] = ok
                 if ok:
                     cnt += 1
@@ -425,6 +429,7 @@ def ransac_planes(
     params: RansacParams | None = None,
     *,
     rng: np.random.Generator | int | None = None,
+    tau: np.ndarray | None = None,
 ) -> PlanePatches:
     """Plane patches of every group (division) of points by sequential RANSAC.
 
@@ -432,10 +437,16 @@ def ransac_planes(
     ----------
     xyz : (n, 3) float array, metres
     group : (n,) int array
-        Division of each point; points with a negative group take no part
-        (e.g. points of non-planar classes).
+        Division (or support, :mod:`workers.patch_support`) of each point;
+        points with a negative group take no part (e.g. points of non-planar
+        classes).
     params : RansacParams, optional
     rng : numpy Generator or int seed
+    tau : (n,) float array, metres, optional
+        Each point's inlier threshold (eq 5-15), > 0 and finite where the group
+        is >= 0 (the support's measured roughness); default ``params.tau`` for
+        every point. A hypothesis's score is its inlier count, ties broken by
+        the least mean of the inliers' squared distances over their tau^2.
 
     Returns
     -------
@@ -445,6 +456,18 @@ def ransac_planes(
     prm = params or RansacParams()
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     P, g = grouped_points(xyz, group, "ransac_planes", "group")
+    if tau is None:
+        tq = np.full(P.shape[0], prm.tau)
+    else:
+        tq = np.asarray(tau, dtype=np.float64)
+        if tq.shape != (P.shape[0],):
+            raise ShapeError(f"ransac_planes: tau must be a ({P.shape[0]},) array, got {tq.shape}")
+        bad = (g >= 0) & ~(np.isfinite(tq) & (tq > 0))
+        if bad.any():
+            raise ParameterError(
+                f"ransac_planes: tau must be finite and > 0 (metres) for every grouped point; "
+                f"{int(bad.sum())} are not (first: {tq[np.flatnonzero(bad)[0]]})"
+            )
     elig = np.flatnonzero(g >= 0)
     n = P.shape[0]
     point_patch = np.full(n, -1, dtype=np.int64)
@@ -456,10 +479,10 @@ def ransac_planes(
     first_pt = np.r_[0, np.flatnonzero(np.diff(gseg)) + 1] if order.size else np.zeros(0, int)
     origin = P[order[first_pt]] if G else np.zeros((0, 3))
     Q = P[order] - origin[gseg]
+    TQ = tq[order]
     initial = np.bincount(gseg, minlength=G)
     alive = np.ones(order.size, dtype=bool)
     stopped = np.zeros(G, dtype=bool)
-    tau = prm.tau
     out_n, out_d, out_c, out_cnt, out_rms, out_g, out_h, out_w, out_pts = ([] for _ in range(9))
     next_id = 0
     need_min = max(prm.min_inliers, 3)
@@ -472,6 +495,7 @@ def ransac_planes(
         sel = np.flatnonzero(alive & act[gseg])  # remaining points of the active groups
         aseg = np.searchsorted(A, gseg[sel])  # their active-group index
         q = Q[sel]
+        tsel = np.ascontiguousarray(TQ[sel])
         size = np.bincount(aseg, minlength=A.size)
         start = np.r_[0, np.cumsum(size)[:-1]]
         best_cnt = np.zeros(A.size)
@@ -486,8 +510,8 @@ def ransac_planes(
             if go.size == 0:
                 break
             nv, dv, ok = _hypotheses(q, start[go], size[go], B, prm, gen)
-            cnt, rss = _score(q, start[go], size[go], nv, dv, ok, tau)
-            key = cnt + 0.5 * (1.0 - rss / (np.maximum(cnt, 1.0) * tau * tau))
+            cnt, rss = _score(q, start[go], size[go], nv, dv, ok, tsel)
+            key = cnt + 0.5 * (1.0 - rss / np.maximum(cnt, 1.0))
             key = np.where(ok, key, -1.0)
             b = key.argmax(axis=1)
             r = np.arange(go.size)
@@ -511,7 +535,7 @@ def ransac_planes(
         cnt2 = np.zeros(A.size, dtype=np.int64)
         found = best_cnt >= 3
         _refit_kernel(
-            np.ascontiguousarray(q), start, np.where(found, size, 0), best_n, best_d, tau,
+            np.ascontiguousarray(q), start, np.where(found, size, 0), best_n, best_d, tsel,
             int(prm.refits), inl2, nk_all, dk_all, ck_all, cnt2, rms_all,
         )  # fmt: skip
         keep = (cnt2 >= need_min) & (cnt2 >= prm.min_fraction * initial[A])

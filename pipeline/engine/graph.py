@@ -134,6 +134,7 @@ def stage_params(config: JobConfig, store_fields: Sequence[str] | None = None) -
             params=config.ransac_params(),
             hansen=config.hansen_params(),
             planar_codes=tuple(config.ransac.planar_codes),
+            support=config.ransac.support,
         ),
         mcrf=ClassifierRun(
             model_path=str(mp),

@@ -43,7 +43,8 @@ from workers.mcrf import MCRFParams
 from workers.mcrf_inputs import block_inputs, point_training_arrays, training_arrays
 from workers.neighbours import Neighbourhoods, knn
 from workers.normals import orient_mst, orient_up
-from workers.ransac_planes import RansacParams, patch_outlines, ransac_planes
+from workers.patch_support import PatchSupport, SupportParams, patch_support
+from workers.ransac_planes import PlanePatches, RansacParams, patch_outlines, ransac_planes
 from workers.saliency import normalised_saliency
 from workers.supervoxels import SupervoxelParams, Supervoxels, supervoxels
 
@@ -98,6 +99,7 @@ class RansacRun:
     params: RansacParams
     hansen: HansenParams
     planar_codes: tuple[int, ...]
+    support: SupportParams = field(default_factory=SupportParams)
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,7 @@ class StageParams:
                 "params": r.params.to_dict(),
                 "hansen": r.hansen.to_dict() if r.method == "hansen" else None,
                 "planar_codes": list(r.planar_codes),
+                "support": r.support.to_dict() if r.method == "thesis" else None,
             }
         if "mcrf" in stages and self.mcrf is not None:
             m = self.mcrf
@@ -436,6 +439,8 @@ PATCH_TABLE = (
     "patch_centroid",
     "patch_rms",
     "patch_hypotheses",
+    "patch_tau",
+    "patch_level",
     "patch_rectangle",
     "patch_area",
     "patch_hull_count",
@@ -471,13 +476,25 @@ def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
         # a patch's id and division: those of its first point (its store index is unique)
         first = pp.first_points()
         ids = f["pid"][first] if pp.n_patches else np.zeros(0, np.int64)
+        tau = np.full(pp.n_patches, prm.hansen.ransac.tau)
+        level = np.zeros(pp.n_patches, dtype=np.int64)
         division = f["division"][first] if pp.n_patches else np.zeros(0, np.int64)
     else:
         planar = np.isin(codes, np.asarray(prm.planar_codes)) & f["core"]
-        group = np.where(planar, f["division"], -1).astype(np.int64)
-        pp = ransac_planes(f["xyz"], group, prm.params, rng=ctx.rng)
-        division = pp.group
-        ids = pp.group * PATCH_ID_STRIDE + pp.ranks()
+        # (int64 first: a uint8 code array would take -1 as 255)
+        sup, division_of = _supports(ctx, np.where(planar, codes.astype(np.int64), -1))
+        pp = ransac_planes(
+            f["xyz"], sup.group, prm.params, rng=ctx.rng,
+            tau=np.where(sup.group >= 0, sup.point_tau(), prm.params.tau),
+        )  # fmt: skip
+        division = division_of[pp.group]
+        tau, level = sup.tau[pp.group], sup.level[pp.group]
+        ids = division * PATCH_ID_STRIDE + _division_ranks(division)
+        ctx.stats.update(_support_stats(sup, pp.group))
+        # the table in id order (the supports are numbered by class and level)
+        o = np.argsort(ids, kind="stable")
+        pp = _reordered(pp, o)
+        ids, division, tau, level = ids[o], division[o], tau[o], level[o]
     ol = patch_outlines(f["xyz"], pp)
     pid = np.full(pp.point_patch.shape[0], -1, dtype=np.int64)
     pid[pp.point_patch >= 0] = ids[pp.point_patch[pp.point_patch >= 0]]
@@ -493,11 +510,79 @@ def _ransac(ctx: BlockContext) -> dict[str, np.ndarray]:
         "patch_centroid": pp.centroid,
         "patch_rms": pp.rms,
         "patch_hypotheses": pp.hypotheses,
+        "patch_tau": tau.astype(np.float64),
+        "patch_level": level.astype(np.int64),
         "patch_rectangle": ol.rectangle,
         "patch_area": ol.area,
         "patch_hull_count": np.diff(ol.hull_indptr),
         "patch_hull": ol.hull,
     }
+
+
+def _supports(ctx: BlockContext, cls: np.ndarray) -> tuple[PatchSupport, np.ndarray]:
+    """The RANSAC supports of the block's planar points (``cls``: code or -1) and the
+    anchor division ordinal of each (:mod:`workers.patch_support`)."""
+    prm = ctx.params.ransac
+    xyz = ctx.fields["xyz"]
+    ix0, iy0, ix1, _ = ctx.grid.block_cells(ctx.block)
+    first, _ = ctx.divisions
+    m = cls >= 0
+    cell = np.zeros((xyz.shape[0], 2), dtype=np.int64)
+    # a core division's ordinal is the block's first + its row-major index in the block
+    local = ctx.fields["division"][m] - first
+    cell[m, 0] = local % (ix1 - ix0)
+    cell[m, 1] = local // (ix1 - ix0)
+    sup = patch_support(
+        xyz, cell, cls, prm.support, sigma=prm.params.sigma, tau_factor=prm.params.tau_factor
+    )
+    division_of = ctx.grid.ordinal(sup.anchor[:, 0] + ix0, sup.anchor[:, 1] + iy0)
+    return sup, division_of.astype(np.int64)
+
+
+def _reordered(pp: PlanePatches, o: np.ndarray) -> PlanePatches:
+    """The patches in the order ``o`` (a permutation), the points' indices renumbered."""
+    inv = np.empty_like(o)
+    inv[o] = np.arange(o.size)
+    pt = pp.point_patch
+    return dataclasses.replace(
+        pp, normal=pp.normal[o], offset=pp.offset[o], count=pp.count[o],
+        centroid=pp.centroid[o], rms=pp.rms[o], group=pp.group[o],
+        hypotheses=pp.hypotheses[o], inlier_ratio=pp.inlier_ratio[o],
+        point_patch=np.where(pt >= 0, inv[np.maximum(pt, 0)], -1) if o.size else pt,
+    )  # fmt: skip
+
+
+def _division_ranks(division: np.ndarray) -> np.ndarray:
+    """Each patch's rank among the patches reported under its division (supports of
+    several classes share an anchor); checked below ``PATCH_ID_STRIDE``."""
+    n = division.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    o = np.argsort(division, kind="stable")
+    d = division[o]
+    first = np.r_[0, np.flatnonzero(np.diff(d)) + 1]
+    rank = np.empty(n, dtype=np.int64)
+    rank[o] = np.arange(n) - np.repeat(first, np.diff(np.r_[first, n]))
+    if rank.max() >= PATCH_ID_STRIDE:
+        raise StageError(
+            f"stage 'ransac': {int(rank.max()) + 1} patches under one division, more than the "
+            f"{PATCH_ID_STRIDE} a patch id can number; lower [ransac] max_planes"
+        )
+    return rank
+
+
+def _support_stats(sup: PatchSupport, patch_group: np.ndarray) -> dict[str, float]:
+    """The block's support counts for its state and ``report.json``."""
+    out: dict[str, float] = {
+        "ransac_supports": float(sup.n_supports),
+        "ransac_support_points": float(sup.count.sum()),
+        "ransac_merged_supports": float(np.count_nonzero(sup.level > 0)),
+    }
+    per = np.bincount(sup.class_of[patch_group], minlength=0) if patch_group.size else []
+    for code, lv in sup.class_level.items():
+        out[f"ransac_class{code}_level"] = float(lv)
+        out[f"ransac_class{code}_patches"] = float(per[code]) if code < len(per) else 0.0
+    return out
 
 
 STAGES: dict[str, Stage] = {

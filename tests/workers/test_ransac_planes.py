@@ -196,3 +196,35 @@ def test_patch_ranks_first_points_and_majority_codes_hand_built():
     empty = PlanePatches(*(np.zeros((0, 3)) if i in (0, 3) else np.zeros(0, np.int64)
                            for i in range(8)), point_patch=np.full(3, -1))  # fmt: skip
     assert empty.ranks().size == 0 and empty.majority_codes(np.zeros(3)).size == 0
+
+
+def test_per_point_tolerance_follows_a_rough_surface():
+    """A plane with 2 cm of roughness: the sensor's tau (9.45 mm) keeps a share of it in
+    the first patch, a tau of 2 x the roughness nearly all; a constant per-point tau is
+    the scalar one (issue 19)."""
+    rng = np.random.default_rng(5)
+    n = 3000
+    p = np.c_[rng.uniform(0, 2, (n, 2)), rng.normal(0, 0.02, n)]
+    g = np.zeros(n, dtype=np.int64)
+    prm = RansacParams(sigma=0.0063, max_planes=1)
+    sensor = ransac_planes(p, g, prm, rng=0)
+    rough = ransac_planes(p, g, prm, rng=0, tau=np.full(n, 0.04))
+    assert sensor.count[0] < 0.5 * n
+    assert rough.count[0] > 0.93 * n
+    assert abs(rough.normal[0, 2]) > math.cos(math.radians(1.0))
+    same = ransac_planes(p, g, prm, rng=0, tau=np.full(n, prm.tau))
+    assert np.array_equal(same.point_patch, sensor.point_patch)
+    assert np.allclose(same.normal, sensor.normal)
+
+
+def test_per_point_tolerance_is_checked():
+    p = np.random.default_rng(0).uniform(0, 1, (20, 3))
+    g = np.zeros(20, dtype=np.int64)
+    with pytest.raises(ShapeError, match="tau"):
+        ransac_planes(p, g, tau=np.ones(19))
+    bad = np.full(20, 0.01)
+    bad[4] = np.nan
+    with pytest.raises(ParameterError, match="tau must be finite"):
+        ransac_planes(p, g, tau=bad)
+    g[4] = -1  # an ungrouped point's tau is not used
+    ransac_planes(p, g, tau=bad)

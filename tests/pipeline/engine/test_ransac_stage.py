@@ -64,7 +64,11 @@ def test_patches_are_unique_and_match_the_points(run):
     xyz = np.c_[las.x, las.y, las.z]
     k = np.searchsorted(ids[order], patch[has])
     d = np.abs((xyz[has] * pt["normal"][order][k]).sum(axis=1) + pt["offset"][order][k])
-    assert np.quantile(d, 0.99) < 2 * 1.5 * 0.0063
+    # within the patch's own tolerance (the support's measured roughness; the last
+    # least-squares refit moves the plane a little off the inliers' threshold)
+    tau = pt["tau"][order][k]
+    assert np.all(tau >= 1.5 * 0.0063 - 1e-12)
+    assert np.quantile(d / tau, 0.99) < 1.5
     assert rep["outputs"]["patches_json"] == "patches.json"
 
 
