@@ -108,10 +108,25 @@ def test_planes_outputs_account_for_every_patch_and_point(run) -> None:
     assert rep["planes"]["seconds"] < 60
 
 
+# The ARI over the patches off the ground: the ground holds 81 % of the demo's patches,
+# so the ARI with it can pass clusterings that get the buildings wrong (2026-12-12: plain
+# IGMM 0.9935 with 18 planes for 35, PCM 0.933 with 9). Measured without the ground on
+# the demo (benchmarks/README.md): modified IGMM 0.924 (2026-12-12) and 0.933-0.962 (IGMM
+# seeds 0-2, 2026-12-23); plain IGMM 0.544 and 0.400, PCM 0.103 and 0.095.
+ARI_WITHOUT_GROUND = 0.85
+
+
+def _ari_without_ground(patch_plane: np.ndarray, truth: np.ndarray, ground: int) -> float:
+    off = truth != ground
+    ari = plane_evaluation(patch_plane[off], truth[off])["ari"]
+    assert ari is not None
+    return float(ari)
+
+
 @pytest.mark.slow
 def test_planes_match_the_true_planes(run) -> None:
-    """Plane count within +-10 %, ARI >= 0.9; the polygonal building's sides apart, the
-    occluded facade one plane (the thesis's two claims)."""
+    """Plane count within +-10 %, ARI >= 0.9 with and without the ground; the polygonal
+    building's sides apart, the occluded facade one plane (the thesis's two claims)."""
     _, out = run
     store = TileStore.open(out / "tiles.zarr")
     pl = read_planes(store)
@@ -122,6 +137,15 @@ def test_planes_match_the_true_planes(run) -> None:
     assert ev["ari"] >= 0.9
     assert 0.9 <= ev["plane_count_ratio"] <= 1.1
     names = {p.plane_id: p.name for p in simulate_city_block(SceneConfig(n_points=2000)).planes}
+    ground = next(k for k, v in names.items() if v == "ground")
+    assert _ari_without_ground(pl["patch_plane"], truth, ground) >= ARI_WITHOUT_GROUND
+    # the gate can fail: the comparison methods' clusterings of the same patches do
+    pt = read_patches(store)
+    assert pt is not None
+    for method in ("plain", "pcm"):
+        other = cluster_patches(pt, PlanesConfig.from_dict({"method": method}), seed=0)
+        bad = np.asarray(other["patch_plane"])
+        assert _ari_without_ground(bad, truth, ground) < ARI_WITHOUT_GROUND, method
     sides = [k for k, v in names.items() if v.startswith("polygon0/face")]
     major: dict[int, int] = {}
     for s in sides:
