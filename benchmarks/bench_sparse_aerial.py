@@ -125,7 +125,11 @@ def draw(las: Any, plane_kind: dict[int, str], path: Path, title: str) -> None:
         if v == "roof":  # warm (BGR)
             c = (int(rng.integers(0, 90)), int(rng.integers(60, 200)), int(rng.integers(200, 256)))
         elif v == "ground":  # cool
-            c = (int(rng.integers(150, 256)), int(rng.integers(120, 210)), int(rng.integers(0, 80)))
+            c = (
+                int(rng.integers(150, 256)),
+                int(rng.integers(120, 210)),
+                int(rng.integers(0, 80)),
+            )
         else:
             c = (int(rng.integers(90, 160)),) * 3
         col[m] = c
@@ -140,7 +144,9 @@ def draw(las: Any, plane_kind: dict[int, str], path: Path, title: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--file", type=Path, default=FILE)
-    ap.add_argument("--png", type=Path, default=ROOT / "benchmarks" / "figures" / "autzen_planes.png")
+    ap.add_argument(
+        "--png", type=Path, default=ROOT / "benchmarks" / "figures" / "autzen_planes.png"
+    )
     ap.add_argument("--json", type=Path)
     ap.add_argument("--feet", action="store_true", help="run on the file as it is (feet)")
     args = ap.parse_args(argv)
