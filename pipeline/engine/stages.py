@@ -578,7 +578,9 @@ def _support_stats(sup: PatchSupport, patch_group: np.ndarray) -> dict[str, floa
         "ransac_support_points": float(sup.count.sum()),
         "ransac_merged_supports": float(np.count_nonzero(sup.level > 0)),
     }
-    per = np.bincount(sup.class_of[patch_group], minlength=0) if patch_group.size else []
+    per: np.ndarray = (
+        np.bincount(sup.class_of[patch_group]) if patch_group.size else np.zeros(0, np.int64)
+    )
     for code, lv in sup.class_level.items():
         out[f"ransac_class{code}_level"] = float(lv)
         out[f"ransac_class{code}_patches"] = float(per[code]) if code < len(per) else 0.0
