@@ -401,17 +401,32 @@ def _grid_for(config: JobConfig, mins: np.ndarray, maxs: np.ndarray, n_points: i
     return make_grid(bounds, divisions=g.divisions, division_size=g.division_size, block=block)
 
 
+SMALL_JOB_BLOCKS = 4  # a small job still gets this many blocks (2 workers x 2)
+MIN_BLOCK_POINTS = 25_000  # ... but no block is planned below this many points
+
+
 def auto_block(grid: Grid, n_points: int, block_points: int, halo: float) -> int:
     """Block side (divisions) for about ``block_points`` points per block on average.
 
     The mean density over the grid's area sets the block area; the block is at
-    least four halos wide so the halo stays a small share of the work.
+    least four halos wide so the halo stays a small share of the work. A small job
+    (under ``SMALL_JOB_BLOCKS x block_points`` points) is cut into about
+    :data:`SMALL_JOB_BLOCKS` blocks (of at least :data:`MIN_BLOCK_POINTS` points)
+    so that every worker has work. The side is then evened out over the grid's
+    longer side: ``ceil(n / ceil(n / b))`` divisions, so the last block of a row is
+    not a sliver while the first holds most of the points (a 400-division grid at
+    b = 327 gives 2 blocks of 200, not 327 + 73).
     """
     area = grid.nx * grid.dx * grid.ny * grid.dy
-    density = max(n_points, 1) / max(area, 1e-12)
-    side = max(np.sqrt(block_points / density), 4.0 * halo)
-    b = int(np.clip(np.round(side / max(grid.dx, grid.dy)), 1, max(grid.nx, grid.ny)))
-    return min(b, 1024)
+    n = max(int(n_points), 1)
+    target = min(block_points, max(n // SMALL_JOB_BLOCKS, MIN_BLOCK_POINTS))
+    density = n / max(area, 1e-12)
+    side = max(np.sqrt(target / density), 4.0 * halo)
+    longest = max(grid.nx, grid.ny)
+    b = int(np.clip(np.round(side / max(grid.dx, grid.dy)), 1, longest))
+    b = min(b, 1024)
+    per_row = -(-longest // b)
+    return int(min(-(-longest // per_row), 1024))
 
 
 def ingest(
