@@ -8,6 +8,7 @@
     urbanmodel config [--config FILE]
     urbanmodel calibrate LABELLED... --out CONFIG [--config FILE] [--plane-dim NAME]
     urbanmodel train LABELLED... --out MODEL [--class-map NAME|FILE] [--config FILE]
+    urbanmodel clean-images IMAGE... --out DIR [--alpha A] [--min-hole F] [--frames i,j,k]
 
 Configuration precedence: defaults < TOML file (``--config``) < flags.
 """
@@ -143,7 +144,47 @@ def _parser() -> argparse.ArgumentParser:
     info = sub.add_parser("info", help="points, bounds, fields and CRS of inputs")
     info.add_argument("inputs", nargs="+", type=Path)
     info.add_argument("--json", action="store_true", help="print JSON")
+    _add_clean_images(sub)
     return ap
+
+
+def _add_clean_images(sub: Any) -> None:
+    ci = sub.add_parser(
+        "clean-images",
+        help="remove passers-by from images of one viewpoint (thesis 2.5: Herley's method "
+        "with boundary separation); writes clean.png, masks and report.json",
+    )
+    ci.add_argument("inputs", nargs="+", type=Path, help="2+ images, or one video with --frames")
+    ci.add_argument("--out", required=True, type=Path, help="output folder")
+    ci.add_argument("--frames", metavar="i,j,k", help="frame indices of a video input")
+    ci.add_argument("--alpha", type=float, help="colour similarity, percent nRGB (default 5)")
+    ci.add_argument("--brightness", type=float, help="brightness agreement, grey levels (20)")
+    ci.add_argument("--min-hole", type=float, help="small holes, percent of pixels (0.01)")
+    ci.add_argument("--keep", type=float, help="major holes, percent of the largest (5)")
+    ci.add_argument("--unresolved", type=float, help="never-seen level, grey levels (30)")
+    ci.add_argument(
+        "--no-separation", action="store_true", help="Herley's method (no boundary separation)"
+    )
+    ci.add_argument(
+        "--all-at-once", action="store_true",
+        help="one consensus of all images instead of two at a time",
+    )  # fmt: skip
+    ci.add_argument("--json", action="store_true", help="print the report")
+
+
+def cmd_clean_images(args: argparse.Namespace) -> int:
+    from pipeline.images import clean_images, occlusion_params, parse_frames
+
+    params = occlusion_params(
+        alpha=args.alpha, brightness=args.brightness, min_hole=args.min_hole, keep=args.keep,
+        unresolved=args.unresolved, separation=not args.no_separation,
+        chain=not args.all_at_once,
+    )  # fmt: skip
+    frames = parse_frames(args.frames) if args.frames is not None else None
+    report = clean_images(args.inputs, args.out, params, frames=frames, log=_say)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    return 0
 
 
 def _config(args: argparse.Namespace) -> JobConfig:
@@ -346,6 +387,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "config": cmd_config,
             "calibrate": cmd_calibrate,
             "train": cmd_train,
+            "clean-images": cmd_clean_images,
         }
         return cmds[args.command](args)
     except ConfigError as exc:

@@ -20,6 +20,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pipeline", "workers")
 
 WORKERS_MAY_NOT = ("pipeline", "dask", "distributed", "zarr", "rerun", "laspy", "lazrs", "cv2")
+#: workers that may use OpenCV's array functions (image algorithms, issue 21); never its
+#: file or video I/O (checked below)
+CV2_WORKERS = {"workers.occlusion_images", "workers.colour_mapping"}
+CV2_IO = ("imread", "imwrite", "imdecode", "imencode", "VideoCapture", "VideoWriter", "FileStorage")
 ZARR_MODULES = {"pipeline.engine.store"}
 
 #: function-level imports that stay, (module, imported module): the reason
@@ -34,6 +38,7 @@ LAZY: dict[tuple[str, str], str] = {
     ("pipeline.cli", "pipeline.sim"): "start-up time of the CLI",
     ("pipeline.cli", "pipeline.model.train"): "start-up time of the CLI",
     ("pipeline.cli", "pipeline.model.calibrate"): "start-up time of the CLI",
+    ("pipeline.cli", "pipeline.images"): "start-up time: images imports cv2",
     ("pipeline.cli", "traceback"): "only on a crash",
     ("pipeline.cli", "tempfile"): "only on a crash",
     # an optional dependency: CRS conversions only when an input has a CRS
@@ -95,8 +100,20 @@ def test_workers_import_no_driver_or_io_package():
         if not mod.startswith("workers"):
             continue
         for imp, _, _, line in _imports(path):
+            if imp.split(".")[0] == "cv2" and mod in CV2_WORKERS:
+                continue
             if imp.split(".")[0] in WORKERS_MAY_NOT:
                 bad.append(f"{path.relative_to(ROOT)}:{line} imports {imp}")
+    assert not bad, bad
+
+
+def test_image_workers_use_no_opencv_file_io():
+    bad = []
+    for mod in sorted(CV2_WORKERS & set(MODULES)):
+        tree = ast.parse(MODULES[mod].read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and node.attr in CV2_IO:
+                bad.append(f"{mod}:{node.lineno} uses cv2.{node.attr}")
     assert not bad, bad
 
 

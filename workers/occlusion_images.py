@@ -442,20 +442,28 @@ def _separate(
     k = cnt.shape[0]
     assign = np.full(sub.shape, -2, np.int64)
     poly = np.zeros(sub.shape, np.uint8)
-    resolved = sorted((r for r in runs if r[2] != UNRESOLVED), key=lambda r: -r[1])
-    for s, ln, v in resolved:  # the longest first: a shorter run's cut wins over it
+    for s, ln, v in sorted(runs, key=lambda r: -r[1]):  # the longest first: shorter cuts win
         pts = cnt[np.arange(s, s + ln) % k].astype(np.int32)
         poly[:] = 0
         cv2.fillPoly(poly, [pts], 1)  # the arc closed by the chord joining its crossings
         assign[(poly > 0) & sub] = v
     left = sub & (assign == -2)
     if left.any():
-        if any(r[2] == UNRESOLVED for r in runs):
-            assign[left] = UNRESOLVED
-        else:  # a concave hole: the nearest sub-hole
-            _, (iy, ix) = ndimage.distance_transform_edt(
-                ~(sub & (assign >= 0)), return_indices=True
-            )
+        # what no run's cut encloses: unresolved where it meets an unresolved run (the
+        # part between two cuts, seen in neither image), else the nearest sub-hole's
+        # (a concave hole)
+        bad = np.zeros(sub.shape, np.uint8)
+        ub = cnt[lab == UNRESOLVED]
+        bad[ub[:, 1], ub[:, 0]] = 1
+        bad = cv2.dilate(bad, np.ones((3, 3), np.uint8)) > 0
+        nl, ll = cv2.connectedComponents(left.astype(np.uint8), connectivity=8)
+        hit = np.zeros(nl, bool)
+        hit[np.unique(ll[bad & left])] = True
+        hit[0] = False
+        assign[hit[ll] & left] = UNRESOLVED
+        left = sub & (assign == -2)
+        if left.any():
+            _, (iy, ix) = ndimage.distance_transform_edt(assign == -2, return_indices=True)
             assign[left] = assign[iy[left], ix[left]]
     return assign, means
 
@@ -473,6 +481,14 @@ def _regions(
         )
         for st in stats[1:n]
     ]  # fmt: skip
+
+
+def _region(
+    mask: np.ndarray, image: int, disc: float, origin: tuple[int, int], stage: int
+) -> Region:
+    """All of ``mask`` as one region (the sub-hole of one image)."""
+    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+    return Region((x + origin[0], y + origin[1], w, h), int(mask.sum()), image, disc, stage)
 
 
 def _renumber(hole: Hole, new_id: int) -> Hole:
@@ -548,7 +564,7 @@ def _clean(f: np.ndarray, p: OcclusionParams, stage: int, names: np.ndarray) -> 
             if v == UNRESOLVED:
                 unresolved[y0 : y0 + bh, x0 : x0 + bw] |= sel
             shown = UNRESOLVED if v == UNRESOLVED else int(names[v])
-            parts += _regions(sel, shown, means.get(v, float("nan")), (x0, y0), stage)
+            parts.append(_region(sel, shown, means.get(v, float("nan")), (x0, y0), stage))
         holes.append(
             Hole(len(holes) + 1, (x0, y0, bw, bh), ar, bool(major), stage,
                  tuple(int(v) for v in names), tuple(float(v) for v in mean_d[hid]),
