@@ -40,6 +40,10 @@ class PlantedPhotos:
         return np.asarray(self.masks.all(axis=0))
 
 
+#: colours of the occluders in every photo: far from each other and the background
+_LOUD = ((240, 240, 40), (20, 20, 110), (40, 240, 240), (110, 20, 20), (240, 40, 240))
+
+
 def _blob(h: int, w: int, cy: float, cx: float, ry: float, rx: float) -> np.ndarray:
     yy, xx = np.mgrid[0:h, 0:w]
     return ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1.0
@@ -90,8 +94,8 @@ def planted_photos(
     ch, cw = height / rows, width / cols
     cells = rng.permutation(rows * cols)[: len(kinds)]
 
-    def paint(i: int, m: np.ndarray) -> None:
-        colour = rng.uniform(20, 235, 3)
+    def paint(i: int, m: np.ndarray, colour: np.ndarray | None = None) -> None:
+        colour = rng.uniform(20, 235, 3) if colour is None else colour
         tex = rng.normal(0, 8.0, (height, width, 1))
         photos[i][m] = (colour + tex)[m]
         masks[i] |= m
@@ -103,8 +107,13 @@ def planted_photos(
         if kind == "single":
             paint(int(rng.integers(n_photos)), _blob(height, width, cy, cx, ry, rx))
         elif kind == "everywhere":
+            # colours far from each other (else it is a static occluder, consistent
+            # across photos, which stays by design) and from the background (else
+            # its boundary cannot tell it from the background)
+            first = int(rng.integers(len(_LOUD)))
             for i in range(n_photos):
-                paint(i, _blob(height, width, cy, cx, ry, rx))
+                loud = np.array(_LOUD[(first + i) % len(_LOUD)], float)
+                paint(i, _blob(height, width, cy, cx, ry, rx), loud)
         else:
             i, j = rng.choice(n_photos, 2, replace=False)
             shift = 1.4 * rx if kind == "overlap" else 1.0 * rx
