@@ -23,7 +23,15 @@ WORKERS_MAY_NOT = ("pipeline", "dask", "distributed", "zarr", "rerun", "laspy", 
 #: workers that may use OpenCV's array functions (image algorithms, issue 21); never its
 #: file or video I/O (checked below)
 CV2_WORKERS = {"workers.occlusion_images", "workers.colour_mapping"}
-CV2_IO = ("imread", "imwrite", "imdecode", "imencode", "VideoCapture", "VideoWriter", "FileStorage")
+CV2_IO = (
+    "imread",
+    "imwrite",
+    "imdecode",
+    "imencode",
+    "VideoCapture",
+    "VideoWriter",
+    "FileStorage",
+)
 ZARR_MODULES = {"pipeline.engine.store"}
 
 #: function-level imports that stay, (module, imported module): the reason

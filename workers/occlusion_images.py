@@ -455,10 +455,10 @@ def _separate(
         bad = np.zeros(sub.shape, np.uint8)
         ub = cnt[lab == UNRESOLVED]
         bad[ub[:, 1], ub[:, 0]] = 1
-        bad = cv2.dilate(bad, np.ones((3, 3), np.uint8)) > 0
+        near = cv2.dilate(bad, np.ones((3, 3), np.uint8)) > 0
         nl, ll = cv2.connectedComponents(left.astype(np.uint8), connectivity=8)
         hit = np.zeros(nl, bool)
-        hit[np.unique(ll[bad & left])] = True
+        hit[np.unique(ll[near & left])] = True
         hit[0] = False
         assign[hit[ll] & left] = UNRESOLVED
         left = sub & (assign == -2)
@@ -508,7 +508,7 @@ class _Stage:
 def _clean(f: np.ndarray, p: OcclusionParams, stage: int, names: np.ndarray) -> _Stage:
     """Steps 3 to 9 on the images ``f`` (M, H, W, C) at once; ``names`` maps a local
     image index to the one reported (the input's index, or PREVIOUS)."""
-    m, h, w, c = f.shape
+    m, h, w, _ = f.shape
     u, cons = _consensus(f, p)
     out = u.copy()
     source = np.full((h, w), CONSENSUS, np.int16)

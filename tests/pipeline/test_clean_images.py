@@ -146,7 +146,9 @@ def test_vtest_three_frames_agree_with_the_long_median_best(capsys) -> None:
     The reference here is the median of every 5th frame (159 of 795, for time; the
     benchmark uses all 795)."""
     vid = _data("fixed_camera_pedestrians", "vtest", "vtest.avi")
-    pngs = [_data("fixed_camera_pedestrians", "vtest", f"frame_{k:04d}.png") for k in (0, 160, 320)]
+    pngs = [
+        _data("fixed_camera_pedestrians", "vtest", f"frame_{k:04d}.png") for k in (0, 160, 320)
+    ]
     ims = [cv2.imread(str(p)) for p in pngs]
     ref = np.median(_video(vid, 5), axis=0)
     ours = remove_occlusions(ims).image

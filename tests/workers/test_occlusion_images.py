@@ -90,7 +90,10 @@ def test_small_holes_are_filled_and_do_not_move_other_boundaries() -> None:
     ims[0][20:32, 20:30] = (250, 250, 0)
     ims[1][20:32, 20:30] = (0, 0, 250)  # a big hole, occluded in two images
     p = OcclusionParams(min_hole=0.5)  # 10 pixels of 2000
-    r = remove_occlusions(ims, params=p, )
+    r = remove_occlusions(
+        ims,
+        params=p,
+    )
     assert r.source[5, 5] != 0 and r.holes[5, 5] == 0
     big = r.holes > 0
     assert big.sum() == 120 and big[20:32, 20:30].all()  # its boundary where it was
