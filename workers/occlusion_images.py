@@ -43,9 +43,15 @@ passers-by are seldom in the same place twice.
    image the same way (the thesis's footnote 9).
 9. **Unresolved regions.** A boundary run along which even the chosen image is
    discontinuous (smoothed ``d > unresolved`` grey levels) was never seen
-   unoccluded; the part of the hole no resolved run encloses is reported as
-   unresolved (and a hole whose whole boundary is discontinuous). It is filled
-   with the image of the smallest ``L_mp`` as a best guess, and flagged.
+   unoccluded. Every run (resolved or not) encloses its part of the hole with its
+   cut, the longest first; what the unresolved runs enclose, and what no cut
+   encloses where it meets an unresolved run (the part between two cuts), is
+   unresolved; what no cut encloses elsewhere (a concave hole) joins the nearest
+   sub-hole. Minor holes, holes without a cut and Herley's method: unresolved
+   when the chosen image's mean d exceeds ``unresolved``. Unresolved pixels are
+   filled with the image of the smallest ``L_mp`` as a best guess, and flagged.
+   With more than two images, a pixel unresolved at one stage stays so unless a
+   later image fills it.
 
 Static occluders (parked cars) agree across the images and stay, as in the
 thesis. A region occluded in every image whose occluders meet the hole's
