@@ -320,6 +320,13 @@ class GraphConfig(Section):
     threads_per_worker: int = param(
         1, integer(1, 64), unit="threads", source="beyond the thesis", doc="Threads per worker."
     )  # fmt: skip
+    in_process_points: int = param(
+        500_000, integer(0, 10**12), unit="points", source="beyond the thesis (issue 20)",
+        doc="A job on a LocalCluster (no scheduler) with at most this many input points "
+        "runs its workers as threads of the job's own process: no worker processes to "
+        "start, no imports and no compiled-kernel loads per worker (about 5 s of a "
+        "small job); 0 = always worker processes.",
+    )  # fmt: skip
     memory_limit: str = param(
         "auto", text(), source="beyond the thesis",
         doc='Per local worker, dask syntax ("auto", "4GiB", "800MB").',

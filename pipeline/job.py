@@ -130,7 +130,11 @@ def run_job(
         if (stale := lock.stale_message()) is not None:
             say(stale)
         cluster = stack.enter_context(contextlib.ExitStack())  # closed after the planes
-        c = client if client is not None else cluster.enter_context(dask_client(config, say))
+        c = (
+            client
+            if client is not None
+            else cluster.enter_context(dask_client(config, say, _known_points(sources)))
+        )
         try:
             return _run_locked(inputs, out, config, sources, c, cluster.close, say, t_job)
         except OSError as exc:
@@ -142,6 +146,12 @@ def run_job(
                 "is probably full); free some space and re-run the same command: the done "
                 "blocks are kept and resumed"
             ) from exc
+
+
+def _known_points(sources: Sequence[Any]) -> int | None:
+    """The inputs' points from their headers; None when a file's count is unknown (ASCII)."""
+    counts = [s.info.count for s in sources]
+    return None if any(c is None for c in counts) else int(sum(counts))
 
 
 def preflight(config: JobConfig, sources: Sequence[Any]) -> list[Path]:

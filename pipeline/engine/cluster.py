@@ -175,7 +175,9 @@ def _wait_for_workers(client: Any, g: GraphConfig) -> int:
 
 
 @contextmanager
-def dask_client(config: JobConfig, log: Callable[[str], None]) -> Iterator[Any]:
+def dask_client(
+    config: JobConfig, log: Callable[[str], None], n_points: int | None = None
+) -> Iterator[Any]:
     """A distributed client: on ``[graph] scheduler`` or on a new LocalCluster.
 
     Parameters
@@ -186,6 +188,10 @@ def dask_client(config: JobConfig, log: Callable[[str], None]) -> Iterator[Any]:
         ``min_workers`` and the TLS keys (see the module docstring).
     log : callable
         Receives one line naming the cluster.
+    n_points : int, optional
+        The job's input points, when known: a local job of at most ``[graph]
+        in_process_points`` points runs its workers as threads of this process
+        (without TLS; the LocalCluster's own in-process transport).
 
     Yields
     ------
@@ -226,6 +232,30 @@ def dask_client(config: JobConfig, log: Callable[[str], None]) -> Iterator[Any]:
         return
     n_workers = g.workers or max(1, os.cpu_count() or 1)
     sec = security(g, local=True)
+    if sec is None and n_points is not None and n_points <= g.in_process_points:
+        cluster = LocalCluster(
+            n_workers=1,
+            threads_per_worker=n_workers * g.threads_per_worker,
+            processes=False,
+            memory_limit=g.memory_limit,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+        try:
+            client = Client(cluster)
+        except BaseException:
+            cluster.close()
+            raise
+        log(
+            f"cluster: in-process, {n_workers * g.threads_per_worker} thread(s) "
+            f"({n_points} points <= [graph] in_process_points = {g.in_process_points})"
+        )
+        try:
+            yield client
+        finally:
+            client.close()
+            cluster.close()
+        return
     tls: dict[str, Any] = {"security": sec, "protocol": "tls://"} if sec is not None else {}
     with dask.config.set(worker_environ()):
         cluster = LocalCluster(

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import os
 import resource
 import sys
@@ -310,7 +311,14 @@ def read_block(
 
 # -------------------------------------------------------------------- task
 def _reset_peak_rss() -> bool:
-    """Reset this process's peak RSS (``VmHWM``) to its current RSS (Linux >= 4.0)."""
+    """Reset this process's peak RSS (``VmHWM``) to its current RSS (Linux >= 4.0).
+
+    Only in a worker process (one started by a nanny or a LocalCluster): a task that
+    runs as a thread of the job's own process (``[graph] in_process_points``) keeps the
+    job's peak, and its block's figure is then the process's peak so far.
+    """
+    if multiprocessing.parent_process() is None:
+        return False
     try:
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")

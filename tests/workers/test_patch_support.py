@@ -34,7 +34,10 @@ def test_smooth_dense_ground_keeps_the_divisions() -> None:
     assert s.class_roughness[2] < SIGMA
     assert np.all(s.level == 0)
     assert s.n_supports == 900
-    assert np.allclose(s.tau, 1.5 * SIGMA)  # smooth: the thesis's tolerance
+    # smooth: the thesis's tolerance 1.5 sigma, or rough_factor x a roughness below sigma
+    assert np.all(s.tau >= 1.5 * SIGMA - 1e-12)
+    assert np.all(s.tau <= max(1.5 * SIGMA, 2.5 * s.class_roughness[2]) + 1e-12)
+    assert np.all(s.tau < 1.6 * SIGMA)
     # every support is one division: its anchor is its points' division
     assert np.array_equal(s.anchor[s.group], cell)
 

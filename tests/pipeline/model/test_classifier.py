@@ -560,7 +560,7 @@ def _damaged_model(tmp_path, edit):
     [
         (
             lambda a: a.update(local_node=a["local_node"][:, :-1]),
-            r"'local_node' is float64\[5, 495\]",
+            r"'local_node' is float64\[5, \d+\]; .* needs float64\[5, \d+\]",
         ),
         (lambda a: a.update(regional_mean=a["regional_mean"].astype(np.float32)), "regional_mean"),
         (lambda a: a.update(regional_edge=a["regional_edge"][:4]), "regional_edge"),

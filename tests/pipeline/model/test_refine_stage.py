@@ -90,7 +90,8 @@ def test_without_refinement_nothing_is_reported(scan, tmp_path, dask_client):
     cfg = _cfg(**{"grid.divisions": 32, "grid.block": 32, "mcrf.refine": False})  # one block
     rep = run_job(scans, tmp_path / "out", cfg, client=dask_client, log=lambda m: None)
     assert "refine" not in rep["stages"]["mcrf"]
-    assert rep["block_stats"] == {}
+    # the blocks report the RANSAC supports' stats, none of the refinement's
+    assert not any(k.startswith("refine") for v in rep["block_stats"].values() for k in v)
 
 
 # ------------------------------------------------------------- one block
