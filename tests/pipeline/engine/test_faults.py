@@ -37,7 +37,10 @@ from pipeline.engine.tiling import Grid
 
 ROOT = Path(__file__).resolve().parents[3]
 N_BLOCKS = 4  # --grid 40 --block 20
+# worker processes even for this small job (the faults hit the workers' processes)
 FAST = """\
+[graph]
+in_process_points = 0
 [ransac]
 max_hypotheses = 64
 max_planes = 4

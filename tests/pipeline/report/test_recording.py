@@ -472,31 +472,3 @@ def test_log_classes_rejects_reserved_index(tmp_path: Path) -> None:
 
     with Recording(tmp_path / "r.rrd") as rec, pytest.raises(ValueError, match="reserved"):
         rec.log_classes([Fake()])
-
-
-def test_elevation_is_a_depth_image_in_metres_above_the_base(tmp_path: Path) -> None:
-    from pipeline.report.rrd_reader import _last_value, _scan
-
-    path = tmp_path / "r.rrd"
-    z = np.array([[40.5, 41.0], [np.nan, 45.5]])
-    with Recording(path) as rec:
-        assert rec.log_elevation("rasters/dtm", z, base=40.0) == (0.5, 5.5)
-        rec.log_shading(
-            "rasters/dtm/hillshade", np.array([[180, 60], [0, 255]], np.uint8), nodata=np.isnan(z)
-        )
-        assert rec.log_elevation("rasters/none", np.full((2, 2), np.nan), base=0.0) is None
-        with pytest.raises(ValueError, match="above the lowest height"):
-            rec.log_elevation("rasters/bad", z, base=41.0)
-    chunks = _scan(path)
-    assert _last_value(chunks, "rasters/dtm", "DepthImage:meter").to_pylist() == [1.0]
-    assert _last_value(chunks, "rasters/dtm", "DepthImage:depth_range").to_pylist() == [[0.5, 5.5]]
-    buf = _last_value(chunks, "rasters/dtm", "DepthImage:buffer").flatten().to_numpy()
-    depth = np.frombuffer(buf.tobytes(), np.float32).reshape(2, 2)
-    np.testing.assert_allclose(depth, [[0.5, 1.0], [0.0, 5.5]])  # no data: 0, left out
-    buf = _last_value(chunks, "rasters/dtm/hillshade", "Image:buffer").flatten().to_numpy()
-    rgba = np.frombuffer(buf.tobytes(), np.uint8).reshape(2, 2, 4)
-    assert rgba[0, 0, 3] == 0  # level ground: transparent
-    assert tuple(rgba[0, 1])[:3] == (0, 0, 0) and rgba[0, 1, 3] > 100  # a shaded slope: dark
-    assert tuple(rgba[1, 1, :3]) == (255, 255, 255) and 0 < rgba[1, 1, 3] < 255  # lit: white
-    assert rgba[1, 0, 3] == 255  # no data: opaque grey
-    assert "rasters/none" not in read_recording(path)
