@@ -1,0 +1,585 @@
+"""Moving objects in repeated LIDAR scans (thesis 2.2, occlusion removal from scans).
+
+**The thesis's rule.** A station is scanned two or more times (t0, t1, ...); a
+passer-by is nearer than the background and seldom in the same place twice, so
+for every ray direction the return of the greatest range is kept, and a nearer
+return in a direction where another scan of the station saw farther is a moving
+object.
+
+**Directions.** A ray direction is a cell of the scanner's angular grid seen from
+its station: elevation ``el = atan2(z, hypot(x, y))`` and azimuth
+``az = atan2(y, x)`` of ``p - o``, binned at the scanner's steps
+``(d_el, d_az)``. The steps are given (``angular_step``) or estimated from the
+data by :func:`estimate_angular_step` (the median spacing of angular nearest
+neighbours along each axis, in a band of rows around the median elevation); the
+grid's phase (where the ray centres lie modulo a step) is the circular mean of
+the points' angles modulo the step, so rays fall in the middle of their cells.
+When ``2 pi / d_az`` is within 5 % of a step of an integer the azimuth is cyclic
+(a full turn) and ``d_az`` is snapped to ``2 pi / round(2 pi / d_az)``.
+
+**Range image and tolerance.** Each scan b gives a range image ``R_b`` on its
+station's grid: the nearest return of each cell, ``+inf`` for a cell without a
+return (the ray met nothing within the scanner's range: free space; with
+``no_return = "unknown"`` such a cell is 0, nothing known). A point p of another
+scan, at range ``r`` from b's station in cell c, is *seen through* by b when
+
+    min over the (2w+1) x (2w+1) cells around c of R_b  >  r + tol(r),
+    tol(r) = tolerance + tolerance_per_metre * r.
+
+Taking the minimum over a window of ``w = window`` cells (an erosion of the
+range image) rather than the one cell keeps what the single-cell rule of the
+thesis (``window = 0``) would wrongly flag: a surface at a grazing angle, whose
+range changes by more than the tolerance from one ray to the next; a mixed
+return at a depth edge, between the foreground and the background; and the
+points of porous vegetation, whose returns scatter over a metre of depth from
+one scan to the next (a tree crown: some ray near p stopped as near as p in the
+other scan too). The tolerance covers the range noise.
+
+**Several stations (beyond the thesis).** The same test is made with the scans
+of every *other* station (``other_stations``): a point lying in free space that
+another station's ray crossed at another time -- that ray passed it by more
+than the tolerance, and so did its neighbours -- was not there at that time: a
+moving object. This is the free-space carving of the TLS "people removers"
+(e.g. Schauer & Nuechter's Peopleremover, 2018) on range images instead of voxels.
+A static object seen from one station only stays: the other stations' rays stop
+on it or never reach it (a direction outside a station's grid of elevations is
+not judged by that station).
+
+A point is moving when some other scan sees through it. Scans of different
+stations are taken at different times, so comparing scans of different stations
+never compares a time with itself.
+
+**Memory and time.** Points are processed per station and scan in chunks of
+``chunk_points`` (their angles in float32, after subtracting the station in
+float64); the only arrays beyond the chunks are the range images of one station's
+scans (4 bytes per cell each), the output mask and, when the points are not
+sorted by scan, one index array (8 bytes per point). Everything is numpy:
+``np.minimum.at`` builds an image, ``scipy.ndimage.minimum_filter`` erodes it,
+a gather compares.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from .errors import ParameterError, ShapeError
+from .params import Params, choice, flag, integer, list_of, number, optional, param
+
+__all__ = [
+    "ScanGrid",
+    "ScanOcclusionParams",
+    "estimate_angular_step",
+    "moving_points",
+    "scan_grid",
+]
+
+#: a cyclic azimuth: 2 pi / d_az within this fraction of a step of an integer
+_CYCLIC_SLACK = 0.05
+#: stations of one id must agree to this (metres)
+_SAME_STATION = 1e-6
+
+
+@dataclass(frozen=True)
+class ScanOcclusionParams(Params):
+    """Parameters of the moving-object detection in repeated scans (module notes;
+    each field's declaration gives its unit, range and source)."""
+
+    SECTION: ClassVar[str] = "occlusion_scans"
+    angular_step: tuple[float, float] | None = param(
+        None, optional(list_of(number(1e-4, 10.0), 2, 2)), unit="degrees",
+        source="2.2 (the scanner's angular grid)",
+        doc="(elevation, azimuth) step of the scanner; absent = estimated per station from "
+        "its first scan (estimate_angular_step).",
+    )  # fmt: skip
+    tolerance: float = param(
+        0.1, number(0.0, 10.0), unit="metres",
+        source="beyond the thesis (range noise; tests/workers/test_occlusion_scans.py)",
+        doc="A point is seen through only where the other scan's rays passed it by more "
+        "than tolerance + tolerance_per_metre x range.",
+    )  # fmt: skip
+    tolerance_per_metre: float = param(
+        0.002, number(0.0, 0.5), unit="metres per metre of range",
+        source="beyond the thesis (range noise growing with range)",
+        doc="The range-proportional part of the tolerance.",
+    )  # fmt: skip
+    window: int = param(
+        1, integer(0, 10), unit="cells",
+        source="beyond the thesis (grazing angles, edges, vegetation); 0 = the thesis's "
+        "single ray",
+        doc="Every ray within this many cells of the point's direction must pass it "
+        "(an erosion of the other scan's range image).",
+    )  # fmt: skip
+    other_stations: bool = param(
+        True, flag(), source="beyond the thesis (free-space carving across stations)",
+        doc="Also test each point against the scans of the other stations; false = the "
+        "thesis's rule, scans of one station only.",
+    )  # fmt: skip
+    no_return: str = param(
+        "free", choice("free", "unknown"), source="beyond the thesis",
+        doc="A ray without a return: \"free\" (it met nothing within the scanner's range) "
+        "or \"unknown\" (a drop-out: nothing behind a point is known there).",
+    )  # fmt: skip
+    proximity: float = param(
+        3.0, number(0.0, 100.0), unit="ray spacings",
+        source="beyond the thesis (oblique surfaces near their edge, vegetation)",
+        doc="A point seen through is still kept when a return of the other scan within the "
+        "window lies within tolerance + proximity x (range x angular step) of it in 3-D "
+        "(it lies on a surface that scan saw); 0 = off.",
+    )  # fmt: skip
+    other_window: int = param(
+        2, integer(0, 10), unit="cells", source="beyond the thesis (free-space carving)",
+        doc="The proximity window for the scans of other stations, whose rays never line "
+        "up with the point's.",
+    )  # fmt: skip
+    other_proximity: float = param(
+        6.0, number(0.0, 100.0), unit="ray spacings", source="beyond the thesis",
+        doc="The proximity radius for the scans of other stations (as proximity).",
+    )  # fmt: skip
+    other_resolution: float | None = param(
+        1.0, optional(number(0.0, 1000.0, lo_open=True)), unit="ratio",
+        source="beyond the thesis (thin objects a coarser grid misses)",
+        doc="Another station judges a point only where its ray spacing there is at most "
+        "this times the spacing of the point's own station (a post thinner than the "
+        "spacing falls between its rays); absent = everywhere.",
+    )  # fmt: skip
+    chunk_points: int = param(
+        1_000_000, integer(1_000, 100_000_000), unit="points",
+        source="beyond the thesis (memory bound only)",
+        doc="Points whose directions are computed at once; the result does not depend on it.",
+    )  # fmt: skip
+    step_sample: int = param(
+        100_000, integer(100, 10_000_000), unit="points",
+        source="beyond the thesis",
+        doc="Points (a band of rows around the median elevation) from which the angular "
+        "step is estimated.",
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ScanGrid:
+    """The angular grid of one station.
+
+    Attributes
+    ----------
+    station : (3,) float64
+        Its position.
+    d_el, d_az : float
+        Steps in radians.
+    el_phase, az_phase : float
+        Angles (radians) of one ray centre: centres are at ``phase + k * step``.
+    k0 : int
+        Index of the grid's lowest row (``el = el_phase + k0 * d_el``).
+    n_rows, n_cols : int
+        Size of a range image.
+    cyclic : bool
+        The azimuth closes a full turn (column ``n_cols`` is column 0).
+    """
+
+    station: np.ndarray
+    d_el: float
+    d_az: float
+    el_phase: float
+    az_phase: float
+    k0: int
+    n_rows: int
+    n_cols: int
+    cyclic: bool
+
+    def cells(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cell (flat index), range (float32) and validity of each point of ``xyz``.
+
+        A point outside the grid's rows, or at the station, is not valid.
+        """
+        k, col, r = _angles_to_index(xyz, self)
+        k -= self.k0
+        valid = (k >= 0) & (k < self.n_rows) & (r > 0)
+        if self.cyclic:
+            col %= self.n_cols
+        else:
+            np.clip(col, 0, self.n_cols - 1, out=col)
+        k[~valid] = 0
+        return k * self.n_cols + col, r, valid
+
+
+def _directions(xyz: np.ndarray, o: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Elevation, azimuth (radians) and range of ``xyz - o``, float32."""
+    v = (np.asarray(xyz, dtype=np.float64) - o).astype(np.float32)
+    h = np.hypot(v[:, 0], v[:, 1])
+    el = np.arctan2(v[:, 2], h)
+    az = np.arctan2(v[:, 1], v[:, 0])
+    r = np.sqrt(h * h + v[:, 2] * v[:, 2])
+    return el, az, r
+
+
+def _angles_to_index(xyz: np.ndarray, g: ScanGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Absolute row index k, column and range of each point on grid ``g``."""
+    el, az, r = _directions(xyz, g.station)
+    k = np.floor((el - np.float32(g.el_phase)) / np.float32(g.d_el) + 0.5).astype(np.int64)
+    col = np.floor((az - np.float32(g.az_phase)) / np.float32(g.d_az) + 0.5).astype(np.int64)
+    return k, col, r
+
+
+def _check_xyz(xyz: np.ndarray, name: str = "xyz") -> np.ndarray:
+    a = np.asarray(xyz)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ShapeError(f"{name} must have shape (n, 3), got {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise ShapeError(f"{name} must be numeric, got dtype {a.dtype}")
+    return a
+
+
+def _check_station(station: np.ndarray, name: str) -> np.ndarray:
+    o = np.asarray(station, dtype=np.float64)
+    if o.shape != (3,) or not np.isfinite(o).all():
+        raise ShapeError(f"{name} must be 3 finite numbers, got {np.asarray(station)!r}")
+    return o
+
+
+def _step_band(xyz: np.ndarray, o: np.ndarray, sample: int, chunk: int) -> np.ndarray:
+    """Indices of the ``sample`` points nearest in elevation to the median elevation."""
+    el = np.empty(len(xyz), dtype=np.float32)
+    for a in range(0, len(xyz), chunk):
+        el[a : a + chunk] = _directions(xyz[a : a + chunk], o)[0]
+    med = np.median(el)
+    dev = np.abs(el - med)
+    if len(el) <= sample:
+        return np.arange(len(el))
+    return np.argpartition(dev, sample)[:sample]
+
+
+def estimate_angular_step(
+    xyz: np.ndarray,
+    station_xyz: np.ndarray,
+    *,
+    sample: int = 100_000,
+    chunk_points: int = 1_000_000,
+) -> tuple[float, float]:
+    """The angular steps of a scanner's grid, from the points of one scan.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array of float, n >= 10
+        The points of one scan (metres).
+    station_xyz : (3,) array of float
+        The scanner's position (metres).
+    sample : int, 100 .. 10,000,000, default 100,000
+        The estimate uses the ``sample`` points nearest in elevation to the median
+        elevation: a band of whole rows, where the grid is dense.
+    chunk_points : int, >= 1000, default 1,000,000
+        Points whose directions are computed at once (memory only).
+
+    Returns
+    -------
+    (d_el, d_az) : tuple of float
+        Elevation and azimuth steps in degrees: for each point of the band, its
+        nearest angular neighbour mostly along each axis (among its 8 nearest,
+        the azimuth scaled by ``cos(el)``); the median of those spacings.
+
+    Raises
+    ------
+    ShapeError
+        ``xyz`` is not (n, 3) or holds fewer than 10 points at a distance from the
+        station; no neighbour lies along an axis (a single scan line).
+    ParameterError
+        ``sample`` or ``chunk_points`` is out of range.
+    """
+    a = _check_xyz(xyz)
+    o = _check_station(station_xyz, "station_xyz")
+    if not 100 <= int(sample) <= 10_000_000:
+        raise ParameterError(f"sample = {sample!r} is out of range; valid: 100..10000000")
+    if int(chunk_points) < 1000:
+        raise ParameterError(f"chunk_points = {chunk_points!r} is out of range; valid: >= 1000")
+    if len(a) < 10:
+        raise ShapeError(f"xyz holds {len(a)} points; the step estimate needs at least 10")
+    band = _step_band(a, o, int(sample), int(chunk_points))
+    el, az, r = _directions(a[band], o)
+    keep = r > 0
+    el, az = el[keep].astype(np.float64), az[keep].astype(np.float64)
+    if el.size < 10:
+        raise ShapeError("xyz holds fewer than 10 points away from the station")
+    c = math.cos(float(np.median(el)))
+    pts = np.c_[az * c, el]
+    k = min(9, el.size)
+    _, nb = cKDTree(pts).query(pts, k=k)
+    d = pts[nb[:, 1:]] - pts[:, None, :]  # (m, k-1, 2)
+    dh, dv = np.abs(d[..., 0]) / c, np.abs(d[..., 1])
+    tiny = 1e-9
+    horiz = (dv < 0.25 * dh * c) & (dh > tiny)
+    vert = (dh * c < 0.25 * dv) & (dv > tiny)
+    h_min = np.where(horiz, dh, np.inf).min(axis=1)
+    v_min = np.where(vert, dv, np.inf).min(axis=1)
+    h_ok, v_ok = np.isfinite(h_min), np.isfinite(v_min)
+    if not h_ok.any() or not v_ok.any():
+        raise ShapeError(
+            "xyz: no angular neighbour along both axes (a single scan line?); give "
+            "angular_step instead"
+        )
+    return math.degrees(float(np.median(v_min[v_ok]))), math.degrees(float(np.median(h_min[h_ok])))
+
+
+def _phase(angles: np.ndarray, step: float) -> float:
+    """The angle of the ray centres modulo ``step`` (circular mean), radians."""
+    z = np.exp(2j * np.pi * angles.astype(np.float64) / step).mean()
+    return float(np.angle(z)) * step / (2 * np.pi)
+
+
+def scan_grid(
+    xyz_scans: list[np.ndarray],
+    station_xyz: np.ndarray,
+    *,
+    params: ScanOcclusionParams | None = None,
+) -> ScanGrid:
+    """The angular grid of one station from the points of its scans.
+
+    Parameters
+    ----------
+    xyz_scans : list of (n_i, 3) arrays of float
+        The points of each scan of the station (metres); the first non-empty one
+        gives the step (when not given) and the phase, all give the rows.
+    station_xyz : (3,) array of float
+        The station (metres).
+    params : ScanOcclusionParams, optional
+        ``angular_step``, ``step_sample`` and ``chunk_points`` are used.
+
+    Returns
+    -------
+    ScanGrid
+
+    Raises
+    ------
+    ShapeError
+        No scan holds 10 points; an array is not (n, 3).
+    """
+    p = params if params is not None else ScanOcclusionParams()
+    o = _check_station(station_xyz, "station_xyz")
+    scans = [_check_xyz(x) for x in xyz_scans]
+    first = next((x for x in scans if len(x) >= 10), None)
+    if first is None:
+        raise ShapeError("scan_grid: no scan of the station holds 10 points")
+    if p.angular_step is not None:
+        d_el, d_az = (math.radians(s) for s in p.angular_step)
+    else:
+        d_el, d_az = (
+            math.radians(s)
+            for s in estimate_angular_step(
+                first, o, sample=p.step_sample, chunk_points=p.chunk_points
+            )
+        )
+    n_turn = 2 * math.pi / d_az
+    cyclic = abs(n_turn - round(n_turn)) < _CYCLIC_SLACK
+    if cyclic:
+        d_az = 2 * math.pi / round(n_turn)
+    band = _step_band(first, o, p.step_sample, p.chunk_points)
+    el, az, _ = _directions(first[band], o)
+    el_phase, az_phase = _phase(el, d_el), _phase(az, d_az)
+    probe = ScanGrid(o, d_el, d_az, el_phase, az_phase, 0, 1, 1, cyclic)
+    lo, hi = np.iinfo(np.int64).max, np.iinfo(np.int64).min
+    for x in scans:
+        for a in range(0, len(x), p.chunk_points):
+            k, _, r = _angles_to_index(x[a : a + p.chunk_points], probe)
+            k = k[r > 0]
+            if k.size:
+                lo, hi = min(lo, int(k.min())), max(hi, int(k.max()))
+    if cyclic:
+        n_cols = round(n_turn)
+        az0 = az_phase
+    else:  # columns from -pi to pi
+        c_lo = math.floor((-math.pi - az_phase) / d_az + 0.5)
+        n_cols = math.floor((math.pi - az_phase) / d_az + 0.5) - c_lo + 1
+        az0 = az_phase + c_lo * d_az
+    return ScanGrid(o, d_el, d_az, el_phase, az0, lo, hi - lo + 1, n_cols, cyclic)
+
+
+def _range_images(
+    xyz: np.ndarray, grid: ScanGrid, p: ScanOcclusionParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """The range image of one scan and its erosion (window minimum), flat float32."""
+    img = np.full(grid.n_rows * grid.n_cols, np.inf, dtype=np.float32)
+    for a in range(0, len(xyz), p.chunk_points):
+        cell, r, valid = grid.cells(xyz[a : a + p.chunk_points])
+        np.minimum.at(img, cell[valid], r[valid])
+    if p.no_return == "unknown":
+        img[np.isinf(img)] = 0.0
+    if p.window == 0:
+        return img, img
+    im2 = img.reshape(grid.n_rows, grid.n_cols)
+    modes = ("nearest", "wrap" if grid.cyclic else "nearest")
+    return img, ndimage.minimum_filter(im2, size=2 * p.window + 1, mode=modes).ravel()
+
+
+def _near_a_return(
+    xyz: np.ndarray,
+    cell: np.ndarray,
+    r: np.ndarray,
+    raw: np.ndarray,
+    grid: ScanGrid,
+    p: ScanOcclusionParams,
+    w: int,
+    proximity: float,
+) -> np.ndarray:
+    """Whether a return of the range image ``raw`` within the window around each
+    point's cell lies within the proximity radius of the point (3-D distance)."""
+    i, j = np.divmod(cell, grid.n_cols)
+    rho = (p.tolerance + p.tolerance_per_metre * r) + proximity * r * max(grid.d_el, grid.d_az)
+    q = np.asarray(xyz, dtype=np.float64) - grid.station
+    near = np.zeros(len(cell), dtype=bool)
+    for di in range(-w, w + 1):
+        ii = i + di
+        ok_i = (ii >= 0) & (ii < grid.n_rows)
+        iic = np.clip(ii, 0, grid.n_rows - 1)
+        el = grid.el_phase + (grid.k0 + iic) * grid.d_el
+        ce, se = np.cos(el), np.sin(el)
+        for dj in range(-w, w + 1):
+            jj = j + dj
+            if grid.cyclic:
+                jj %= grid.n_cols
+                ok = ok_i
+            else:
+                ok = ok_i & (jj >= 0) & (jj < grid.n_cols)
+                jj = np.clip(jj, 0, grid.n_cols - 1)
+            rr = raw[iic * grid.n_cols + jj].astype(np.float64)
+            ok = ok & np.isfinite(rr) & (rr > 0)
+            az = grid.az_phase + jj * grid.d_az
+            dx = q[:, 0] - rr * ce * np.cos(az)
+            dy = q[:, 1] - rr * ce * np.sin(az)
+            dz = q[:, 2] - rr * se
+            near |= ok & (dx * dx + dy * dy + dz * dz < rho * rho)
+    return near
+
+
+def _scan_chunks(order: np.ndarray | None, starts: np.ndarray, s: int, chunk: int) -> Iterator:
+    """Index chunks (slices or arrays) of the points of scan ``s``."""
+    a, b = int(starts[s]), int(starts[s + 1])
+    for c in range(a, b, chunk):
+        e = min(b, c + chunk)
+        yield slice(c, e) if order is None else order[c:e]
+
+
+def moving_points(
+    xyz: np.ndarray,
+    scan_id: np.ndarray,
+    station_xyz_per_scan: np.ndarray,
+    station_id_per_scan: np.ndarray,
+    *,
+    params: ScanOcclusionParams | None = None,
+) -> np.ndarray:
+    """Which points are moving objects, seen through by another scan (module notes).
+
+    Parameters
+    ----------
+    xyz : (n, 3) array of float
+        The points of all scans, in one frame (metres).
+    scan_id : (n,) array of int, 0 .. S-1
+        The scan of each point.
+    station_xyz_per_scan : (S, 3) array of float
+        The scanner's position for each scan (metres).
+    station_id_per_scan : (S,) array of int
+        The station of each scan; scans of one station share its angular grid and
+        must give the same position.
+    params : ScanOcclusionParams, optional
+        Tolerances, window, the other-stations test, the angular step, the chunk.
+
+    Returns
+    -------
+    (n,) bool
+        True where some other scan's rays passed the point (a moving object).
+
+    Raises
+    ------
+    ShapeError
+        An array has the wrong shape, a value is not finite, a scan id is out of
+        0 .. S-1, or two scans of one station give different positions.
+    """
+    p = params if params is not None else ScanOcclusionParams()
+    a = _check_xyz(xyz)
+    n = len(a)
+    sid = np.asarray(scan_id)
+    if sid.shape != (n,) or (n and not np.issubdtype(sid.dtype, np.integer)):
+        raise ShapeError(f"scan_id must be ({n},) integers, got shape {sid.shape} {sid.dtype}")
+    st = np.asarray(station_xyz_per_scan, dtype=np.float64)
+    if st.ndim != 2 or st.shape[1] != 3 or not np.isfinite(st).all():
+        raise ShapeError(
+            f"station_xyz_per_scan must be (S, 3) finite numbers, got shape {st.shape}"
+        )
+    S = len(st)
+    stid = np.asarray(station_id_per_scan)
+    if stid.shape != (S,) or (S and not np.issubdtype(stid.dtype, np.integer)):
+        raise ShapeError(
+            f"station_id_per_scan must be ({S},) integers (one per scan), got shape "
+            f"{stid.shape} {stid.dtype}"
+        )
+    if n and (sid.min() < 0 or sid.max() >= S):
+        raise ShapeError(
+            f"scan_id holds {int(sid.min())}..{int(sid.max())}; valid: 0..{S - 1} "
+            "(one row of station_xyz_per_scan per scan)"
+        )
+    if n and not np.isfinite(a).all():
+        raise ShapeError("xyz must hold finite values")
+    stations = np.unique(stid)
+    for g in stations:
+        pos = st[stid == g]
+        if np.abs(pos - pos[0]).max() > _SAME_STATION:
+            raise ShapeError(
+                f"station {int(g)}: its scans give different positions {pos.tolist()}; "
+                "scans of one station must share its position"
+            )
+    moving = np.zeros(n, dtype=bool)
+    if n == 0 or S < 2:
+        return moving
+    # the points of each scan: contiguous when sorted by scan, else through an order
+    order = None if np.all(sid[1:] >= sid[:-1]) else np.argsort(sid, kind="stable")
+    counts = np.bincount(sid, minlength=S)
+    starts = np.r_[0, np.cumsum(counts)]
+
+    def scan_xyz(s: int) -> np.ndarray:
+        sl = slice(int(starts[s]), int(starts[s + 1]))
+        return a[sl] if order is None else a[order[sl]]
+
+    scans_of = {int(g): [int(s) for s in np.flatnonzero(stid == g) if counts[s] > 0]
+                for g in stations}  # fmt: skip
+    grids = {
+        g: scan_grid([scan_xyz(s) for s in mine], st[mine[0]], params=p)
+        for g, mine in scans_of.items()
+        if mine
+    }
+    for g, grid in grids.items():
+        mine = scans_of[g]
+        images = {s: _range_images(scan_xyz(s), grid, p) for s in mine}
+        for s_a in range(S):
+            same = stid[s_a] == g
+            if not (same or p.other_stations) or counts[s_a] == 0:
+                continue
+            others = [s for s in mine if s != s_a]
+            w, prox = (p.window, p.proximity) if same else (p.other_window, p.other_proximity)
+            if not others:
+                continue
+            for idx in _scan_chunks(order, starts, s_a, p.chunk_points):
+                cell, r, valid = grid.cells(a[idx])
+                if not same and p.other_resolution is not None:
+                    own = grids[int(stid[s_a])]
+                    r_own = np.linalg.norm(a[idx] - own.station, axis=1)
+                    valid &= r * max(grid.d_el, grid.d_az) <= (
+                        p.other_resolution * r_own * max(own.d_el, own.d_az)
+                    )
+                lim = r + np.float32(p.tolerance) + np.float32(p.tolerance_per_metre) * r
+                hit = np.zeros(len(r), dtype=bool)
+                for s in others:
+                    raw, eroded = images[s]
+                    cand = np.flatnonzero(valid & ~hit & (eroded[cell] > lim))
+                    if cand.size and prox > 0:
+                        pts = a[idx][cand] if isinstance(idx, slice) else a[idx[cand]]
+                        near = _near_a_return(pts, cell[cand], r[cand], raw, grid, p, w, prox)
+                        cand = cand[~near]
+                    hit[cand] = True
+                if isinstance(idx, slice):
+                    moving[idx] |= hit
+                else:
+                    moving[idx[hit]] = True
+    return moving
