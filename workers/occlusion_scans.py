@@ -82,6 +82,8 @@ __all__ = [
 
 #: a cyclic azimuth: 2 pi / d_az within this fraction of a step of an integer
 _CYCLIC_SLACK = 0.05
+#: a scan is a full turn when its widest gap of azimuth columns is at most this share
+_FULL_TURN_GAP = 0.01
 #: stations of one id must agree to this (metres)
 _SAME_STATION = 1e-6
 
@@ -177,9 +179,14 @@ class ScanGrid:
     k0 : int
         Index of the grid's lowest row (``el = el_phase + k0 * d_el``).
     n_rows, n_cols : int
-        Size of a range image.
+        Size of a range image: the rows and columns the station's scans cover.
+    n_turn : int
+        Columns around a full turn (``ceil(2 pi / d_az)``, or the snapped count).
+    c0 : int
+        Index of the first column (``az = az_phase + c0 * d_az``), after the widest
+        azimuth gap of the scans.
     cyclic : bool
-        The azimuth closes a full turn (column ``n_cols`` is column 0).
+        The columns close a full turn (column ``n_cols`` is column 0).
     """
 
     station: np.ndarray
@@ -190,21 +197,23 @@ class ScanGrid:
     k0: int
     n_rows: int
     n_cols: int
+    n_turn: int
+    c0: int
     cyclic: bool
 
     def cells(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cell (flat index), range (float32) and validity of each point of ``xyz``.
 
-        A point outside the grid's rows, or at the station, is not valid.
+        A point outside the grid's rows or columns (a direction the station did not
+        scan), or at the station, is not valid.
         """
         k, col, r = _angles_to_index(xyz, self)
         k -= self.k0
-        valid = (k >= 0) & (k < self.n_rows) & (r > 0)
-        if self.cyclic:
-            col %= self.n_cols
-        else:
-            np.clip(col, 0, self.n_cols - 1, out=col)
+        col -= self.c0
+        col %= self.n_turn
+        valid = (k >= 0) & (k < self.n_rows) & (col < self.n_cols) & (r > 0)
         k[~valid] = 0
+        col[~valid] = 0
         return k * self.n_cols + col, r, valid
 
 
@@ -372,29 +381,38 @@ def scan_grid(
                 first, o, sample=p.step_sample, chunk_points=p.chunk_points
             )
         )
-    n_turn = 2 * math.pi / d_az
-    cyclic = abs(n_turn - round(n_turn)) < _CYCLIC_SLACK
-    if cyclic:
-        d_az = 2 * math.pi / round(n_turn)
+    turn = 2 * math.pi / d_az
+    divides = abs(turn - round(turn)) < _CYCLIC_SLACK
+    if divides:
+        d_az = 2 * math.pi / round(turn)
+    n_turn = round(turn) if divides else math.ceil(turn)
     band = _step_band(first, o, p.step_sample, p.chunk_points)
     el, az, _ = _directions(first[band], o)
     el_phase, az_phase = _phase(el, d_el), _phase(az, d_az)
-    probe = ScanGrid(o, d_el, d_az, el_phase, az_phase, 0, 1, 1, cyclic)
+    probe = ScanGrid(o, d_el, d_az, el_phase, az_phase, 0, 1, 1, 1, 0, False)
     lo, hi = np.iinfo(np.int64).max, np.iinfo(np.int64).min
+    seen = np.zeros(n_turn, dtype=bool)  # the columns the scans cover
     for x in scans:
         for a in range(0, len(x), p.chunk_points):
-            k, _, r = _angles_to_index(x[a : a + p.chunk_points], probe)
+            k, col, r = _angles_to_index(x[a : a + p.chunk_points], probe)
             k = k[r > 0]
             if k.size:
                 lo, hi = min(lo, int(k.min())), max(hi, int(k.max()))
-    if cyclic:
-        n_cols = round(n_turn)
-        az0 = az_phase
-    else:  # columns from -pi to pi
-        c_lo = math.floor((-math.pi - az_phase) / d_az + 0.5)
-        n_cols = math.floor((math.pi - az_phase) / d_az + 0.5) - c_lo + 1
-        az0 = az_phase + c_lo * d_az
-    return ScanGrid(o, d_el, d_az, el_phase, az0, lo, hi - lo + 1, n_cols, cyclic)
+                seen[col[r > 0] % n_turn] = True
+    if not seen.any():
+        raise ShapeError("scan_grid: every point of the station lies at the station")
+    # the widest run of uncovered columns (circular) is the seam; a full turn when it is
+    # at most _FULL_TURN_GAP of the turn (a few columns of sky)
+    on = np.flatnonzero(seen)
+    gaps = np.diff(np.r_[on, on[0] + n_turn]) - 1
+    g = int(np.argmax(gaps))
+    if gaps[g] <= _FULL_TURN_GAP * n_turn and divides:
+        return ScanGrid(
+            o, d_el, d_az, el_phase, az_phase, lo, hi - lo + 1, n_turn, n_turn, 0, True
+        )
+    c0 = int(on[(g + 1) % on.size])
+    n_cols = n_turn - int(gaps[g])
+    return ScanGrid(o, d_el, d_az, el_phase, az_phase, lo, hi - lo + 1, n_cols, n_turn, c0, False)
 
 
 def _range_images(
@@ -446,7 +464,8 @@ def _near_a_return(
                 jj = np.clip(jj, 0, grid.n_cols - 1)
             rr = raw[iic * grid.n_cols + jj].astype(np.float64)
             ok = ok & np.isfinite(rr) & (rr > 0)
-            az = grid.az_phase + jj * grid.d_az
+            rr[~ok] = 0.0  # no return (inf) or unknown: not a surface
+            az = grid.az_phase + (grid.c0 + jj) * grid.d_az
             dx = q[:, 0] - rr * ce * np.cos(az)
             dy = q[:, 1] - rr * ce * np.sin(az)
             dz = q[:, 2] - rr * se
