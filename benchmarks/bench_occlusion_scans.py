@@ -35,9 +35,9 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks._common import code_version  # noqa: E402
-from pipeline.sim import SceneConfig, simulate_city_block  # noqa: E402
-from workers.occlusion_scans import ScanOcclusionParams, moving_points  # noqa: E402
+from benchmarks._common import code_version
+from pipeline.sim import SceneConfig, simulate_city_block
+from workers.occlusion_scans import ScanOcclusionParams, moving_points
 
 
 def canyon(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

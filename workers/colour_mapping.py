@@ -1,0 +1,361 @@
+"""Colour from calibrated photos onto the points (thesis 2.1, 2.5: the occlusion-free
+images are mapped onto the scans with the calibrated camera).
+
+The thesis's scans were coloured from a calibrated camera (Nikon D100) mounted on
+the scanner; RiSCAN PRO did the mapping. Here:
+
+1. **Camera.** A pinhole with Brown-Conrady distortion, OpenCV's model
+   (:class:`Camera`): ``x_c = R X + t`` (``R``, ``t`` map the scans' frame to
+   the camera's: z forward, x right, y down); ``x' = x_c / z_c``,
+   ``y' = y_c / z_c``, ``r^2 = x'^2 + y'^2``;
+   ``x'' = x' (1 + k1 r^2 + k2 r^4 + k3 r^6) + 2 p1 x' y' + p2 (r^2 + 2 x'^2)``,
+   ``y'' = y' (1 + k1 r^2 + k2 r^4 + k3 r^6) + p1 (r^2 + 2 y'^2) + 2 p2 x' y'``;
+   ``u = fx x'' + cx``, ``v = fy y'' + cy`` in pixels (pixel (row i, column j)
+   has its centre at ``u = j, v = i``).
+2. **Visibility** by a z-buffer made of the points themselves: the image is cut
+   into square cells of ``zbuffer_cell`` pixels, each cell keeps the smallest
+   depth ``z_c`` of the points projecting into it, and a point is visible in a
+   photo when its depth is within ``depth_tolerance + depth_tolerance_rel * z`` of
+   its cell's. A cell is larger than a pixel so that a nearer surface sampled more
+   sparsely than the pixels still covers what lies behind it (the cell must exceed
+   the points' spacing in pixels); the tolerance keeps a surface seen obliquely,
+   whose depth changes across a cell. Near an occluding edge, a point whose
+   neighbouring cells hold a surface nearer by more than ``edge_gap`` is not
+   coloured from that photo either: its bilinear samples could straddle the edge
+   and take the occluder's colour.
+3. **Sampling** is bilinear between the four pixels around ``(u, v)``; points
+   outside ``[0, W-1] x [0, H-1]``, or nearer than ``min_depth``, are not seen.
+4. **Several photos.** Of the photos in which a point is visible, the one seeing
+   it most frontally and nearest, the largest ``|cos(incidence)| / depth`` when
+   normals are given, else the nearest (smallest depth ``z_c``).
+
+Points no photo sees are reported by a mask (and keep no colour), so the caller
+can count them. Everything is numpy over chunks of points (two passes per photo:
+the z-buffer, then the test and the samples).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
+
+import numpy as np
+from scipy import ndimage
+
+from .errors import ParameterError, ShapeError
+from .params import Params, integer, number, param
+
+__all__ = ["Camera", "ColourParams", "ColourResult", "map_colours"]
+
+#: |R R^T - I| and |det R - 1| above this: not a rotation
+_ORTHO_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A calibrated photo's camera (OpenCV's pinhole model with distortion).
+
+    Parameters
+    ----------
+    fx, fy : float, > 0
+        Focal lengths in pixels.
+    cx, cy : float
+        Principal point in pixels (finite; usually inside the image).
+    width, height : int, >= 1
+        Image size in pixels.
+    k1, k2, k3 : float, default 0
+        Radial distortion coefficients (finite, |k| <= 100).
+    p1, p2 : float, default 0
+        Tangential distortion coefficients (finite, |p| <= 1).
+    R : (3, 3) array-like, default identity
+        Rotation from the scans' frame to the camera's (orthonormal, det +1).
+    t : (3,) array-like, default 0
+        Translation (metres): ``x_c = R X + t``; the camera centre is ``-R^T t``.
+
+    Raises
+    ------
+    ParameterError
+        A value is not finite or out of range, or ``R`` is not a rotation.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
+    R: Any = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    t: Any = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name in ("R", "t", "width", "height"):
+                continue
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+                raise ParameterError(f"Camera {f.name} = {v!r} must be a finite number")
+            if not math.isfinite(float(v)):
+                raise ParameterError(f"Camera {f.name} = {v!r} must be a finite number")
+            object.__setattr__(self, f.name, float(v))
+        for name in ("fx", "fy"):
+            if getattr(self, name) <= 0:
+                raise ParameterError(
+                    f"Camera {name} = {getattr(self, name)!r} is out of range; valid: a "
+                    "focal length > 0 pixels"
+                )
+        for name, lim in (("k1", 100), ("k2", 100), ("k3", 100), ("p1", 1), ("p2", 1)):
+            if abs(getattr(self, name)) > lim:
+                raise ParameterError(
+                    f"Camera {name} = {getattr(self, name)!r} is out of range; valid: "
+                    f"-{lim}..{lim}"
+                )
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+                raise ParameterError(
+                    f"Camera {name} = {v!r} is out of range; valid: an integer >= 1 pixels"
+                )
+            object.__setattr__(self, name, int(v))
+        R = np.asarray(self.R, dtype=np.float64)
+        if R.shape != (3, 3) or not np.isfinite(R).all():
+            raise ParameterError(f"Camera R = {self.R!r} must be a finite 3 x 3 rotation")
+        err = float(np.abs(R @ R.T - np.eye(3)).max())
+        if err > _ORTHO_TOL or abs(float(np.linalg.det(R)) - 1.0) > _ORTHO_TOL:
+            raise ParameterError(
+                f"Camera R = {R.tolist()} is not a rotation (|R R^T - I| = {err:.2g}, det = "
+                f"{float(np.linalg.det(R)):.6g}); valid: orthonormal with det +1 (to "
+                f"{_ORTHO_TOL:g}); a reflection or a scaled matrix is not a camera pose"
+            )
+        t = np.asarray(self.t, dtype=np.float64)
+        if t.shape != (3,) or not np.isfinite(t).all():
+            raise ParameterError(f"Camera t = {self.t!r} must be 3 finite numbers (metres)")
+        object.__setattr__(self, "R", tuple(tuple(float(x) for x in row) for row in R))
+        object.__setattr__(self, "t", tuple(float(x) for x in t))
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """``R`` as a (3, 3) array."""
+        return np.array(self.R, dtype=np.float64)
+
+    @property
+    def centre(self) -> np.ndarray:
+        """The camera centre in the scans' frame, ``-R^T t``."""
+        return -self.rotation.T @ np.array(self.t)
+
+    def to_camera(self, xyz: np.ndarray) -> np.ndarray:
+        """Points in the camera's frame, ``R X + t``."""
+        return np.asarray(xyz, dtype=np.float64) @ self.rotation.T + np.array(self.t)
+
+    def project(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixel coordinates ``u, v`` and depth ``z_c`` of points (module notes, 1).
+
+        Points at or behind the camera (``z_c <= 0``) get ``u = v = nan``.
+        """
+        c = self.to_camera(xyz)
+        z = c[:, 2]
+        ok = z > 0
+        zs = np.where(ok, z, 1.0)
+        x, y = c[:, 0] / zs, c[:, 1] / zs
+        r2 = x * x + y * y
+        rad = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
+        xd = x * rad + 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x)
+        yd = y * rad + self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y
+        u = np.where(ok, self.fx * xd + self.cx, np.nan)
+        v = np.where(ok, self.fy * yd + self.cy, np.nan)
+        return u, v, z
+
+
+@dataclass(frozen=True)
+class ColourParams(Params):
+    """Parameters of the colour mapping (module notes; each field's declaration gives its
+    unit, range and source)."""
+
+    SECTION: ClassVar[str] = "colour_mapping"
+    zbuffer_cell: int = param(
+        4, integer(1, 256), unit="pixels", source="beyond the thesis (z-buffer of points)",
+        doc="Side of the z-buffer's cells; larger than the points' spacing in the photo, so "
+        "a nearer surface covers what lies behind it.",
+    )  # fmt: skip
+    depth_tolerance: float = param(
+        0.05, number(0.0, 100.0), unit="metres", source="beyond the thesis",
+        doc="A point is visible when its depth is within this (plus depth_tolerance_rel x "
+        "depth) of its z-buffer cell's nearest.",
+    )  # fmt: skip
+    depth_tolerance_rel: float = param(
+        0.02, number(0.0, 1.0), unit="fraction of the depth", source="beyond the thesis",
+        doc="The depth-proportional part of the visibility tolerance (oblique surfaces).",
+    )  # fmt: skip
+    edge_gap: float = param(
+        0.5, number(0.0, 1e6, lo_open=True), unit="metres", source="beyond the thesis",
+        doc="A point is not coloured from a photo where a surface nearer by more than this "
+        "(plus depth_tolerance_rel x depth) lies in a neighbouring z-buffer cell: its "
+        "bilinear samples could take that surface's colour at the occluding edge.",
+    )  # fmt: skip
+    min_depth: float = param(
+        0.1, number(0.0, 1e6), unit="metres", source="beyond the thesis",
+        doc="Points nearer to the camera than this are not coloured from it.",
+    )  # fmt: skip
+    chunk_points: int = param(
+        1_000_000, integer(1_000, 100_000_000), unit="points",
+        source="beyond the thesis (memory bound only)",
+        doc="Points projected at once; the result does not depend on it.",
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ColourResult:
+    """Colours mapped onto the points.
+
+    Attributes
+    ----------
+    rgb : (n, C) float32
+        The sampled colour (the photos' unit, e.g. 0..255); 0 where not seen.
+    seen : (n,) bool
+        Some photo saw the point (visible, inside the image, in front).
+    photo : (n,) int32
+        The photo the colour came from, -1 where not seen.
+    """
+
+    rgb: np.ndarray
+    seen: np.ndarray
+    photo: np.ndarray
+
+    @property
+    def unseen(self) -> int:
+        """How many points no photo saw."""
+        return int((~self.seen).sum())
+
+
+def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``img`` (H, W, C) at pixel coordinates inside the image."""
+    h, w = img.shape[:2]
+    j0 = np.clip(np.floor(u).astype(np.int64), 0, max(w - 2, 0))
+    i0 = np.clip(np.floor(v).astype(np.int64), 0, max(h - 2, 0))
+    j1, i1 = np.minimum(j0 + 1, w - 1), np.minimum(i0 + 1, h - 1)
+    a, b = (u - j0)[:, None], (v - i0)[:, None]
+    f = img.astype(np.float32, copy=False)
+    top = f[i0, j0] * (1 - a) + f[i0, j1] * a
+    bot = f[i1, j0] * (1 - a) + f[i1, j1] * a
+    return (top * (1 - b) + bot * b).astype(np.float32)
+
+
+def map_colours(
+    xyz: np.ndarray,
+    photos: Sequence[np.ndarray],
+    cameras: Sequence[Camera],
+    *,
+    normals: np.ndarray | None = None,
+    params: ColourParams | None = None,
+) -> ColourResult:
+    """Colour each point from the photos that see it (module notes).
+
+    Parameters
+    ----------
+    xyz : (n, 3) array of float
+        The points, in the frame of the cameras' extrinsics (metres).
+    photos : sequence of (H, W) or (H, W, C) arrays
+        The (occlusion-free) photos; photo m has camera ``cameras[m]``, whose
+        ``width`` and ``height`` must match its shape. All have the same C.
+    cameras : sequence of :class:`Camera`
+        One per photo.
+    normals : (n, 3) array of float, optional
+        Unit normals of the points; with them the most frontal (and nearest) view
+        wins, without them the nearest.
+    params : ColourParams, optional
+        The z-buffer cell, the depth tolerance, the nearest depth, the chunk.
+
+    Returns
+    -------
+    ColourResult
+        The colours, the mask of the points seen and the photo of each.
+
+    Raises
+    ------
+    ShapeError
+        An array has the wrong shape, a photo's size is not its camera's, or the
+        photos and cameras differ in number.
+    """
+    p = params if params is not None else ColourParams()
+    a = np.asarray(xyz)
+    if a.ndim != 2 or a.shape[1] != 3 or not np.issubdtype(a.dtype, np.number):
+        raise ShapeError(f"xyz must have shape (n, 3) of numbers, got {a.shape} {a.dtype}")
+    if not np.isfinite(a).all():
+        raise ShapeError("xyz must hold finite values")
+    if len(photos) != len(cameras):
+        raise ShapeError(
+            f"got {len(photos)} photos and {len(cameras)} cameras; give one camera per photo"
+        )
+    ims = []
+    for m, (im, cam) in enumerate(zip(photos, cameras, strict=True)):
+        im = np.asarray(im)
+        if im.ndim == 2:
+            im = im[:, :, None]
+        if im.ndim != 3 or im.shape[:2] != (cam.height, cam.width):
+            raise ShapeError(
+                f"photo {m} has shape {im.shape}; its camera says (height, width) = "
+                f"({cam.height}, {cam.width})"
+            )
+        if not isinstance(cam, Camera):
+            raise ShapeError(f"cameras[{m}] must be a Camera, got {type(cam).__name__}")
+        ims.append(im)
+    n = len(a)
+    ch = ims[0].shape[2] if ims else 3
+    if any(im.shape[2] != ch for im in ims):
+        raise ShapeError(f"the photos differ in channels: {[im.shape[2] for im in ims]}")
+    nrm = None
+    if normals is not None:
+        nrm = np.asarray(normals, dtype=np.float64)
+        if nrm.shape != (n, 3):
+            raise ShapeError(f"normals must have shape ({n}, 3), got {nrm.shape}")
+    rgb = np.zeros((n, ch), dtype=np.float32)
+    best = np.full(n, -np.inf)
+    photo = np.full(n, -1, dtype=np.int32)
+    c = p.zbuffer_cell
+    for m, (im, cam) in enumerate(zip(ims, cameras, strict=True)):
+        gh, gw = -(-cam.height // c), -(-cam.width // c)
+        zbuf = np.full(gh * gw, np.inf)
+        chunks = range(0, n, p.chunk_points)
+
+        def inside(
+            k: int, cam: Camera = cam, gw: int = gw
+        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            sl = slice(k, min(n, k + p.chunk_points))
+            u, v, z = cam.project(a[sl])
+            with np.errstate(invalid="ignore"):
+                ok = (z > p.min_depth) & (u >= 0) & (u <= cam.width - 1)
+                ok &= (v >= 0) & (v <= cam.height - 1)
+            cell = np.zeros(len(z), dtype=np.int64)
+            cell[ok] = (v[ok] // c).astype(np.int64) * gw + (u[ok] // c).astype(np.int64)
+            return u, v, z, ok & np.isfinite(u), cell
+
+        for k in chunks:  # pass 1: the z-buffer
+            _, _, z, ok, cell = inside(k)
+            np.minimum.at(zbuf, cell[ok], z[ok])
+        near = ndimage.minimum_filter(zbuf.reshape(gh, gw), size=3, mode="nearest").ravel()
+        for k in chunks:  # pass 2: visibility, the score, the samples
+            u, v, z, ok, cell = inside(k)
+            sl = slice(k, min(n, k + p.chunk_points))
+            ok &= z <= zbuf[cell] + p.depth_tolerance + p.depth_tolerance_rel * z
+            ok &= z <= near[cell] + p.edge_gap + p.depth_tolerance_rel * z
+            idx = np.flatnonzero(ok)
+            if not idx.size:
+                continue
+            score = 1.0 / z[idx]
+            if nrm is not None:
+                ray = a[sl][idx] - cam.centre
+                ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+                score = score * np.abs(np.einsum("ij,ij->i", ray, nrm[sl][idx]))
+            g = idx + k
+            win = score > best[g]
+            g, idx = g[win], idx[win]
+            best[g] = score[win]
+            photo[g] = m
+            rgb[g] = _bilinear(im, u[idx], v[idx])
+    return ColourResult(rgb=rgb, seen=photo >= 0, photo=photo)
