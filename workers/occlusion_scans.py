@@ -14,8 +14,10 @@ data by :func:`estimate_angular_step` (the median spacing of angular nearest
 neighbours along each axis, in a band of rows around the median elevation); the
 grid's phase (where the ray centres lie modulo a step) is the circular mean of
 the points' angles modulo the step, so rays fall in the middle of their cells.
-When ``2 pi / d_az`` is within 5 % of a step of an integer the azimuth is cyclic
-(a full turn) and ``d_az`` is snapped to ``2 pi / round(2 pi / d_az)``.
+When ``2 pi / d_az`` is within 5 % of a step of an integer, ``d_az`` is snapped
+to ``2 pi / round(2 pi / d_az)``; the columns a station covers run from its widest
+azimuth gap (none: a full, cyclic turn), and directions outside its rows and
+columns are not judged by it.
 
 **Range image and tolerance.** Each scan b gives a range image ``R_b`` on its
 station's grid: the nearest return of each cell, ``+inf`` for a cell without a
@@ -44,6 +46,14 @@ moving object. This is the free-space carving of the TLS "people removers"
 A static object seen from one station only stays: the other stations' rays stop
 on it or never reach it (a direction outside a station's grid of elevations is
 not judged by that station).
+
+**Guards.** A point seen through is still kept when a return of the other scan
+within the window lies within ``tol(r) + proximity * r * step`` of it in 3-D: it
+lies on a surface that scan saw (an oblique surface near its edge, a crown whose
+returns scatter in depth). For other stations the window and radius are
+``other_window`` and ``other_proximity``, and a station judges a point only where
+its ray spacing there is at most ``other_resolution`` times that of the point's
+own station: a post thinner than a coarse grid's spacing falls between its rays.
 
 A point is moving when some other scan sees through it. Scans of different
 stations are taken at different times, so comparing scans of different stations
