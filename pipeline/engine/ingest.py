@@ -28,7 +28,7 @@ import time
 import zlib
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -429,6 +429,54 @@ def auto_block(grid: Grid, n_points: int, block_points: int, halo: float) -> int
     return int(min(-(-longest // per_row), 1024))
 
 
+PLAN_TASKS = 4  # blocks are balanced for up to this many tasks at once
+BLOCK_OVERHEAD_POINTS = 10_000  # a block task's fixed cost, in points of work
+
+
+def balanced_block(grid: Grid, counts: np.ndarray, halo: float) -> int:
+    """The block side (divisions) near ``grid.bx`` whose blocks finish soonest.
+
+    A scan whose points crowd near its stations (a tripod scan holds tens of
+    thousands of points per division there) can put most of its points in one
+    block of the mean-density side, which then runs alone while the other workers
+    idle. From the division counts (``counts``, by ordinal of ``grid``), every side
+    from 0.6x to 1x the current one (never larger: ``block_points`` bounds a task's
+    memory; at least four halos wide, evened out over the grid) is scored by the makespan of :data:`PLAN_TASKS` parallel tasks:
+    ``max(largest block, all points / PLAN_TASKS) x (1 + 4 halo / side)`` plus
+    :data:`BLOCK_OVERHEAD_POINTS` per block / PLAN_TASKS; the best side wins (ties:
+    the larger). It depends only on the points and the config, never on the
+    machine, so the same job gives the same blocks everywhere.
+    """
+    b0 = int(grid.bx)
+    longest = max(grid.nx, grid.ny)
+    side_of = max(grid.dx, grid.dy)
+    bmin = max(1, int(np.ceil(4.0 * halo / side_of)))
+    ix, iy = grid.ordinal_cells()
+    cell = np.zeros((grid.ny, grid.nx), dtype=np.float64)
+    cell[iy, ix] = counts
+    total = float(cell.sum())
+    if total == 0 or longest <= 1:
+        return b0
+    lo, hi = max(bmin, int(0.6 * b0)), b0  # never larger: block_points bounds a task's memory
+    cands = {b0}
+    for b in range(lo, hi + 1, max(1, (hi - lo) // 64)):
+        per_row = -(-longest // b)
+        cands.add(int(-(-longest // per_row)))
+
+    def score(b: int) -> float:
+        sums = np.add.reduceat(np.add.reduceat(cell, np.arange(0, grid.ny, b), axis=0),
+                               np.arange(0, grid.nx, b), axis=1)  # fmt: skip
+        f = 1.0 + 4.0 * halo / max(b * side_of, 1e-12)
+        busy = max(float(sums.max()), total / PLAN_TASKS) * f
+        return busy + np.count_nonzero(sums) * BLOCK_OVERHEAD_POINTS / PLAN_TASKS
+
+    scores = {b: score(b) for b in sorted(cands) if b >= bmin or b == b0}
+    best = min(scores.values())
+    if scores.get(b0, np.inf) <= best * 1.02:  # keep the planned side unless clearly worse
+        return b0
+    return max(b for b, v in scores.items() if v == best)
+
+
 def ingest(
     paths: Sequence[str | os.PathLike[str]],
     store_path: str | os.PathLike[str],
@@ -495,6 +543,14 @@ def ingest(
                 grid = _grid_for(config, amins, amaxs, n_hdr)  # the headers' bounds were wrong
                 ordinal = grid.division_ordinal(loaded["xyz"][:, 0], loaded["xyz"][:, 1])
             counts = np.bincount(ordinal, minlength=grid.n_divisions)
+            if not config.grid.block:  # auto: the side that balances the blocks' points
+                b = balanced_block(grid, counts, config.grid.halo)
+                if b != grid.bx:
+                    ix, iy = grid.ordinal_cells()
+                    new = replace(grid, bx=b, by=b)
+                    ordinal = new.ordinal(ix, iy)[ordinal]
+                    counts = np.bincount(ordinal, minlength=new.n_divisions)
+                    grid = new
         else:
             # one read of the inputs into division-range buckets on disk
             budget_rows = max(4096, config.ingest.memory_mb * 2**20 // (row_bytes + 44))

@@ -298,3 +298,62 @@ def test_a_coordinate_beyond_the_output_frame_fails_at_ingest(tmp_path, kind):
     with pytest.raises(InputError, match=match):
         ingest(inputs, tmp_path / "tiles.zarr", _cfg())
     assert not (tmp_path / "tiles.zarr").exists()  # before the store is made
+
+
+# ------------------------------------------------------------ block planning (issue 20)
+def _block_max(grid, counts, b):
+    from dataclasses import replace
+
+    g = replace(grid, bx=b, by=b)
+    ix, iy = grid.ordinal_cells()
+    cell = np.zeros((grid.ny, grid.nx))
+    cell[iy, ix] = counts
+    sums = np.add.reduceat(
+        np.add.reduceat(cell, np.arange(0, g.ny, b), 0), np.arange(0, g.nx, b), 1
+    )
+    return sums.max(), np.count_nonzero(sums)
+
+
+def test_auto_block_splits_a_small_job_and_evens_the_side():
+    from pipeline.engine.ingest import auto_block
+    from pipeline.engine.tiling import make_grid
+
+    g = make_grid((0.0, 0.0, 400.0, 400.0), divisions=400, block=1)
+    # 110 k points: about 4 blocks (of >= 25 k points), the side evened out (200, not 327 + 73)
+    assert auto_block(g, 110_000, 150_000, 2.0) == 200
+    # a large job keeps block_points per block: sqrt(150 k / density) = 122 m -> 4 per row
+    assert auto_block(g, 1_600_000, 150_000, 2.0) == 100
+    # never below four halos
+    assert auto_block(g, 10**9, 150_000, 2.0) == 8
+
+
+def test_balanced_block_breaks_up_a_station_hotspot():
+    from pipeline.engine.ingest import balanced_block
+    from pipeline.engine.tiling import make_grid
+
+    rng = np.random.default_rng(0)
+    g = make_grid((0.0, 0.0, 120.0, 120.0), divisions=400, block=80)
+    # a tripod scan: most points within a few metres of a station 3 m inside block 0
+    r = rng.exponential(4.0, 200_000) + 0.3
+    a = rng.uniform(0, 2 * np.pi, r.size)
+    x = np.clip(21 + r * np.cos(a), 0, 119.9)
+    y = np.clip(21 + r * np.sin(a), 0, 119.9)
+    x = np.r_[x, rng.uniform(0, 120, 50_000)]
+    y = np.r_[y, rng.uniform(0, 120, 50_000)]
+    counts = np.bincount(g.division_ordinal(x, y), minlength=g.n_divisions)
+    b = balanced_block(g, counts, 2.0)
+    assert b >= int(np.ceil(4 * 2.0 / g.dx))  # at least four halos wide
+    m0, _ = _block_max(g, counts, 80)
+    m1, _ = _block_max(g, counts, b)
+    assert m1 < 0.75 * m0, (b, m0, m1)
+    assert balanced_block(g, counts, 2.0) == b  # the points decide, nothing else
+
+
+def test_balanced_block_keeps_the_side_of_uniform_points():
+    from pipeline.engine.ingest import balanced_block
+    from pipeline.engine.tiling import make_grid
+
+    g = make_grid((0.0, 0.0, 100.0, 100.0), divisions=100, block=25)
+    counts = np.full(g.n_divisions, 100)
+    assert balanced_block(g, counts, 2.0) == 25
+    assert balanced_block(g, np.zeros(g.n_divisions, np.int64), 2.0) == 25
