@@ -16,6 +16,7 @@ import platform
 import resource
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -258,48 +259,19 @@ def _run_locked(
     tables = merge_tables(store, stages, blocks)
     timings["merge"] = time.perf_counter() - t
 
-    # the global planes: one Dask task over every block's patches (thesis ch. 6)
+    # the global planes: one Dask task over every block's patches (thesis ch. 6); the
+    # driver writes the outputs that do not need them (rasters, patches) meanwhile
     planes_info: dict[str, Any] | None = None
     old_planes = store.path / "planes"
     if old_planes.exists():  # planes of an earlier run must not look current
         shutil.rmtree(old_planes)
+    planes_fut = None
     if config.planes.enabled and "ransac" in gres.stages:
         checkpoint("planes")
-        t = time.perf_counter()
-        fut = c.submit(
+        t_planes = time.perf_counter()
+        planes_fut = c.submit(
             planes_task, str(store.path), config.planes.to_dict(), config.seed, pure=False
         )
-        planes_info = fut.result()
-        timings["planes"] = time.perf_counter() - t
-        say(
-            f"planes: {planes_info['patches']} patches -> {planes_info['planes']} planes "
-            f"({planes_info['clusters']} clusters, {config.planes.method}, "
-            f"{timings['planes']:.2f} s)"
-        )
-
-    close_cluster()
-    checkpoint("outputs")
-    t = time.perf_counter()
-    name = "points.laz" if config.output.laz else "points.las"
-    plane_lut = None
-    if planes_info is not None:
-        pl = read_planes(store)
-        if pl is not None:
-            plane_lut = (pl["patch_id"], pl["patch_plane"])
-    written = write_points(
-        out / name,
-        store,
-        sources,
-        stages,
-        blocks,
-        window=config.output.write_chunk,
-        laz=config.output.laz,
-        plane_of_patch=plane_lut,
-    )
-    timings["write_points"] = time.perf_counter() - t
-    points_in = int(sum(store.attrs["source_counts"]))
-    if written != points_in:
-        raise JobError(f"wrote {written} points but read {points_in}; the output is incomplete")
 
     o = config.output
     if o.raster_cell > 0 and ("mcrf" in gres.stages or "label" in store.fields):
@@ -324,6 +296,45 @@ def _run_locked(
             patch_outputs = write_patches(patches, out)
             report["patches"] = patches_summary(patches, None)
         timings["patches"] = time.perf_counter() - t
+
+    if planes_fut is not None:
+        planes_info = planes_fut.result()
+        timings["planes"] = time.perf_counter() - t_planes
+        say(
+            f"planes: {planes_info['patches']} patches -> {planes_info['planes']} planes "
+            f"({planes_info['clusters']} clusters, {config.planes.method}, "
+            f"{timings['planes']:.2f} s, the rasters and patches written meanwhile)"
+        )
+
+    # the Dask work is over: the workers shut down while the driver writes the points
+    closer = threading.Thread(target=close_cluster, name="urbanmodel-close-cluster")
+    closer.start()
+    try:
+        checkpoint("outputs")
+        t = time.perf_counter()
+        name = "points.laz" if config.output.laz else "points.las"
+        plane_lut = None
+        if planes_info is not None:
+            pl = read_planes(store)
+            if pl is not None:
+                plane_lut = (pl["patch_id"], pl["patch_plane"])
+        written = write_points(
+            out / name,
+            store,
+            sources,
+            stages,
+            blocks,
+            window=config.output.write_chunk,
+            laz=config.output.laz,
+            plane_of_patch=plane_lut,
+        )
+        timings["write_points"] = time.perf_counter() - t
+    finally:
+        closer.join()
+    points_in = int(sum(store.attrs["source_counts"]))
+    if written != points_in:
+        raise JobError(f"wrote {written} points but read {points_in}; the output is incomplete")
+
     if planes_info is not None:
         t = time.perf_counter()
         pl = read_planes(store)
