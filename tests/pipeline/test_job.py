@@ -161,6 +161,22 @@ def test_same_config_and_seed_is_byte_identical(tmp_path, dask_client, rng):
     assert reps[0]["stages"]["ingest"]["points_out"] == reps[1]["stages"]["ingest"]["points_out"]
 
 
+def test_in_process_and_worker_process_jobs_write_the_same_points(tmp_path, rng):
+    """Issue 20: a small job's in-process workers change where the tasks run, not what
+    they give: the same config and seed write the same points.laz either way."""
+    xyz = np.round(rng.uniform(0, 30, (8000, 3)), 3)
+    src = write_las(tmp_path / "scan.las", xyz, rgb=rng.integers(0, 65535, (8000, 3)))
+    said: dict[str, list[str]] = {"threads": [], "processes": []}
+    for name, bound in (("threads", 500_000), ("processes", 0)):
+        cfg = _cfg(**{"graph.in_process_points": bound, "graph.workers": 2})
+        run_job([src], tmp_path / name, cfg, log=said[name].append)
+    assert any(m.startswith("cluster: in-process") for m in said["threads"])
+    assert any(m.startswith("cluster: local, 2 worker process") for m in said["processes"])
+    assert (tmp_path / "threads" / "points.laz").read_bytes() == (
+        tmp_path / "processes" / "points.laz"
+    ).read_bytes()
+
+
 def test_recording_holds_points_and_grid(tmp_path, dask_client, rng):
     xyz = np.round(rng.uniform(0, 30, (5000, 3)) + [500_000, 4_000_000, 10], 3)
     src = write_las(

@@ -424,3 +424,31 @@ def test_make_certs_refuses_to_overwrite_and_signs_with_one_ca(certs):
         assert ok.returncode == 0, ok.stderr
         assert (certs / f"{role}-key.pem").stat().st_mode & 0o077 == 0  # owner only
     assert not list(certs.glob("ca-key*"))  # the CA key does not stay beside them
+
+
+# -- issue 20: small local jobs run their workers as threads of the job's process ------------
+
+
+def test_a_small_local_job_gets_in_process_workers():
+    cfg = load_config(None, {"graph.workers": 2})
+    children = {p.pid for p in psutil.Process().children(recursive=True)}
+    said: list[str] = []
+    with dask_client(cfg, log=said.append, n_points=10_000) as c:
+        assert c.submit(os.getpid).result() == os.getpid()  # the task ran in this process
+        info = c.scheduler_info(n_workers=-1)["workers"]
+        assert sum(w["nthreads"] for w in info.values()) == 2
+        assert {p.pid for p in psutil.Process().children(recursive=True)} <= children
+    assert said and said[0].startswith("cluster: in-process, 2 thread(s) (10000 points <= ")
+
+
+@pytest.mark.parametrize(
+    ("over", "n_points"),
+    [({}, 500_001), ({}, None), ({"graph.in_process_points": 0}, 1)],
+    ids=["above the bound", "count unknown", "bound 0"],
+)
+def test_other_local_jobs_get_worker_processes(over, n_points):
+    cfg = load_config(None, {"graph.workers": 1, **over})
+    said: list[str] = []
+    with dask_client(cfg, log=said.append, n_points=n_points) as c:
+        assert c.submit(os.getpid).result() != os.getpid()
+    assert said[0].startswith("cluster: local, 1 worker process(es)")
