@@ -60,7 +60,7 @@ from _common import code_version  # noqa: E402 (benchmarks/ is the script's fold
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-DATA = ROOT.parent / "shared" / "data"
+DATA = ROOT.parent / "shared" / "data"  # beside the repo (``--data`` for a worktree elsewhere)
 GOAL_FLOOR_RATIO = 10.0
 GOAL_DENSITY = 1.2
 GOAL_SMALL = 3.0
@@ -146,15 +146,15 @@ def scenes(args: argparse.Namespace, work: Path) -> list[tuple[str, list[Path]]]
             d = work / f"dense_{args.dense_points}_{args.dense_stations}"
             out.append(("dense", _simulate("dense", args.dense_points, args.dense_stations, d)))
         elif s == "oakland":
-            files = sorted((DATA / "oakland3d").glob("oakland_part*.xyz_label_conf"))
+            files = sorted((args.data / "oakland3d").glob("oakland_part*.xyz_label_conf"))
             if not files:
-                print(f"  oakland: skipped ({DATA / 'oakland3d'} absent)")
+                print(f"  oakland: skipped ({args.data / 'oakland3d'} absent)")
                 continue
             out.append(("oakland", files))
         elif s == "aerial":
-            files = sorted((DATA / "aerial_lidar_samples").glob("*.la[sz]"))
+            files = sorted((args.data / "aerial_lidar_samples").glob("*.la[sz]"))
             if not files:
-                print(f"  aerial: skipped ({DATA / 'aerial_lidar_samples'} absent)")
+                print(f"  aerial: skipped ({args.data / 'aerial_lidar_samples'} absent)")
             out.extend((f"aerial:{f.stem}", [f]) for f in files)
         else:
             raise SystemExit(f"--scenes: unknown scene {s!r}; valid: demo dense oakland aerial")
@@ -314,6 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--keep", action="store_true", help="keep the jobs' outputs")
+    ap.add_argument("--data", type=Path, default=DATA, help="the shared data folder")
     args = ap.parse_args(argv)
     work = args.workdir or Path(tempfile.mkdtemp(prefix="e2e_"))
     work.mkdir(parents=True, exist_ok=True)
