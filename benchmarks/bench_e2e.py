@@ -20,6 +20,9 @@ the same run, one after the other:
    wall time, and the blocks' task seconds over the block graph's wall time give
    the utilisation of the 2 workers during the graph;
 3. **a tiny job** (2,000 points of the same scene) for the fixed start-up cost;
+   with ``--baseline CHECKOUT`` the same two jobs also run with that checkout's code
+   (e.g. a ``git worktree`` of an earlier commit), just before ours, so that the
+   speed-up is measured in the same run (these machines' speed moves by 2x);
 4. with ``--peers``, the peers on the same points (bench extra): a k-NN graph
    build (``cKDTree(k=16, workers=2)``, the super-voxel benchmark's baseline),
    pgeof's k-NN + eigen-features (k = 16), and a point-wise gradient-boosting
@@ -98,11 +101,16 @@ print(len(xyz))
 """
 
 
-def _timed_process(cmd: list[str], env: dict[str, str] | None = None) -> dict[str, Any]:
-    """Run ``cmd``; wall seconds and CPU seconds (the process and its waited-for children)."""
+def _timed_process(
+    cmd: list[str], env: dict[str, str] | None = None, cwd: Path = ROOT
+) -> dict[str, Any]:
+    """Run ``cmd`` in ``cwd``; wall and CPU seconds (the process and its waited-for children).
+
+    ``python -m`` puts ``cwd`` first on the module path: a job of another checkout runs
+    in that checkout."""
     with tempfile.TemporaryFile() as fo, tempfile.TemporaryFile() as fe:
         t = time.perf_counter()
-        p = subprocess.Popen(cmd, stdout=fo, stderr=fe, env=env, cwd=str(ROOT))
+        p = subprocess.Popen(cmd, stdout=fo, stderr=fe, env=env, cwd=str(cwd))
         _, status, ru = os.wait4(p.pid, 0)
         wall = time.perf_counter() - t
         p.returncode = rc = os.waitstatus_to_exitcode(status)
@@ -114,9 +122,9 @@ def _timed_process(cmd: list[str], env: dict[str, str] | None = None) -> dict[st
     return {"wall": wall, "cpu": ru.ru_utime + ru.ru_stime, "stdout": out, "stderr": err}
 
 
-def _env() -> dict[str, str]:
+def _env(root: Path = ROOT) -> dict[str, str]:
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
     return env
 
 
@@ -222,26 +230,23 @@ def peers(inputs: list[Path], report_out: Path) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------- measure
-def run_scene(name: str, inputs: list[Path], work: Path, args: argparse.Namespace) -> dict:
-    n_in = 0
-    floors = []
-    for _ in range(2):
-        f = work / f"floor_{name.replace(':', '_')}.laz"
-        r = _timed_process([PY, "-c", FLOOR_CODE, str(f), *map(str, inputs)], env=_env())
-        floors.append(r["wall"])
-        n_in = int(r["stdout"].split()[-1])
-        f.unlink(missing_ok=True)
-    floor = min(floors)
-    out = work / f"out_{name.replace(':', '_')}"
+def _job(
+    inputs: list[Path], work: Path, name: str, root: Path, tiny: list[Path]
+) -> dict[str, Any]:
+    """One job (and the 2 k-point job) with the code of checkout ``root``."""
+    tag = f"{name.replace(':', '_')}_{abs(hash(str(root))) % 10**6}"
+    out = work / f"out_{tag}"
     shutil.rmtree(out, ignore_errors=True)
     um = [PY, "-m", "pipeline.cli", "run"]
-    r = _timed_process([*um, *map(str, inputs), "--out", str(out), "--no-progress"], env=_env())
+    env = _env(root)
+    r = _timed_process(
+        [*um, *map(str, inputs), "--out", str(out), "--no-progress"], env=env, cwd=root
+    )
     rep = json.loads((out / "report.json").read_text())
-    tiny_out = work / f"tiny_out_{name.replace(':', '_')}"
+    tiny_out = work / f"tiny_out_{tag}"
     shutil.rmtree(tiny_out, ignore_errors=True)
-    tiny = _tiny(inputs, work)
     rt = _timed_process(
-        [*um, *map(str, tiny), "--out", str(tiny_out), "--no-progress"], env=_env()
+        [*um, *map(str, tiny), "--out", str(tiny_out), "--no-progress"], env=env, cwd=root
     )
     shutil.rmtree(tiny_out, ignore_errors=True)
     tm = rep.get("timings", {})
@@ -252,12 +257,9 @@ def run_scene(name: str, inputs: list[Path], work: Path, args: argparse.Namespac
     }
     block_s = sum(v.get("seconds", 0.0) for v in rep.get("block_stats", {}).values())
     graph = float(tm.get("graph", 0.0))
-    res: dict[str, Any] = {
-        "points": n_in,
-        "floor_s": round(floor, 3),
+    return {
+        "out": out,
         "wall_s": round(r["wall"], 3),
-        "ratio": round(r["wall"] / floor, 2),
-        "points_per_s": round(n_in / r["wall"], 1),
         "cpu_util": round(r["cpu"] / (r["wall"] * WORKERS), 3),
         "graph_util": round(block_s / max(graph * WORKERS, 1e-9), 3) if block_s else None,
         "timings": tm,
@@ -270,6 +272,43 @@ def run_scene(name: str, inputs: list[Path], work: Path, args: argparse.Namespac
             if k in rep.get("metrics", {})
         },
     }
+
+
+def run_scene(name: str, inputs: list[Path], work: Path, args: argparse.Namespace) -> dict:
+    n_in = 0
+    floors = []
+    for _ in range(2):
+        f = work / f"floor_{name.replace(':', '_')}.laz"
+        r = _timed_process([PY, "-c", FLOOR_CODE, str(f), *map(str, inputs)], env=_env())
+        floors.append(r["wall"])
+        n_in = int(r["stdout"].split()[-1])
+        f.unlink(missing_ok=True)
+    floor = min(floors)
+    tiny = _tiny(inputs, work)
+    base = None
+    if args.baseline is not None:  # the other checkout first, then ours, in the same run
+        base = _job(inputs, work, name, args.baseline, tiny)
+        if not args.keep:
+            shutil.rmtree(base.pop("out"), ignore_errors=True)
+        else:
+            base["out"] = str(base["out"])
+    ours = _job(inputs, work, name, ROOT, tiny)
+    out = ours.pop("out")
+    res: dict[str, Any] = {
+        "points": n_in,
+        "floor_s": round(floor, 3),
+        "ratio": round(ours["wall_s"] / floor, 2),
+        "points_per_s": round(n_in / ours["wall_s"], 1),
+        **ours,
+    }
+    stages = ours["stage_seconds"]
+    if base is not None:
+        res["baseline"] = {
+            **base,
+            "ratio": round(base["wall_s"] / floor, 2),
+            "points_per_s": round(n_in / base["wall_s"], 1),
+        }
+        res["speedup"] = round(base["wall_s"] / ours["wall_s"], 3)
     if args.peers:
         pr = peers(inputs, out)
         res["peers"] = {k: round(v, 3) for k, v in pr.items()}
@@ -315,6 +354,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--keep", action="store_true", help="keep the jobs' outputs")
     ap.add_argument("--data", type=Path, default=DATA, help="the shared data folder")
+    ap.add_argument(
+        "--baseline", type=Path, help="another checkout whose job runs beside ours, per scene"
+    )
     args = ap.parse_args(argv)
     work = args.workdir or Path(tempfile.mkdtemp(prefix="e2e_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -332,6 +374,9 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, r in results["scenes"].items():
         print(_fmt_row(name, r))
+        if "baseline" in r:
+            b = {"points": r["points"], "floor_s": r["floor_s"], **r["baseline"]}
+            print(_fmt_row(f"{name} (baseline)", b))
     sc = results["scenes"]
     for name, r in sc.items():
         v = "PASS" if r["ratio"] <= GOAL_FLOOR_RATIO else "FAIL"
@@ -345,16 +390,20 @@ def main(argv: list[str] | None = None) -> int:
         d = sc["demo"]["points_per_s"] / sc["dense"]["points_per_s"]
         v = "PASS" if d <= GOAL_DENSITY else "FAIL"
         print(f"{v}: per-point cost dense / demo = {d:.2f} (goal <= {GOAL_DENSITY:g})")
-    small = [r for k, r in sc.items() if r["points"] <= 200_000]
-    big = [r for k, r in sc.items() if r["points"] >= 800_000]
+    # a ~100 k point job against a ~1 M point one (the issue's goal)
+    small = [r for r in sc.values() if 50_000 <= r["points"] <= 200_000]
+    big = [r for r in sc.values() if 800_000 <= r["points"] <= 1_250_000]
     if small and big:
         cs = max(r["wall_s"] / r["points"] for r in small)
         cb = min(r["wall_s"] / r["points"] for r in big)
         v = "PASS" if cs / cb <= GOAL_SMALL else "FAIL"
         print(
-            f"{v}: per-point cost of the smallest job / the largest = {cs / cb:.1f} "
+            f"{v}: per-point cost of the ~100 k point job / the ~1 M point job = {cs / cb:.2f} "
             f"(goal <= {GOAL_SMALL:g})"
         )
+    for name, r in sc.items():
+        if "speedup" in r:
+            print(f"      {name}: baseline wall / ours = {r['speedup']:.2f}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=float))
     if args.workdir is None:
