@@ -77,7 +77,16 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub = ap.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the job on registered scans")
-    run.add_argument("inputs", nargs="+", type=Path, help="LAS/LAZ, ASCII or Oakland files")
+    run.add_argument(
+        "inputs", nargs="*", type=Path, help="LAS/LAZ, ASCII or Oakland files (or --manifest)"
+    )
+    run.add_argument(
+        "--manifest",
+        type=Path,
+        metavar="FILE",
+        help="job manifest (TOML): each scan's path, station and position; the scans' "
+        "occlusion removal needs it (README, 'Job manifest')",
+    )
     _add_job_options(run)
     demo = sub.add_parser(
         "demo", help="generate the embedded synthetic city block and run the job"
@@ -220,16 +229,28 @@ def _summary(report: dict[str, Any], out: Path) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from pipeline.job import run_job
+    from pipeline.manifest import load_manifest
 
+    if args.manifest is not None and args.inputs:
+        raise ConfigError(
+            f"give the scans either as inputs ({len(args.inputs)} given) or with --manifest "
+            f"{args.manifest}, not both"
+        )
+    if args.manifest is None and not args.inputs:
+        raise ConfigError("no inputs: give one or more scan files, or --manifest FILE")
     cfg = _config(args)
-    report = run_job(args.inputs, args.out, cfg, log=_say)
+    manifest = load_manifest(args.manifest) if args.manifest is not None else None
+    inputs = manifest.inputs if manifest is not None else args.inputs
+    report = run_job(inputs, args.out, cfg, log=_say, manifest=manifest)
     _summary(report, args.out)
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.job import run_job
+    from pipeline.manifest import load_manifest
     from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.sim.write import write_scans_manifest
 
     cfg = _config(args)
     scene = SceneConfig(
@@ -239,7 +260,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     _say(f"demo: simulating a city block of ~{args.points} points (seed {cfg.seed})")
     scan = simulate_city_block(scene)
     inputs = write_scans_las(scan, Path(args.out) / "input")
-    report = run_job(inputs, args.out, cfg, log=_say)
+    manifest = load_manifest(write_scans_manifest(scan, inputs, Path(args.out) / "input"))
+    report = run_job(inputs, args.out, cfg, log=_say, manifest=manifest)
     _summary(report, args.out)
     return 0
 

@@ -39,6 +39,7 @@ from workers.features import PointFeatureParams
 from workers.hansen_planes import HansenParams
 from workers.igmm import IgmmParams
 from workers.mcrf import MODELS, MCRFParams
+from workers.occlusion_scans import ScanOcclusionParams
 from workers.params import (
     Declaration,
     Params,
@@ -52,6 +53,7 @@ from workers.params import (
     param,
     text,
 )
+from workers.params import Valid as _Valid
 from workers.patch_support import SupportParams
 from workers.pcm import PcmParams
 from workers.ransac_planes import RansacParams
@@ -65,6 +67,7 @@ __all__ = [
     "IngestConfig",
     "JobConfig",
     "MCRFConfig",
+    "OcclusionConfig",
     "OutputConfig",
     "PlanesConfig",
     "RansacConfig",
@@ -301,6 +304,30 @@ class IngestConfig(Section):
             if not {"x", "y", "z"} <= set(cols):
                 raise self.invalid("ascii_columns", "is out of range; valid: it needs x, y and z")
             object.__setattr__(self, "ascii_columns", cols)
+
+
+@dataclass(frozen=True)
+class OcclusionConfig(Section):
+    """Moving objects in repeated scans (thesis 2.2), removed before the block chain.
+
+    The stage needs each scan's station (``urbanmodel run --manifest``); its
+    points are kept in ``points.laz`` (``moving`` = 1, withheld) and left out of
+    every block stage. The other keys are the worker's
+    (:class:`workers.occlusion_scans.ScanOcclusionParams`).
+    """
+
+    SECTION: ClassVar[str] = "occlusion"
+    enabled: Any = param(
+        "auto", _Valid("any"), source="ch. 2 (occlusion removal)",
+        doc='"auto": on when the job has a manifest with stations, else off (said once in '
+        'the log and report.json); true: on, and a job without stations is refused; '
+        "false: off. Valid: \"auto\", true or false.",
+    )  # fmt: skip
+    scans: ScanOcclusionParams = embed(ScanOcclusionParams)
+
+    def _check(self) -> None:
+        if not (self.enabled == "auto" or isinstance(self.enabled, bool)):
+            raise self.invalid("enabled", 'is out of range; valid: "auto", true or false')
 
 
 @dataclass(frozen=True)
@@ -612,6 +639,7 @@ class RecordingConfig(Section):
 _SECTIONS: dict[str, type[Params]] = {
     "grid": GridConfig,
     "ingest": IngestConfig,
+    "occlusion": OcclusionConfig,
     "graph": GraphConfig,
     "supervoxels": SupervoxelParams,
     "features": PointFeatureParams,
@@ -634,6 +662,7 @@ class JobConfig:
     seed: int = 0
     grid: GridConfig = field(default_factory=GridConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
+    occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     supervoxels: SupervoxelParams = field(default_factory=SupervoxelParams)
     features: PointFeatureParams = field(default_factory=PointFeatureParams)

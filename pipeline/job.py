@@ -35,12 +35,14 @@ from pipeline.engine.graph import (
     stage_params,
 )
 from pipeline.engine.ingest import ingest, open_sources, store_fields
+from pipeline.engine.occlusion import check_occlusion, run_occlusion
 from pipeline.engine.outdir import OUTPUT_NAMES, OutputLock, check_out_dir
 from pipeline.engine.stages import check_chain, dry_run
 from pipeline.engine.store import TileStore
 from pipeline.engine.tiling import make_grid
 from pipeline.errors import ConfigError, InputError, JobError
 from pipeline.io.atomic import write_bytes
+from pipeline.manifest import Manifest
 from pipeline.model.classifier import load_model
 from pipeline.model.classmaps import load_class_map
 from pipeline.outputs import (
@@ -107,8 +109,14 @@ def run_job(
     *,
     log: Callable[[str], None] | None = None,
     client: Any = None,
+    manifest: Manifest | None = None,
 ) -> dict[str, Any]:
     """Run the whole job and return its report (also written to ``report.json``).
+
+    ``manifest`` (:func:`pipeline.manifest.load_manifest`) gives each input's
+    station; its scans must be ``inputs``, in order. With it (and ``[occlusion]
+    enabled`` not false) the moving points of repeated scans are flagged before the
+    blocks (:mod:`pipeline.engine.occlusion`).
 
     Everything that can be checked is checked before any work and before any
     file in ``out_dir`` is touched (PDAL's stages check their inputs first):
@@ -120,6 +128,11 @@ def run_job(
     say = log or (lambda m: print(m, file=sys.stderr))
     t_job = time.perf_counter()
     out = Path(out_dir)
+    if manifest is not None and [Path(p) for p in inputs] != manifest.inputs:
+        raise ConfigError(
+            f"--manifest {manifest.path}: the job's inputs must be the manifest's scans, in order"
+        )
+    check_occlusion(config, manifest)
     sources = open_sources(inputs, config)  # every input checked before any work
     for w in input_warnings(sources):
         say(f"warning: {w}")
@@ -136,7 +149,9 @@ def run_job(
             else cluster.enter_context(dask_client(config, say, _known_points(sources)))
         )
         try:
-            return _run_locked(inputs, out, config, sources, c, cluster.close, say, t_job)
+            return _run_locked(
+                inputs, out, config, sources, c, cluster.close, say, t_job, manifest
+            )
         except OSError as exc:
             if exc.filename:  # the CLI names the path and the cause
                 raise
@@ -212,6 +227,7 @@ def _run_locked(
     close_cluster: Callable[[], None],
     say: Callable[[str], None],
     t_job: float,
+    manifest: Manifest | None = None,
 ) -> dict[str, Any]:
     """The job proper, with the output folder locked and the cluster connected.
 
@@ -232,12 +248,31 @@ def _run_locked(
         f"{store.grid.n_blocks} blocks ({timings['ingest']:.2f} s{', reused' if ing.reused else ''})"
     )
 
+    # the scans' occlusion removal (thesis 2.2): moving points flagged before the blocks
+    checkpoint("occlusion")
+    t = time.perf_counter()
+    occlusion = run_occlusion(store, config, manifest, c, log=say)
+    timings["occlusion"] = time.perf_counter() - t
+
     checkpoint("blocks")
     t = time.perf_counter()
     gres = run_graph(store, config, c, log=say)
     timings["graph"] = time.perf_counter() - t
 
     report = _report_base(config, sources, store, ing.reused, gres)
+    report["occlusion"] = occlusion
+    if occlusion.get("enabled"):
+        for rec, sc in zip(report["inputs"], occlusion["scans"], strict=True):
+            rec["station"] = sc["station"]
+            rec["moving"] = sc["moving"]
+        report["stages"]["occlusion"] = {
+            "points_in": store.n_points,
+            "points_out": store.n_points - occlusion["moving"],
+            "moving": occlusion["moving"],
+            "seconds_this_run": 0.0 if occlusion.get("reused") else occlusion["seconds"],
+        }
+    else:
+        report["stages"]["occlusion"] = {"skipped": occlusion["reason"]}
     if (ref := report["stages"].get("mcrf", {}).get("refine")) is not None:
         say(
             f"mcrf refine: {ref['points']} points ({100 * ref['share']:.1f} %) refined by the "

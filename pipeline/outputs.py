@@ -471,6 +471,11 @@ def write_points(
         order = np.argsort(keys, kind="stable")
         lut = (keys[order], np.asarray(plane_of_patch[1], dtype=np.int32)[order])
         dims.append(LazDim("plane", "int32", -1))
+    moving = bool((store.attrs.get("occlusion") or {}).get("complete")) and store.has_point_field(
+        "moving"
+    )
+    if moving:  # the scans' occlusion removal (pipeline.engine.occlusion)
+        dims.append(LazDim("moving", "uint8", 0))
     out = Path(path)
     tmp_dir = out.parent / (out.name + ".spill")
     if tmp_dir.exists():
@@ -501,6 +506,8 @@ def write_points(
                     rec[d.name] = arr
                 if lut is not None:
                     rec["plane"] = _lookup(lut, rec["patch"])
+                if moving:
+                    rec["moving"] = store.read_range("moving", a, e)
                 key = src * (1 << 40) + idx // window
                 order = np.argsort(key, kind="stable")
                 key, rec = key[order], rec[order]
@@ -541,6 +548,10 @@ def write_points(
                         set_dim(rec, d.name, res[d.name])
                     if not any(d.name == "classification" for d in dims):
                         set_dim(rec, "classification", UNCLASSIFIED)
+                    if moving:  # a moving point is withheld (the input's bit kept)
+                        rec["withheld"] = np.asarray(rec["withheld"]).astype(bool) | (
+                            res["moving"] == 1
+                        )
                     yield rec
                     n_src += len(ch)
                 if n_src != counts[si]:

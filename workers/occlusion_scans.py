@@ -88,6 +88,8 @@ __all__ = [
     "estimate_angular_step",
     "moving_points",
     "scan_grid",
+    "seen_through",
+    "station_range_images",
 ]
 
 #: a cyclic azimuth: 2 pi / d_az within this fraction of a step of an integer
@@ -578,37 +580,111 @@ def moving_points(
         for g, mine in scans_of.items()
         if mine
     }
-    for g, grid in grids.items():
-        mine = scans_of[g]
-        images = {s: _range_images(scan_xyz(s), grid, p) for s in mine}
-        for s_a in range(S):
-            same = stid[s_a] == g
-            if not (same or p.other_stations) or counts[s_a] == 0:
-                continue
-            others = [s for s in mine if s != s_a]
-            w, prox = (p.window, p.proximity) if same else (p.other_window, p.other_proximity)
-            if not others:
-                continue
-            for idx in _scan_chunks(order, starts, s_a, p.chunk_points):
-                cell, r, valid = grid.cells(a[idx])
-                if not same and p.other_resolution is not None:
-                    own = grids[int(stid[s_a])]
-                    r_own = np.linalg.norm(a[idx] - own.station, axis=1)
-                    valid &= r * max(grid.d_el, grid.d_az) <= (
-                        p.other_resolution * r_own * max(own.d_el, own.d_az)
-                    )
-                lim = r + np.float32(p.tolerance) + np.float32(p.tolerance_per_metre) * r
-                hit = np.zeros(len(r), dtype=bool)
-                for s in others:
-                    raw, eroded = images[s]
-                    cand = np.flatnonzero(valid & ~hit & (eroded[cell] > lim))
-                    if cand.size and prox > 0:
-                        pts = a[idx][cand] if isinstance(idx, slice) else a[idx[cand]]
-                        near = _near_a_return(pts, cell[cand], r[cand], raw, grid, p, w, prox)
-                        cand = cand[~near]
-                    hit[cand] = True
-                if isinstance(idx, slice):
-                    moving[idx] |= hit
-                else:
-                    moving[idx[hit]] = True
+    images = {
+        g: {s: station_range_images(scan_xyz(s), grid, params=p) for s in scans_of[g]}
+        for g, grid in grids.items()
+    }
+    for s_a in range(S):
+        if counts[s_a] == 0:
+            continue
+        for idx in _scan_chunks(order, starts, s_a, p.chunk_points):
+            pts = a[idx]
+            hit = seen_through(pts, s_a, stid, grids, images, params=p)
+            if isinstance(idx, slice):
+                moving[idx] |= hit
+            else:
+                moving[idx[hit]] = True
     return moving
+
+
+def station_range_images(
+    xyz: np.ndarray, grid: ScanGrid, *, params: ScanOcclusionParams | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The range image of one scan on its station's grid and its erosion.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array of float
+        The points of the scan (metres).
+    grid : ScanGrid
+        Its station's grid (:func:`scan_grid`).
+    params : ScanOcclusionParams, optional
+        ``window``, ``no_return`` and ``chunk_points`` are used.
+
+    Returns
+    -------
+    (raw, eroded) : two flat float32 arrays of ``grid.n_rows * grid.n_cols``
+        The nearest return of each cell (``+inf`` none, 0 with ``no_return =
+        "unknown"``) and its minimum over the ``window`` (module notes).
+    """
+    p = params if params is not None else ScanOcclusionParams()
+    return _range_images(_check_xyz(xyz), grid, p)
+
+
+def seen_through(
+    xyz: np.ndarray,
+    scan: int,
+    station_id_per_scan: np.ndarray,
+    grids: dict[int, ScanGrid],
+    images: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]],
+    *,
+    params: ScanOcclusionParams | None = None,
+) -> np.ndarray:
+    """Which points of one scan some other scan sees through (module notes).
+
+    The streaming form of :func:`moving_points`: the grids and range images of
+    every station are built once (:func:`scan_grid`, :func:`station_range_images`),
+    then any chunk of any scan's points is judged against them.
+
+    Parameters
+    ----------
+    xyz : (n, 3) array of float
+        Points of scan ``scan`` (metres; any subset, any order).
+    scan : int
+        Their scan, an index into ``station_id_per_scan``.
+    station_id_per_scan : (S,) array of int
+        The station of each scan.
+    grids : dict station id -> ScanGrid
+        The grid of every station that has one (a station missing here judges
+        nothing; a point whose own station is missing is judged by the scans of
+        other stations only when ``other_resolution`` is absent).
+    images : dict station id -> {scan: (raw, eroded)}
+        The range images of the non-empty scans of each station in ``grids``.
+    params : ScanOcclusionParams, optional
+
+    Returns
+    -------
+    (n,) bool
+        True where some other scan's rays passed the point.
+    """
+    p = params if params is not None else ScanOcclusionParams()
+    pts = _check_xyz(xyz)
+    stid = np.asarray(station_id_per_scan)
+    own_g = int(stid[scan])
+    hit = np.zeros(len(pts), dtype=bool)
+    for g, grid in grids.items():
+        same = own_g == g
+        if not (same or p.other_stations):
+            continue
+        others = [s for s in images.get(g, {}) if s != scan]
+        if not others:
+            continue
+        w, prox = (p.window, p.proximity) if same else (p.other_window, p.other_proximity)
+        cell, r, valid = grid.cells(pts)
+        if not same and p.other_resolution is not None:
+            own = grids.get(own_g)
+            if own is None:
+                continue
+            r_own = np.linalg.norm(pts - own.station, axis=1)
+            valid &= r * max(grid.d_el, grid.d_az) <= (
+                p.other_resolution * r_own * max(own.d_el, own.d_az)
+            )
+        lim = r + np.float32(p.tolerance) + np.float32(p.tolerance_per_metre) * r
+        for s in others:
+            raw, eroded = images[g][s]
+            cand = np.flatnonzero(valid & ~hit & (eroded[cell] > lim))
+            if cand.size and prox > 0:
+                near = _near_a_return(pts[cand], cell[cand], r[cand], raw, grid, p, w, prox)
+                cand = cand[~near]
+            hit[cand] = True
+    return hit

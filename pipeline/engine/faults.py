@@ -17,7 +17,7 @@ import signal
 __all__ = ["KILL_ENV", "PHASES", "checkpoint"]
 
 KILL_ENV = "URBANMODEL_KILL_AT"
-PHASES = ("ingest", "blocks", "planes", "outputs", "recording", "report")
+PHASES = ("ingest", "occlusion", "blocks", "planes", "outputs", "recording", "report")
 
 
 def checkpoint(phase: str) -> None:

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.classes import UNCLASSIFIED
 from pipeline.config import JobConfig
 from pipeline.engine.stages import (
     CONTEXT_NAMES,
@@ -169,6 +170,8 @@ def chain_fingerprint(
         "halo": config.grid.halo,
         "seed": config.seed,
         "params": params.fingerprint(names),
+        # the moving points left out of the blocks (pipeline.engine.occlusion)
+        "occlusion": (store.attrs.get("occlusion") or {}).get("fingerprint"),
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -362,13 +365,24 @@ def run_block(
         raise RuntimeError(f"injected failure in block {block} ({FAIL_ENV})")
     store = TileStore.open(store_path, mode="r+")
     fields = [f for f in store.fields if f in ("xyz", "rgb", "intensity", "label")]
+    occl = (store.attrs.get("occlusion") or {}).get("complete", False)
+    if occl:
+        fields.append("moving")
     data, n_core = read_block(store, block, halo=halo, fields=fields)
     data = {CONTEXT_NAMES.get(k, k): v for k, v in data.items()}
+    # the moving points (pipeline.engine.occlusion) take part in no stage, core or halo
+    static_core: np.ndarray | None = None
+    if occl:
+        keep = data.pop("moving") == 0
+        if not keep.all():
+            static_core = keep[:n_core]
+            data = {k: v[keep] for k, v in data.items()}
+    n_static = n_core if static_core is None else int(static_core.sum())
     stages, _ = check_chain(stage_names, store.fields)
     ctx = BlockContext(
         block=block,
         grid=store.grid,
-        n_core=n_core,
+        n_core=n_static,
         fields=data,
         rng=np.random.default_rng([seed, block]),
         params=params or StageParams(),
@@ -379,12 +393,17 @@ def run_block(
         ts = time.perf_counter()
         out.update(run_chain([st], ctx))
         stage_seconds[st.name] = round(time.perf_counter() - ts, 6)
+    if static_core is not None:
+        point_names = {k for st in stages for k in st.point_outputs}
+        for k in point_names & set(out):
+            out[k] = _expand(k, out[k], static_core)
+        ctx.stats["moving_points"] = int(n_core - n_static)
     seconds = time.perf_counter() - t0
     res = BlockResult(
         block=block,
         seconds=seconds,
         points=n_core,
-        halo_points=int(data["xyz"].shape[0] - n_core),
+        halo_points=int(data["xyz"].shape[0] - n_static),
         stage_seconds=stage_seconds,
         max_rss_kb=_peak_rss_kb(reset),
         start=start,
@@ -404,6 +423,19 @@ def run_block(
         },
     )
     return res
+
+
+def _expand(name: str, static: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """A per-point output of the static core points, for every core point: a moving
+    point gets the output's fill (-1 for ids and labels, NaN for real numbers, 0 for
+    unsigned, ``classification`` 1 = unclassified)."""
+    kind = static.dtype.kind
+    fill: Any = -1 if kind == "i" else (0 if kind in "ub" else np.nan)
+    if name == "classification":
+        fill = UNCLASSIFIED
+    out = np.full((keep.shape[0], *static.shape[1:]), fill, dtype=static.dtype)
+    out[keep] = static
+    return out
 
 
 # ------------------------------------------------------------------ driver

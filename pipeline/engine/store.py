@@ -59,6 +59,9 @@ POINT_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "label": ("int32", ()),
     "source": ("uint16", ()),
     "index": ("int64", ()),
+    # written after the ingest by the scans' occlusion removal (pipeline.engine.occlusion):
+    # 1 = a moving point, left out of every block stage
+    "moving": ("uint8", ()),
 }
 INNER_CHUNK = 65536
 FSYNC_THREADS = 8  # concurrent fsync calls of fsync_tree
@@ -290,6 +293,38 @@ class TileStore:
 
     def write_offsets(self, offsets: np.ndarray) -> None:
         self._arr("offsets")[:] = offsets
+
+    def has_point_field(self, name: str) -> bool:
+        """Whether ``points/<name>`` exists (``moving`` is added after the ingest)."""
+        return (self.path / "points" / name / "zarr.json").is_file()
+
+    def create_point_field(self, name: str) -> None:
+        """A new point array ``points/<name>`` of ``POINT_FIELDS[name]``, zero-filled,
+        sharded as the ingest's (one of that name is replaced); written by shards."""
+        dtype, tail = POINT_FIELDS[name]
+        shard = int(self.attrs["shard_points"])
+        inner = min(INNER_CHUNK, shard)
+        self._arrays.pop(f"points/{name}", None)
+        try:
+            g = zarr.open_group(str(self.path), mode="r+")
+            g.create_array(
+                f"points/{name}", shape=(self.n_points, *tail), dtype=dtype,
+                chunks=(inner, *tail), shards=(shard, *tail), compressors=_compressor(),
+                fill_value=0, overwrite=True,
+            )  # fmt: skip
+        except OSError as exc:
+            raise _write_error(self.path, f"points/{name}", exc) from exc
+
+    def remove_point_field(self, name: str) -> None:
+        """Delete ``points/<name>`` (nothing when it is absent)."""
+        self._arrays.pop(f"points/{name}", None)
+        root = self.path / "points" / name
+        if root.exists():
+            shutil.rmtree(root)
+
+    def set_attrs(self, attrs: Mapping[str, Any]) -> None:
+        """Add ``attrs`` to the store's attributes."""
+        self.group.attrs.update(dict(attrs))
 
     def points_array(self, name: str) -> zarr.Array:
         return self._arr(f"points/{name}")

@@ -6,6 +6,7 @@ What a job recording holds (entity paths):
                         (uniform random with the job seed, drawn block by block:
                         :func:`sample_store`), coloured from the scan (RGB) or,
                         without RGB, by height
+``world/moving``        the moving points of the scans' occlusion removal (magenta)
 ``world/truth``         the same points coloured by their ground-truth class, when
                         the inputs carry thesis class codes
 ``world/predicted``     the same points coloured by the classifier's class (mcrf)
@@ -218,6 +219,26 @@ def _log_planes(
     return out
 
 
+def _moving_points(store: TileStore, budget: int, rng: np.random.Generator) -> np.ndarray | None:
+    """The xyz of the moving points (``points/moving``), at most ``budget`` of them
+    (a uniform sample), read shard by shard; None without the occlusion stage."""
+    if not (store.attrs.get("occlusion") or {}).get("complete"):
+        return None
+    if not store.has_point_field("moving"):
+        return None
+    shard = int(store.attrs["shard_points"])
+    parts = []
+    for lo in range(0, store.n_points, shard):
+        hi = min(store.n_points, lo + shard)
+        m = store.read_range("moving", lo, hi) == 1
+        if m.any():
+            parts.append(store.read_range("xyz", lo, hi)[m])
+    xyz = np.concatenate(parts) if parts else np.zeros((0, 3))
+    if len(xyz) > budget:
+        xyz = xyz[np.sort(rng.choice(len(xyz), size=budget, replace=False))]
+    return xyz
+
+
 def write_job_recording(
     path: str | os.PathLike[str], store: TileStore, config: JobConfig, gres: GraphResult
 ) -> dict[str, Any]:
@@ -251,6 +272,10 @@ def write_job_recording(
         rgb = sample.get("rgb")
         colours = rgb if rgb is not None and len(rgb) == len(xyz) else height_colours(xyz[:, 2])
         logged["points"] = rec.log_points("world/points", xyz, rgb=colours)
+        mv = _moving_points(store, rc.point_budget, np.random.default_rng([config.seed, 8]))
+        if mv is not None:  # the scans' occlusion removal: its own entity, in red
+            col = np.tile(np.array([[230, 30, 200]], dtype=np.uint8), (len(mv), 1))
+            logged["moving"] = rec.log_points("world/moving", mv, rgb=col)
         if "label" in sample:
             idx = code_to_index(np.clip(sample["label"], 0, 255)).astype(np.int64)
             idx[(sample["label"] < 0) | (sample["label"] > 255)] = -1

@@ -19,7 +19,7 @@ from pipeline.sim.truth import SyntheticScan
 from workers.errors import ParameterError
 from workers.params import number
 
-__all__ = ["scan_las_header", "write_scans_las"]
+__all__ = ["scan_las_header", "write_scans_las", "write_scans_manifest"]
 
 _SCALE = number(0.0, 1.0, lo_open=True)  # metres
 
@@ -110,3 +110,31 @@ def write_scans_las(
         las.write(path)
         paths.append(path)
     return paths
+
+
+def write_scans_manifest(
+    scan: SyntheticScan, paths: list[pathlib.Path], directory: str | pathlib.Path
+) -> pathlib.Path:
+    """Write ``manifest.toml`` for the files of :func:`write_scans_las`: each scan's
+    file (relative to ``directory``), station id (its ``point_source_id``), station
+    position and time index (``pipeline.manifest``)."""
+    out = pathlib.Path(directory)
+    lines = ["# urbanmodel job manifest of a simulated city block (pipeline.manifest)", ""]
+    for k, p in enumerate(paths):
+        st = int(scan.scan_station[k])
+        pos = ", ".join(f"{float(v)!r}" for v in scan.station_positions[st])
+        rel = pathlib.Path(p).resolve().relative_to(out.resolve())
+        lines += [
+            "[[scan]]",
+            f'path = "{rel.as_posix()}"',
+            f"station = {st}",
+            f"position = [{pos}]",
+            f"time = {int(scan.scan_time[k])}",
+            "",
+        ]
+    path = out / "manifest.toml"
+    try:
+        path.write_text("\n".join(lines))
+    except OSError as exc:
+        raise InputError(f"cannot write {str(path)!r}: {exc}") from exc
+    return path
