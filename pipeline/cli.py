@@ -29,6 +29,7 @@ import numpy as np
 from pipeline.config import JobConfig, default_toml, load_config
 from pipeline.errors import BlockFailedError, ConfigError, UrbanModelError
 from pipeline.io.readers import open_source
+from pipeline.manifest import load_manifest
 
 __all__ = ["main"]
 
@@ -229,7 +230,6 @@ def _summary(report: dict[str, Any], out: Path) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from pipeline.job import run_job
-    from pipeline.manifest import load_manifest
 
     if args.manifest is not None and args.inputs:
         raise ConfigError(
@@ -248,7 +248,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.job import run_job
-    from pipeline.manifest import load_manifest
     from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
     from pipeline.sim.write import write_scans_manifest
 

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import laspy
 import numpy as np
 
 from pipeline.errors import ConfigError, InputError
@@ -135,8 +136,6 @@ def file_station(path: Path) -> str:
     ConfigError
         The file is not LAS/LAZ or its points carry several ids.
     """
-    import laspy
-
     if path.suffix.lower() not in (".las", ".laz"):
         raise ConfigError(
             f"{path}: no station in the manifest and the file is not LAS/LAZ (whose "

@@ -35,7 +35,7 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[object, list[Path],
 
 @pytest.fixture(scope="module")
 def jobs(scene, tmp_path_factory) -> dict[str, tuple[dict, laspy.LasData]]:
-    s, inputs, man = scene
+    _s, inputs, man = scene
     out: dict[str, tuple[dict, laspy.LasData]] = {}
     for mode in ("on", "off"):
         d = tmp_path_factory.mktemp(f"occl_{mode}")
@@ -51,7 +51,7 @@ def _pedestrians(s) -> np.ndarray:
 
 
 def test_moving_points_through_the_job(scene, jobs) -> None:
-    s, inputs, _ = scene
+    s, _inputs, _ = scene
     rep, las = jobs["on"]
     ped = _pedestrians(s)
     assert len(las) == len(s.xyz) == rep["points_out"]  # every point, in input order
@@ -100,7 +100,7 @@ def test_the_stage_off_without_stations_says_so(scene, jobs) -> None:
 
 
 def test_a_station_with_one_scan_is_a_note_and_stations_from_the_file(scene, tmp_path) -> None:
-    s, inputs, man = scene
+    s, inputs, _man = scene
     # scans 0, 1 (station 0) and 2 (station 1, alone); stations from point_source_id
     lines = []
     for k in (0, 1, 2):
@@ -161,7 +161,7 @@ def test_manifest_errors_are_one_line_naming_the_value(tmp_path, body, err, matc
 
 
 def test_cli_manifest_errors_and_exit_codes(scene, tmp_path, capsys) -> None:
-    s, inputs, man = scene
+    _s, inputs, man = scene
     out = str(tmp_path / "out")
     assert main(["run", str(inputs[0]), "--manifest", str(man), "--out", out]) == 2
     assert "not both" in capsys.readouterr().err
