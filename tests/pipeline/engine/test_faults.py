@@ -314,7 +314,9 @@ def test_driver_sigkill_at_every_phase_and_mid_blocks_then_rerun(job, tmp_path):
     one, without the variable, is compared whole.
     """
     out = tmp_path / "out"
-    assert PHASES == ("ingest", "blocks", "planes", "outputs", "recording", "report")
+    assert PHASES == (
+        "ingest", "occlusion", "blocks", "planes", "outputs", "recording", "report"
+    )  # fmt: skip
 
     rows: list[tuple[str, Run]] = []  # in the matrix once the chain's last rerun is checked
     ok = False
@@ -330,6 +332,10 @@ def test_driver_sigkill_at_every_phase_and_mid_blocks_then_rerun(job, tmp_path):
         store = out / "tiles.zarr"
         assert not (store / "zarr.json").exists() or not TileStore.open(store).complete
         rows.append(("driver SIGKILL at ingest", r))
+
+        r = killed("occlusion")  # the stage is off here (no manifest): only the checkpoint
+        assert TileStore.open(store).complete and _done_blocks(out) == []
+        rows.append(("driver SIGKILL at occlusion", r))
 
         r = killed("blocks")
         assert TileStore.open(store).complete and _done_blocks(out) == []
