@@ -268,7 +268,7 @@ def _job(
         "tiny_wall_s": round(rt["wall"], 3),
         "metrics": {
             k: rep.get("metrics", {}).get(k)
-            for k in ("overall_accuracy", "mean_iou")
+            for k in ("overall_accuracy", "miou")
             if k in rep.get("metrics", {})
         },
     }

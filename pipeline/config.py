@@ -250,8 +250,9 @@ class GridConfig(Section):
         0, integer(0, 1024), unit="divisions", source="5.5",
         doc="Block side: one Dask task, one zarr writer and one resume state per block; "
         "0 = auto from block_points (and at least 4 halos wide; a job of fewer than "
-        "4 x block_points points gets about 4 blocks of >= 25,000 points; the side is "
-        "evened out so the last block of a row is not a sliver).",
+        "4 x block_points points gets about 4 blocks of >= 25,000 points where they are "
+        ">= 16 halos wide; the side is evened out so the last block of a row is not a "
+        "sliver; a larger job's side is balanced on its division counts).",
     )  # fmt: skip
     block_points: int = param(
         150_000, integer(1_000, 100_000_000), unit="points", source="5.5",

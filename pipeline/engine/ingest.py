@@ -401,36 +401,55 @@ def _grid_for(config: JobConfig, mins: np.ndarray, maxs: np.ndarray, n_points: i
     return make_grid(bounds, divisions=g.divisions, division_size=g.division_size, block=block)
 
 
-SMALL_JOB_BLOCKS = 4  # a small job still gets this many blocks (2 workers x 2)
-MIN_BLOCK_POINTS = 25_000  # ... but no block is planned below this many points
+SMALL_JOB_BLOCKS = 4  # a small job still gets this many blocks (2 workers x 2) ...
+MIN_BLOCK_POINTS = 25_000  # ... of at least this many points ...
+SMALL_JOB_HALOS = 16.0  # ... and at least this many halos wide (the halo <= ~25 % of the work)
+
+
+def _evened(b: int, n: int) -> int:
+    """``ceil(n / ceil(n / b))``: the side that cuts ``n`` divisions into equal blocks."""
+    per_row = -(-n // max(b, 1))
+    return int(-(-n // per_row))
 
 
 def auto_block(grid: Grid, n_points: int, block_points: int, halo: float) -> int:
     """Block side (divisions) for about ``block_points`` points per block on average.
 
-    The mean density over the grid's area sets the block area; the block is at
-    least four halos wide so the halo stays a small share of the work. A small job
-    (under ``SMALL_JOB_BLOCKS x block_points`` points) is cut into about
-    :data:`SMALL_JOB_BLOCKS` blocks (of at least :data:`MIN_BLOCK_POINTS` points)
-    so that every worker has work. The side is then evened out over the grid's
-    longer side: ``ceil(n / ceil(n / b))`` divisions, so the last block of a row is
-    not a sliver while the first holds most of the points (a 400-division grid at
-    b = 327 gives 2 blocks of 200, not 327 + 73).
+    The mean density over the grid's area sets the block area (blocks are square in
+    divisions: b^2 dx dy); both sides are at least four halos wide so the halo stays
+    a small share of the work. A small job (under ``SMALL_JOB_BLOCKS x block_points``
+    points) is cut into about :data:`SMALL_JOB_BLOCKS` blocks of at least
+    :data:`MIN_BLOCK_POINTS` points so that every worker has work, where such
+    blocks are at least :data:`SMALL_JOB_HALOS` halos wide (else the halos would
+    cost more than the second worker gives; a narrow street scan stays one
+    block). The side is then evened out over the grid's longer side, ``ceil(n /
+    ceil(n / b))`` divisions, so that the last block of a row is not a sliver while
+    the first holds most of the points (a 400-division grid at b = 327 gives 2
+    blocks of 200, not 327 + 73).
     """
+    cell = float(np.sqrt(grid.dx * grid.dy))
+    thin = float(min(grid.dx, grid.dy))
     area = grid.nx * grid.dx * grid.ny * grid.dy
     n = max(int(n_points), 1)
-    target = min(block_points, max(n // SMALL_JOB_BLOCKS, MIN_BLOCK_POINTS))
     density = n / max(area, 1e-12)
-    side = max(np.sqrt(target / density), 4.0 * halo)
     longest = max(grid.nx, grid.ny)
-    b = int(np.clip(np.round(side / max(grid.dx, grid.dy)), 1, longest))
-    b = min(b, 1024)
-    per_row = -(-longest // b)
-    return int(min(-(-longest // per_row), 1024))
+
+    def side(target: float) -> int:
+        b = int(np.round(np.sqrt(target / density) / max(cell, 1e-12)))
+        b = max(b, int(np.ceil(4.0 * halo / max(thin, 1e-12))))
+        return int(np.clip(b, 1, min(longest, 1024)))
+
+    b = side(block_points)
+    small = max(n // SMALL_JOB_BLOCKS, MIN_BLOCK_POINTS)
+    if small < block_points:
+        bs = side(small)
+        if bs * thin >= SMALL_JOB_HALOS * halo:
+            b = bs
+    return min(_evened(b, longest), 1024)
 
 
-PLAN_TASKS = 4  # blocks are balanced for up to this many tasks at once
-BLOCK_OVERHEAD_POINTS = 10_000  # a block task's fixed cost, in points of work
+PLAN_TASKS = 4  # blocks are balanced for this many tasks at once
+BLOCK_OVERHEAD_POINTS = 20_000  # a block task's fixed cost (~0.3 s), in points of work
 
 
 def balanced_block(grid: Grid, counts: np.ndarray, halo: float) -> int:
@@ -441,16 +460,17 @@ def balanced_block(grid: Grid, counts: np.ndarray, halo: float) -> int:
     block of the mean-density side, which then runs alone while the other workers
     idle. From the division counts (``counts``, by ordinal of ``grid``), every side
     from 0.6x to 1x the current one (never larger: ``block_points`` bounds a task's
-    memory; at least four halos wide, evened out over the grid) is scored by the makespan of :data:`PLAN_TASKS` parallel tasks:
-    ``max(largest block, all points / PLAN_TASKS) x (1 + 4 halo / side)`` plus
+    memory; at least four halos wide, evened out over the grid) is scored by the
+    makespan of :data:`PLAN_TASKS` parallel tasks:
+    ``max(largest block, all points / PLAN_TASKS) x (1 + 2 halo / width + 2 halo /
+    height)`` plus
     :data:`BLOCK_OVERHEAD_POINTS` per block / PLAN_TASKS; the best side wins (ties:
     the larger). It depends only on the points and the config, never on the
     machine, so the same job gives the same blocks everywhere.
     """
     b0 = int(grid.bx)
     longest = max(grid.nx, grid.ny)
-    side_of = max(grid.dx, grid.dy)
-    bmin = max(1, int(np.ceil(4.0 * halo / side_of)))
+    bmin = max(1, int(np.ceil(4.0 * halo / min(grid.dx, grid.dy))))
     ix, iy = grid.ordinal_cells()
     cell = np.zeros((grid.ny, grid.nx), dtype=np.float64)
     cell[iy, ix] = counts
@@ -460,13 +480,13 @@ def balanced_block(grid: Grid, counts: np.ndarray, halo: float) -> int:
     lo, hi = max(bmin, int(0.6 * b0)), b0  # never larger: block_points bounds a task's memory
     cands = {b0}
     for b in range(lo, hi + 1, max(1, (hi - lo) // 64)):
-        per_row = -(-longest // b)
-        cands.add(int(-(-longest // per_row)))
+        if (e := _evened(b, longest)) >= lo:
+            cands.add(e)
 
     def score(b: int) -> float:
         sums = np.add.reduceat(np.add.reduceat(cell, np.arange(0, grid.ny, b), axis=0),
                                np.arange(0, grid.nx, b), axis=1)  # fmt: skip
-        f = 1.0 + 4.0 * halo / max(b * side_of, 1e-12)
+        f = 1.0 + 2.0 * halo / (b * grid.dx) + 2.0 * halo / (b * grid.dy)
         busy = max(float(sums.max()), total / PLAN_TASKS) * f
         return busy + np.count_nonzero(sums) * BLOCK_OVERHEAD_POINTS / PLAN_TASKS
 
@@ -543,7 +563,8 @@ def ingest(
                 grid = _grid_for(config, amins, amaxs, n_hdr)  # the headers' bounds were wrong
                 ordinal = grid.division_ordinal(loaded["xyz"][:, 0], loaded["xyz"][:, 1])
             counts = np.bincount(ordinal, minlength=grid.n_divisions)
-            if not config.grid.block:  # auto: the side that balances the blocks' points
+            big = n_hdr >= SMALL_JOB_BLOCKS * config.grid.block_points  # small: split already
+            if not config.grid.block and big:  # auto: the side that balances the blocks' points
                 b = balanced_block(grid, counts, config.grid.halo)
                 if b != grid.bx:
                     ix, iy = grid.ordinal_cells()
