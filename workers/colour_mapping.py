@@ -31,7 +31,11 @@ the scanner; RiSCAN PRO did the mapping. Here:
 
 Points no photo sees are reported by a mask (and keep no colour), so the caller
 can count them. Everything is numpy over chunks of points (two passes per photo:
-the z-buffer, then the test and the samples).
+the z-buffer, then the test and the samples). The passes are public too
+(:func:`add_to_zbuffer`, :func:`visible_points`, :func:`sample_photo`), so a
+driver can build each photo's z-buffer over all points once and colour the points
+part by part (``pipeline.engine.colour``); a point farther than ``max_range`` from
+the camera is not coloured from it.
 """
 
 from __future__ import annotations
@@ -47,7 +51,17 @@ from scipy import ndimage
 from .errors import ParameterError, ShapeError
 from .params import Params, integer, number, param
 
-__all__ = ["Camera", "ColourParams", "ColourResult", "map_colours"]
+__all__ = [
+    "Camera",
+    "ColourParams",
+    "ColourResult",
+    "add_to_zbuffer",
+    "map_colours",
+    "sample_photo",
+    "visible_points",
+    "zbuffer_near",
+    "zbuffer_shape",
+]
 
 #: |R R^T - I| and |det R - 1| above this: not a rotation
 _ORTHO_TOL = 1e-6
@@ -202,6 +216,11 @@ class ColourParams(Params):
         0.1, number(0.0, 1e6), unit="metres", source="beyond the thesis",
         doc="Points nearer to the camera than this are not coloured from it.",
     )  # fmt: skip
+    max_range: float = param(
+        0.0, number(0.0, 1e7), unit="metres", source="beyond the thesis",
+        doc="Points farther than this from a photo's camera centre are not coloured from "
+        "it (0 = no limit): a far surface is a few pixels wide and its colour blurred.",
+    )  # fmt: skip
     chunk_points: int = param(
         1_000_000, integer(1_000, 100_000_000), unit="points",
         source="beyond the thesis (memory bound only)",
@@ -244,6 +263,92 @@ def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     top = f[i0, j0] * (1 - a) + f[i0, j1] * a
     bot = f[i1, j0] * (1 - a) + f[i1, j1] * a
     return (top * (1 - b) + bot * b).astype(np.float32)
+
+
+def _inside(
+    a: np.ndarray, cam: Camera, p: ColourParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``u, v, z``, the mask of points in front, inside the image and within range, and
+    each such point's z-buffer cell (0 elsewhere)."""
+    c = p.zbuffer_cell
+    gw = -(-cam.width // c)
+    u, v, z = cam.project(a)
+    with np.errstate(invalid="ignore"):
+        ok = (z > p.min_depth) & (u >= 0) & (u <= cam.width - 1)
+        ok &= (v >= 0) & (v <= cam.height - 1)
+    ok &= np.isfinite(u)
+    if p.max_range > 0:
+        d = a - cam.centre
+        ok &= np.einsum("ij,ij->i", d, d) <= p.max_range * p.max_range
+    cell = np.zeros(len(z), dtype=np.int64)
+    cell[ok] = (v[ok] // c).astype(np.int64) * gw + (u[ok] // c).astype(np.int64)
+    return u, v, z, ok, cell
+
+
+def zbuffer_shape(cam: Camera, params: ColourParams | None = None) -> tuple[int, int]:
+    """(rows, cols) of a photo's z-buffer: its size in cells of ``zbuffer_cell`` pixels."""
+    c = (params or ColourParams()).zbuffer_cell
+    return -(-cam.height // c), -(-cam.width // c)
+
+
+def add_to_zbuffer(
+    zbuf: np.ndarray, xyz: np.ndarray, cam: Camera, *, params: ColourParams | None = None
+) -> None:
+    """Lower ``zbuf`` (rows, cols of :func:`zbuffer_shape`, ``inf`` when new) to the
+    smallest depth of the points ``xyz`` projecting into each cell (module notes, 2).
+
+    A z-buffer made chunk by chunk (or task by task, the minimum of the parts) equals
+    the one of all points at once."""
+    p = params if params is not None else ColourParams()
+    a = np.asarray(xyz, dtype=np.float64)
+    flat = zbuf.reshape(-1)
+    for k in range(0, len(a), p.chunk_points):
+        _, _, z, ok, cell = _inside(a[k : k + p.chunk_points], cam, p)
+        np.minimum.at(flat, cell[ok], z[ok])
+
+
+def zbuffer_near(zbuf: np.ndarray) -> np.ndarray:
+    """The nearest depth of each cell's 3 x 3 neighbourhood (the occluding-edge test)."""
+    return np.asarray(ndimage.minimum_filter(zbuf, size=3, mode="nearest"))
+
+
+def visible_points(
+    xyz: np.ndarray,
+    cam: Camera,
+    zbuf: np.ndarray,
+    near: np.ndarray | None = None,
+    *,
+    params: ColourParams | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The points of ``xyz`` the photo sees, given its z-buffer of all points.
+
+    Returns ``(idx, u, v, z)``: the visible points' indices in ``xyz``, their pixel
+    coordinates and depths (module notes, 2-3). ``near`` is :func:`zbuffer_near` of
+    ``zbuf`` (computed when not given).
+    """
+    p = params if params is not None else ColourParams()
+    a = np.asarray(xyz, dtype=np.float64)
+    zb = zbuf.reshape(-1)
+    nr = (zbuffer_near(zbuf) if near is None else near).reshape(-1)
+    out: list[tuple[np.ndarray, ...]] = []
+    for k in range(0, len(a), p.chunk_points):
+        u, v, z, ok, cell = _inside(a[k : k + p.chunk_points], cam, p)
+        ok &= z <= zb[cell] + p.depth_tolerance + p.depth_tolerance_rel * z
+        ok &= z <= nr[cell] + p.edge_gap + p.depth_tolerance_rel * z
+        i = np.flatnonzero(ok)
+        out.append((i + k, u[i], v[i], z[i]))
+    if not out:
+        e = np.zeros(0)
+        return np.zeros(0, dtype=np.int64), e, e, e
+    idx, u, v, z = (np.concatenate(parts) for parts in zip(*out, strict=True))
+    return idx, u, v, z
+
+
+def sample_photo(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples (n, C) float32 of ``img`` (H, W) or (H, W, C) at pixel
+    coordinates inside it (module notes, 3)."""
+    im = np.asarray(img)
+    return _bilinear(im[:, :, None] if im.ndim == 2 else im, u, v)
 
 
 def map_colours(
@@ -317,45 +422,20 @@ def map_colours(
     rgb = np.zeros((n, ch), dtype=np.float32)
     best = np.full(n, -np.inf)
     photo = np.full(n, -1, dtype=np.int32)
-    c = p.zbuffer_cell
     for m, (im, cam) in enumerate(zip(ims, cameras, strict=True)):
-        gh, gw = -(-cam.height // c), -(-cam.width // c)
-        zbuf = np.full(gh * gw, np.inf)
-        chunks = range(0, n, p.chunk_points)
-
-        def inside(
-            k: int, cam: Camera = cam, gw: int = gw
-        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-            sl = slice(k, min(n, k + p.chunk_points))
-            u, v, z = cam.project(a[sl])
-            with np.errstate(invalid="ignore"):
-                ok = (z > p.min_depth) & (u >= 0) & (u <= cam.width - 1)
-                ok &= (v >= 0) & (v <= cam.height - 1)
-            cell = np.zeros(len(z), dtype=np.int64)
-            cell[ok] = (v[ok] // c).astype(np.int64) * gw + (u[ok] // c).astype(np.int64)
-            return u, v, z, ok & np.isfinite(u), cell
-
-        for k in chunks:  # pass 1: the z-buffer
-            _, _, z, ok, cell = inside(k)
-            np.minimum.at(zbuf, cell[ok], z[ok])
-        near = ndimage.minimum_filter(zbuf.reshape(gh, gw), size=3, mode="nearest").ravel()
-        for k in chunks:  # pass 2: visibility, the score, the samples
-            u, v, z, ok, cell = inside(k)
-            sl = slice(k, min(n, k + p.chunk_points))
-            ok &= z <= zbuf[cell] + p.depth_tolerance + p.depth_tolerance_rel * z
-            ok &= z <= near[cell] + p.edge_gap + p.depth_tolerance_rel * z
-            idx = np.flatnonzero(ok)
-            if not idx.size:
-                continue
-            score = 1.0 / z[idx]
-            if nrm is not None:
-                ray = a[sl][idx] - cam.centre
-                ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-                score = score * np.abs(np.einsum("ij,ij->i", ray, nrm[sl][idx]))
-            g = idx + k
-            win = score > best[g]
-            g, idx = g[win], idx[win]
-            best[g] = score[win]
-            photo[g] = m
-            rgb[g] = _bilinear(im, u[idx], v[idx])
+        zbuf = np.full(zbuffer_shape(cam, p), np.inf)
+        add_to_zbuffer(zbuf, a, cam, params=p)  # pass 1: the z-buffer
+        idx, u, v, z = visible_points(a, cam, zbuf, params=p)  # pass 2: the test
+        if not idx.size:
+            continue
+        score = 1.0 / z
+        if nrm is not None:
+            ray = a[idx] - cam.centre
+            ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+            score = score * np.abs(np.einsum("ij,ij->i", ray, nrm[idx]))
+        win = score > best[idx]
+        g = idx[win]
+        best[g] = score[win]
+        photo[g] = m
+        rgb[g] = _bilinear(im, u[win], v[win])
     return ColourResult(rgb=rgb, seen=photo >= 0, photo=photo)
