@@ -34,6 +34,7 @@ from dask.utils import parse_bytes
 from pipeline.engine.cluster import check_tls_files
 from pipeline.errors import ConfigError
 from pipeline.io.readers import ASCII_FIELDS
+from workers.colour_mapping import ColourParams
 from workers.errors import ParameterError
 from workers.features import PointFeatureParams
 from workers.hansen_planes import HansenParams
@@ -62,6 +63,7 @@ from workers.supervoxels import SupervoxelParams
 __all__ = [
     "DEFAULT_CHAIN",
     "STAGE_NAMES",
+    "ColourMappingConfig",
     "GraphConfig",
     "GridConfig",
     "IngestConfig",
@@ -324,6 +326,31 @@ class OcclusionConfig(Section):
         "false: off. Valid: \"auto\", true or false.",
     )  # fmt: skip
     scans: ScanOcclusionParams = embed(ScanOcclusionParams)
+
+    def _check(self) -> None:
+        if not (self.enabled == "auto" or isinstance(self.enabled, bool)):
+            raise self.invalid("enabled", 'is out of range; valid: "auto", true or false')
+
+
+@dataclass(frozen=True)
+class ColourMappingConfig(Section):
+    """Colour from calibrated photos onto the points (thesis 2.1, 2.5), before the blocks.
+
+    The photos and their cameras come from the job manifest's ``[[photo]]``
+    tables; the points' ``rgb`` is written from them (the input's RGB kept where
+    no photo sees a point), so the super-voxels' colour term, the colour features
+    and the colour model use it. The other keys are the worker's
+    (:class:`workers.colour_mapping.ColourParams`).
+    """
+
+    SECTION: ClassVar[str] = "colour_mapping"
+    enabled: Any = param(
+        "auto", _Valid("any"), source="2.1, 2.5 (colour mapping)",
+        doc='"auto": on when the job manifest has [[photo]] tables, else off (said once in '
+        "the log and report.json); true: on, and a job without photos is refused; false: "
+        'off (the inputs\' RGB as they are). Valid: "auto", true or false.',
+    )  # fmt: skip
+    photos: ColourParams = embed(ColourParams)
 
     def _check(self) -> None:
         if not (self.enabled == "auto" or isinstance(self.enabled, bool)):
@@ -640,6 +667,7 @@ _SECTIONS: dict[str, type[Params]] = {
     "grid": GridConfig,
     "ingest": IngestConfig,
     "occlusion": OcclusionConfig,
+    "colour_mapping": ColourMappingConfig,
     "graph": GraphConfig,
     "supervoxels": SupervoxelParams,
     "features": PointFeatureParams,
@@ -663,6 +691,7 @@ class JobConfig:
     grid: GridConfig = field(default_factory=GridConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
+    colour_mapping: ColourMappingConfig = field(default_factory=ColourMappingConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     supervoxels: SupervoxelParams = field(default_factory=SupervoxelParams)
     features: PointFeatureParams = field(default_factory=PointFeatureParams)

@@ -15,6 +15,19 @@ A TOML file (``urbanmodel run --manifest FILE``)::
     [station.north]                  # optional: the position once per station
     position = [20.0, -1.8, 1.7]
 
+    [[photo]]                        # optional: calibrated photos to colour the points
+    path = "photos/north_0.png"      # any image OpenCV reads: 8/16 bit, grey or colour
+    camera = "photos/north_0.toml"   # a camera file (TOML or JSON), or a table inline:
+    # camera = { width = 640, height = 480, fx = 500.0, fy = 500.0, cx = 319.5,
+    #            cy = 239.5, R = [[...], [...], [...]], t = [tx, ty, tz] }
+
+A camera (a file or the inline table) holds ``width``, ``height`` (pixels),
+``fx``, ``fy``, ``cx``, ``cy`` (pixels), optionally ``k1``, ``k2``, ``p1``, ``p2``,
+``k3`` (OpenCV's distortion, default 0), the rotation ``R`` (3 x 3, the scans'
+frame to the camera's: x right, y down, z forward) and either ``t`` (``x_c = R X +
+t``) or ``centre`` (the camera's position in the scans' frame, ``t = -R centre``)
+(:func:`load_camera`).
+
 ``station`` may be left out for a LAS/LAZ file whose points all carry one
 ``point_source_id`` (the simulator's ``write_scans_las`` writes the station
 there): the station id is then that number. LAS files do not carry the
@@ -30,6 +43,7 @@ scan and the value.
 from __future__ import annotations
 
 import datetime as dt
+import json
 import math
 import os
 import tomllib
@@ -41,10 +55,16 @@ import laspy
 import numpy as np
 
 from pipeline.errors import ConfigError, InputError
+from workers.colour_mapping import Camera
+from workers.errors import ParameterError
 
-__all__ = ["Manifest", "ManifestScan", "load_manifest"]
+__all__ = ["Manifest", "ManifestPhoto", "ManifestScan", "camera_from_table", "load_camera",
+           "load_manifest"]  # fmt: skip
 
 _SCAN_KEYS = {"path", "station", "position", "time"}
+_PHOTO_KEYS = {"path", "camera"}
+_CAMERA_NEEDED = ("width", "height", "fx", "fy", "cx", "cy", "R")
+_CAMERA_KEYS = {*_CAMERA_NEEDED, "k1", "k2", "p1", "p2", "k3", "t", "centre"}
 _SAME = 1e-6  # metres: positions of one station agree to this
 
 
@@ -57,11 +77,27 @@ class ManifestScan:
 
 
 @dataclass(frozen=True)
+class ManifestPhoto:
+    """A calibrated photo: its image file and camera (``camera_file`` None: inline)."""
+
+    path: Path
+    camera: Camera
+    camera_file: Path | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "path": str(self.path),
+            "camera": str(self.camera_file) if self.camera_file is not None else "inline",
+        }
+
+
+@dataclass(frozen=True)
 class Manifest:
-    """The scans of a job in output order, with their stations."""
+    """The scans of a job in output order, with their stations (and the photos)."""
 
     path: Path
     scans: tuple[ManifestScan, ...]
+    photos: tuple[ManifestPhoto, ...] = ()
 
     @property
     def inputs(self) -> list[Path]:
@@ -93,6 +129,7 @@ class Manifest:
                 }
                 for s in self.scans
             ],
+            **({"photos": [ph.to_dict() for ph in self.photos]} if self.photos else {}),
         }
 
 
@@ -126,6 +163,125 @@ def _time(where: str, v: Any) -> str | float | None:
     if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(float(v)):
         return float(v)
     raise _bad(where, "time", v, "a TOML date-time or a finite number of seconds")
+
+
+def _number(where: str, key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(float(v)):
+        raise _bad(where, key, v, "a finite number")
+    return float(v)
+
+
+def _matrix(where: str, key: str, v: Any, rows: int | None) -> Any:
+    """A list of 3 numbers (``rows`` None) or ``rows`` lists of 3, all finite."""
+    shape = "3 finite numbers" if rows is None else f"{rows} lists of 3 finite numbers"
+    items = [v] if rows is None else v
+    ok = isinstance(v, list) and (rows is None or len(v) == rows)
+    ok = ok and all(isinstance(r, list) and len(r) == 3 for r in items)
+    if ok:
+        for r in items:
+            for x in r:
+                if isinstance(x, bool) or not isinstance(x, int | float):
+                    ok = False
+                elif not math.isfinite(float(x)):
+                    ok = False
+    if not ok:
+        raise _bad(where, key, v, shape)
+    return v
+
+
+def camera_from_table(where: str, tab: Any) -> Camera:
+    """A :class:`~workers.colour_mapping.Camera` from a camera table (module notes).
+
+    Raises
+    ------
+    ConfigError
+        A key is missing, unknown, not finite or out of range (naming ``where``,
+        the key and the value).
+    """
+    if not isinstance(tab, dict):
+        raise ConfigError(f"{where}: a camera must be a table of width, height, fx, fy, cx, cy, "
+                          "k1, k2, p1, p2, k3, R and t (or centre)")  # fmt: skip
+    extra = sorted(set(tab) - _CAMERA_KEYS)
+    if extra:
+        raise ConfigError(f"{where}: unknown camera key(s) {extra}; valid: {sorted(_CAMERA_KEYS)}")
+    missing = [k for k in _CAMERA_NEEDED if k not in tab]
+    if ("t" in tab) == ("centre" in tab):
+        missing.append("t or centre (one of them)")
+    if missing:
+        raise ConfigError(f"{where}: the camera lacks {', '.join(missing)} (width, height, fx, "
+                          "fy, cx, cy, R and t or centre are needed)")  # fmt: skip
+    kw: dict[str, Any] = {}
+    for k in ("width", "height"):
+        v = tab[k]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise _bad(where, k, v, "an integer >= 1 (pixels)")
+        kw[k] = v
+    for k in ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"):
+        if k in tab:
+            kw[k] = _number(where, k, tab[k])
+    R = np.asarray(_matrix(where, "R", tab["R"], 3), dtype=np.float64)
+    if "t" in tab:
+        t = np.asarray(_matrix(where, "t", tab["t"], None), dtype=np.float64)
+    else:
+        t = -R @ np.asarray(_matrix(where, "centre", tab["centre"], None), dtype=np.float64)
+    try:
+        return Camera(R=R, t=t, **kw)
+    except ParameterError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def load_camera(path: str | os.PathLike[str], where: str = "") -> Camera:
+    """A camera file: TOML, or JSON when its name ends in ``.json`` (module notes)."""
+    p = Path(path)
+    at = f"{where}: camera file {p}" if where else f"camera file {p}"
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{at}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{at}: cannot read it ({exc})") from None
+    try:
+        doc = json.loads(text) if p.suffix.lower() == ".json" else tomllib.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        kind = "JSON" if p.suffix.lower() == ".json" else "TOML"
+        raise ConfigError(f"{at}: not valid {kind} ({exc})") from None
+    return camera_from_table(at, doc)
+
+
+def _photos(p: Path, doc: Any) -> tuple[ManifestPhoto, ...]:
+    if doc is None:
+        return ()
+    if not isinstance(doc, list):
+        raise ConfigError(f"--manifest {p}: photo must be [[photo]] tables (path and camera)")
+    out: list[ManifestPhoto] = []
+    seen: dict[Path, int] = {}
+    for i, ph in enumerate(doc):
+        where = f"--manifest {p} photo {i + 1}"
+        if not isinstance(ph, dict):
+            raise ConfigError(f"{where}: must be a [[photo]] table")
+        extra = sorted(set(ph) - _PHOTO_KEYS)
+        if extra:
+            raise ConfigError(f"{where}: unknown key(s) {extra}; valid: {sorted(_PHOTO_KEYS)}")
+        if "path" not in ph or not isinstance(ph["path"], str) or not ph["path"]:
+            raise _bad(where, "path", ph.get("path"), "the photo's image file (a string)")
+        fp = Path(ph["path"])
+        fp = fp if fp.is_absolute() else p.parent / fp
+        where = f"{where} ({ph['path']})"
+        if not fp.is_file():
+            raise InputError(f"{where}: no such file {fp}")
+        if fp.resolve() in seen:
+            raise ConfigError(f"{where}: the same file as photo {seen[fp.resolve()] + 1}")
+        seen[fp.resolve()] = i
+        cam = ph.get("camera")
+        if isinstance(cam, str) and cam:
+            cf = Path(cam)
+            cf = cf if cf.is_absolute() else p.parent / cf
+            out.append(ManifestPhoto(fp, load_camera(cf, where), cf))
+        elif isinstance(cam, dict):
+            out.append(ManifestPhoto(fp, camera_from_table(f"{where} camera", cam), None))
+        else:
+            raise _bad(where, "camera", cam, "a camera file's path (TOML or JSON) or a table")
+    return tuple(out)
 
 
 def file_station(path: Path) -> str:
@@ -171,10 +327,10 @@ def load_manifest(path: str | os.PathLike[str]) -> Manifest:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"--manifest {p}: not valid TOML ({exc})") from None
-    unknown = sorted(set(doc) - {"scan", "station"})
+    unknown = sorted(set(doc) - {"scan", "station", "photo"})
     if unknown:
         raise ConfigError(
-            f"--manifest {p}: unknown table(s) {unknown}; valid: [[scan]], [station.ID]"
+            f"--manifest {p}: unknown table(s) {unknown}; valid: [[scan]], [station.ID], [[photo]]"
         )
     scans_doc = doc.get("scan")
     if not isinstance(scans_doc, list) or not scans_doc:
@@ -232,4 +388,4 @@ def load_manifest(path: str | os.PathLike[str]) -> Manifest:
                 f"{list(sc.position)}, but {f.path.name} gives it at {list(f.position)}; "
                 "the scans of one station share its position"
             )
-    return Manifest(p, tuple(out))
+    return Manifest(p, tuple(out), _photos(p, doc.get("photo")))
