@@ -26,6 +26,7 @@ import numpy as np
 
 from pipeline.config import JobConfig
 from pipeline.engine.cluster import WORKER_MALLOC, dask_client, worker_environ
+from pipeline.engine.colour import check_colour_mapping, colour_will_give_rgb, run_colour_mapping
 from pipeline.engine.faults import checkpoint
 from pipeline.engine.graph import (
     GraphResult,
@@ -134,11 +135,14 @@ def run_job(
             f"--manifest {manifest.path}: the job's inputs must be the manifest's scans, in order"
         )
     check_occlusion(config, manifest)
+    check_colour_mapping(config, manifest)  # every photo read once against its camera
     sources = open_sources(inputs, config)  # every input checked before any work
     for w in input_warnings(sources):
         say(f"warning: {w}")
-    keep = preflight(config, sources)
-    check_out_dir(out, [s.info.path for s in sources] + keep)
+    keep = preflight(config, sources, mapped_rgb=colour_will_give_rgb(config, manifest))
+    photos = [] if manifest is None else [f for ph in manifest.photos
+                                          for f in (ph.path, ph.camera_file) if f is not None]  # fmt: skip
+    check_out_dir(out, [s.info.path for s in sources] + keep + photos)
     with contextlib.ExitStack() as stack:
         lock = stack.enter_context(OutputLock(out))
         if (stale := lock.stale_message()) is not None:
@@ -170,8 +174,15 @@ def _known_points(sources: Sequence[Any]) -> int | None:
     return None if any(c is None for c in counts) else int(sum(counts))
 
 
-def preflight(config: JobConfig, sources: Sequence[Any]) -> list[Path]:
+def preflight(
+    config: JobConfig, sources: Sequence[Any], *, mapped_rgb: bool = False
+) -> list[Path]:
     """Check the stage chain, its class map and its model file against the inputs.
+
+    ``mapped_rgb``: the colour mapping will write ``rgb`` from photos
+    (:mod:`pipeline.engine.colour`), so the store will hold it even when the
+    inputs have none: the chain and the packaged model's choice (the colour model)
+    see it.
 
     Runs the chain's dry run (what ``run_graph`` does on the store's grid) on an
     empty block with the fields the inputs will give, so a missing or damaged
@@ -189,6 +200,8 @@ def preflight(config: JobConfig, sources: Sequence[Any]) -> list[Path]:
         make_grid((lo[0], lo[1], hi[0], hi[1]), divisions=g.divisions,
                   division_size=g.division_size, block=1)  # fmt: skip
     fields = store_fields(sources)
+    if mapped_rgb and "rgb" not in fields:
+        fields.insert(1, "rgb")
     stages, _ = check_chain(config.graph.stages, fields)
     if not any(s.name in ("mcrf", "mcrf_train") for s in stages):
         return []
@@ -255,6 +268,12 @@ def _run_locked(
     occlusion = run_occlusion(store, config, manifest, c, log=say)
     timings["occlusion"] = time.perf_counter() - t
 
+    # the colour mapping from calibrated photos (thesis 2.1, 2.5): rgb before the blocks
+    checkpoint("colour_mapping")
+    t = time.perf_counter()
+    colour = run_colour_mapping(store, config, manifest, c, log=say)
+    timings["colour_mapping"] = time.perf_counter() - t
+
     checkpoint("blocks")
     t = time.perf_counter()
     gres = run_graph(store, config, c, log=say)
@@ -274,6 +293,17 @@ def _run_locked(
         }
     else:
         report["stages"]["occlusion"] = {"skipped": occlusion["reason"]}
+    report["colour_mapping"] = colour
+    if colour.get("enabled"):
+        report["stages"]["colour_mapping"] = {
+            "points_in": store.n_points,
+            "coloured": colour["coloured"],
+            "unseen": colour["unseen"],
+            "moving_not_coloured": colour["moving_not_coloured"],
+            "seconds_this_run": 0.0 if colour.get("reused") else colour["seconds"],
+        }
+    else:
+        report["stages"]["colour_mapping"] = {"skipped": colour["reason"]}
     if (ref := report["stages"].get("mcrf", {}).get("refine")) is not None:
         say(
             f"mcrf refine: {ref['points']} points ({100 * ref['share']:.1f} %) refined by the "

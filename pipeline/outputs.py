@@ -440,6 +440,9 @@ def supervoxel_summary(store: TileStore) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ writing
+_RGB = ("red", "green", "blue")  # standard LAS fields written from the mapped colour
+
+
 def _spill_dtype(dims: Sequence[LazDim]) -> np.dtype:
     return np.dtype([("i", "<i8")] + [(d.name, np.dtype(d.dtype).str) for d in dims])
 
@@ -476,6 +479,12 @@ def write_points(
     )
     if moving:  # the scans' occlusion removal (pipeline.engine.occlusion)
         dims.append(LazDim("moving", "uint8", 0))
+    mapped = bool((store.attrs.get("colour_mapping") or {}).get("complete")) and (
+        store.has_point_field("photo")
+    )
+    if mapped:  # the colour mapping (pipeline.engine.colour): the photo and the colour
+        dims.append(LazDim("photo", "int16", -1))
+        dims += [LazDim(c, "uint16", 0) for c in _RGB]
     out = Path(path)
     tmp_dir = out.parent / (out.name + ".spill")
     if tmp_dir.exists():
@@ -508,6 +517,10 @@ def write_points(
                     rec["plane"] = _lookup(lut, rec["patch"])
                 if moving:
                     rec["moving"] = store.read_range("moving", a, e)
+                if mapped:
+                    rgb, rec["photo"] = store.read_ranges([("rgb", a, e), ("photo", a, e)])
+                    for j, c in enumerate(_RGB):
+                        rec[c] = rgb[:, j]
                 key = src * (1 << 40) + idx // window
                 order = np.argsort(key, kind="stable")
                 key, rec = key[order], rec[order]
@@ -528,8 +541,9 @@ def write_points(
         # 2. assemble each window while re-reading its source
         hdr = output_header(
             sources,
-            dims=[(d.name, d.dtype) for d in dims],
+            dims=[(d.name, d.dtype) for d in dims if d.name not in _RGB],
             truth="label" in store.fields,
+            rgb=mapped,
             crs_wkt=store.attrs.get("crs_wkt"),
             mins=store.attrs["bounds"]["mins"],
         )

@@ -154,6 +154,20 @@ class Camera:
         object.__setattr__(self, "t", tuple(float(x) for x in t))
 
     @property
+    def max_r2(self) -> float:
+        """The squared undistorted radius ``r^2`` up to which the radial distortion
+        ``r (1 + k1 r^2 + k2 r^4 + k3 r^6)`` grows with ``r`` (inf when it always does).
+
+        Beyond it the polynomial folds back: a point far outside the field of view
+        (behind a wide-angle lens' edge) would land inside the image, so
+        :meth:`project` does not project it."""
+        r = np.linspace(0.0, 30.0, 30001)[1:]
+        r2 = r * r
+        grow = 1.0 + r2 * (3 * self.k1 + r2 * (5 * self.k2 + r2 * 7 * self.k3))
+        bad = np.flatnonzero(grow <= 0)
+        return float(r2[bad[0]]) if bad.size else math.inf
+
+    @property
     def rotation(self) -> np.ndarray:
         """``R`` as a (3, 3) array."""
         return np.array(self.R, dtype=np.float64)
@@ -170,7 +184,8 @@ class Camera:
     def project(self, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pixel coordinates ``u, v`` and depth ``z_c`` of points (module notes, 1).
 
-        Points at or behind the camera (``z_c <= 0``) get ``u = v = nan``.
+        Points at or behind the camera (``z_c <= 0``), and those beyond the radius
+        where the distortion folds back (:attr:`max_r2`), get ``u = v = nan``.
         """
         c = self.to_camera(xyz)
         z = c[:, 2]
@@ -178,6 +193,8 @@ class Camera:
         zs = np.where(ok, z, 1.0)
         x, y = c[:, 0] / zs, c[:, 1] / zs
         r2 = x * x + y * y
+        if self.k1 or self.k2 or self.k3:
+            ok &= r2 < self.max_r2
         rad = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
         xd = x * rad + 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x)
         yd = y * rad + self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y

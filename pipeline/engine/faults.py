@@ -17,7 +17,16 @@ import signal
 __all__ = ["KILL_ENV", "PHASES", "checkpoint"]
 
 KILL_ENV = "URBANMODEL_KILL_AT"
-PHASES = ("ingest", "occlusion", "blocks", "planes", "outputs", "recording", "report")
+PHASES = (
+    "ingest",
+    "occlusion",
+    "colour_mapping",
+    "blocks",
+    "planes",
+    "outputs",
+    "recording",
+    "report",
+)
 
 
 def checkpoint(phase: str) -> None:

@@ -172,6 +172,8 @@ def chain_fingerprint(
         "params": params.fingerprint(names),
         # the moving points left out of the blocks (pipeline.engine.occlusion)
         "occlusion": (store.attrs.get("occlusion") or {}).get("fingerprint"),
+        # the rgb mapped from photos (pipeline.engine.colour)
+        "colour_mapping": (store.attrs.get("colour_mapping") or {}).get("fingerprint"),
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 

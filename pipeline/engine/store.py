@@ -62,6 +62,10 @@ POINT_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     # written after the ingest by the scans' occlusion removal (pipeline.engine.occlusion):
     # 1 = a moving point, left out of every block stage
     "moving": ("uint8", ()),
+    # written by the colour mapping (pipeline.engine.colour): the photo each point's rgb
+    # came from (-1: none), and the inputs' own RGB kept aside while rgb holds the mapped
+    "photo": ("int16", ()),
+    "rgb_input": ("uint16", (3,)),
 }
 INNER_CHUNK = 65536
 FSYNC_THREADS = 8  # concurrent fsync calls of fsync_tree
@@ -321,6 +325,19 @@ class TileStore:
         root = self.path / "points" / name
         if root.exists():
             shutil.rmtree(root)
+
+    def rename_point_field(self, old: str, new: str) -> None:
+        """Rename ``points/<old>`` to ``points/<new>`` (one of that name is replaced);
+        a directory rename, atomic on a local store."""
+        self._arrays.pop(f"points/{old}", None)
+        self._arrays.pop(f"points/{new}", None)
+        src, dst = self.path / "points" / old, self.path / "points" / new
+        try:
+            if dst.exists():
+                shutil.rmtree(dst)
+            os.replace(src, dst)
+        except OSError as exc:
+            raise _write_error(self.path, f"points/{new}", exc) from exc
 
     def set_attrs(self, attrs: Mapping[str, Any]) -> None:
         """Add ``attrs`` to the store's attributes."""
@@ -631,6 +648,11 @@ class TileStore:
         a: Any = zarr.open_array(str(self.path / key), mode="r")
         attrs: dict[str, Any] = dict(a.attrs)
         return np.asarray(a[...]), attrs
+
+    def read_array_window(self, key: str, window: tuple[slice, ...]) -> np.ndarray:
+        """A window ``array[window]`` of the array ``key`` (only its chunks decoded)."""
+        a: Any = zarr.open_array(str(self.path / key), mode="r")
+        return np.asarray(a[window])
 
     def create_array(
         self, key: str, *, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...]

@@ -93,8 +93,10 @@ def output_header(
     truth: bool,
     crs_wkt: str | None,
     mins: Sequence[float],
+    rgb: bool = False,
 ) -> laspy.LasHeader:
-    """The LAS 1.4 header of the output (point format 7 when an input has colour, else 6).
+    """The LAS 1.4 header of the output (point format 7 when an input has colour or
+    ``rgb`` (colour mapped from photos), else 6).
 
     Parameters
     ----------
@@ -110,9 +112,11 @@ def output_header(
         The job's CRS (the store's), written as WKT when no input has a WKT record.
     mins : (3,) floats
         The job's minimum corner: the offsets (floored) when no input is LAS.
+    rgb : bool
+        The job writes RGB (mapped from photos) even when no input has it.
     """
     las = [s for s in sources if s.info.kind == "las"]
-    has_rgb = any(s.info.has_rgb for s in sources)
+    has_rgb = rgb or any(s.info.has_rgb for s in sources)
     hdr = laspy.LasHeader(point_format=7 if has_rgb else 6, version="1.4")
     wkt_vlr = None
     if las:

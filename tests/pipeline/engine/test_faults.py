@@ -315,7 +315,8 @@ def test_driver_sigkill_at_every_phase_and_mid_blocks_then_rerun(job, tmp_path):
     """
     out = tmp_path / "out"
     assert PHASES == (
-        "ingest", "occlusion", "blocks", "planes", "outputs", "recording", "report"
+        "ingest", "occlusion", "colour_mapping", "blocks", "planes", "outputs", "recording",
+        "report",
     )  # fmt: skip
 
     rows: list[tuple[str, Run]] = []  # in the matrix once the chain's last rerun is checked
@@ -336,6 +337,10 @@ def test_driver_sigkill_at_every_phase_and_mid_blocks_then_rerun(job, tmp_path):
         r = killed("occlusion")  # the stage is off here (no manifest): only the checkpoint
         assert TileStore.open(store).complete and _done_blocks(out) == []
         rows.append(("driver SIGKILL at occlusion", r))
+
+        r = killed("colour_mapping")  # off here too (no photos): only the checkpoint
+        assert TileStore.open(store).complete and _done_blocks(out) == []
+        rows.append(("driver SIGKILL at colour_mapping", r))
 
         r = killed("blocks")
         assert TileStore.open(store).complete and _done_blocks(out) == []
