@@ -50,7 +50,7 @@ import numpy as np
 from pipeline.config import JobConfig
 from pipeline.engine.ingest import content_hash
 from pipeline.engine.store import TileStore
-from pipeline.errors import ConfigError, InputError
+from pipeline.errors import ConfigError, InputError, JobError
 from pipeline.manifest import Manifest, ManifestPhoto
 from workers.colour_mapping import (
     Camera,
@@ -353,6 +353,12 @@ def run_colour_mapping(
         moving += r["moving"]
     store.remove_group("colour")  # the images and z-buffers are not needed any more
     n = store.n_points
+    coloured = int(per_photo.sum())
+    if coloured + unseen + moving != n:  # every point accounted for
+        raise JobError(
+            f"{store.path}: the colour mapping accounted for {coloured + unseen + moving} "
+            f"points of {n}; re-run the job"
+        )
     summary = {
         "enabled": True,
         "manifest": str(manifest.path),
@@ -368,7 +374,7 @@ def run_colour_mapping(
             for m, ph in enumerate(manifest.photos)
         ],
         "points": n,
-        "coloured": int(per_photo.sum()),
+        "coloured": coloured,
         "unseen": int(unseen),
         "unseen_share": round(unseen / max(n, 1), 6),
         "moving_not_coloured": int(moving),
@@ -376,7 +382,6 @@ def run_colour_mapping(
         "tasks": {"photos": len(cams), "chunks": len(ranges)},
         "seconds": round(time.perf_counter() - t0, 4),
     }
-    assert summary["coloured"] + unseen + moving == n  # every point accounted for
     store.set_attrs({"colour_mapping": {"fingerprint": fp, "complete": True, "summary": summary}})
     say(
         f"colour mapping: {summary['coloured']} of {n} points coloured from "

@@ -155,7 +155,7 @@ def test_mapped_colours_through_the_job(scene, job) -> None:
 
 def test_rerun_reuses_then_off_restores(scene, job) -> None:
     _s, inputs, man, _cams = scene
-    d, rep, _las = job
+    d, _rep, _las = job
     again = run_job(inputs, d, CFG, manifest=load_manifest(man), log=print)
     assert again["colour_mapping"]["reused"]
     assert again["blocks"]["run"] == 0  # the same colours: the blocks are resumed
@@ -237,3 +237,22 @@ def test_station_cameras_look_where_asked() -> None:
         a = math.radians(90.0 * k)
         u, v, z = cam.project(np.array([[1.0 + 10 * math.cos(a), 2.0 + 10 * math.sin(a), 3.0]]))
         np.testing.assert_allclose([u[0], v[0], z[0]], [cam.cx, cam.cy, 10.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["grey8", "grey16", "bgr8", "bgra16"])
+def test_read_photo_gives_16_bit_rgb(tmp_path, kind) -> None:
+    from pipeline.engine.colour import read_photo
+    from pipeline.manifest import ManifestPhoto
+
+    rng = np.random.default_rng(0)
+    deep = kind.endswith("16")
+    hi = 65535 if deep else 255
+    ch = {"grey": 0, "bgr": 3, "bgra": 4}[kind.rstrip("0123456789")]
+    shape = (6, 8) if ch == 0 else (6, 8, ch)
+    img = rng.integers(0, hi + 1, shape).astype(np.uint16 if deep else np.uint8)
+    cv2.imwrite(str(tmp_path / "p.png"), img)
+    cam = Camera(fx=5.0, fy=5.0, cx=4.0, cy=3.0, width=8, height=6)
+    got = read_photo(ManifestPhoto(tmp_path / "p.png", cam, None))
+    assert got.shape == (6, 8, 3) and got.dtype == np.uint16
+    want = np.repeat(img[:, :, None], 3, 2) if ch == 0 else img[:, :, 2::-1]
+    np.testing.assert_array_equal(got, want.astype(np.uint16) * (1 if deep else 257))

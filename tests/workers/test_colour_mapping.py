@@ -8,7 +8,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.sim.camera import PhotoScene, occluded_by_box, render_photo, scene_points
-from workers.colour_mapping import Camera, ColourParams, map_colours
+from workers.colour_mapping import (
+    Camera,
+    ColourParams,
+    add_to_zbuffer,
+    map_colours,
+    sample_photo,
+    visible_points,
+    zbuffer_near,
+    zbuffer_shape,
+)
 from workers.errors import ParameterError, ShapeError
 
 #: camera axes looking along +x (x_c = -y, y_c = -z, z_c = +x)
@@ -157,3 +166,44 @@ def test_bad_inputs_raise_shape_errors() -> None:
         map_colours(xyz[:, :2], [photo], [cam])
     with pytest.raises(ShapeError, match="normals"):
         map_colours(xyz, [photo], [cam], normals=np.ones((2, 3)))
+
+
+# ------------------------------------------------- the passes, one at a time (issue 21.3)
+def test_points_beyond_the_distortion_fold_are_not_projected() -> None:
+    """Barrel distortion folds back beyond sqrt(1 / (3 |k1|)): a point far outside the
+    view (here 75 degrees off axis) would otherwise land inside the image."""
+    cam = Camera(fx=134.0, fy=134.0, cx=159.5, cy=119.5, width=320, height=240, k1=-0.05)
+    assert cam.max_r2 == pytest.approx(1 / 0.15, rel=1e-3)
+    a = np.radians(75.0)
+    u, v, _ = cam.project(np.array([[np.sin(a), 0.0, np.cos(a)], [0.1, 0.0, 1.0]]))
+    assert np.isnan(u[0]) and np.isnan(v[0])
+    assert np.isfinite(u[1])
+    assert Camera(fx=1.0, fy=1.0, cx=0.0, cy=0.0, width=2, height=2).max_r2 == np.inf
+
+
+def test_the_passes_shard_by_shard_equal_map_colours() -> None:
+    cams = [_camera(), _camera(centre=(1.0, 2.0, 1.5), yaw=0.3)]
+    photos = [render_photo(c, SCENE) for c in cams]
+    xyz, _, _ = scene_points(SCENE, 0.1)
+    p = ColourParams(max_range=9.5)
+    ref = map_colours(xyz, photos, cams, params=p)
+    parts = np.array_split(np.arange(len(xyz)), 3)
+    best = np.full(len(xyz), -np.inf)
+    photo = np.full(len(xyz), -1)
+    rgb = np.zeros((len(xyz), 3), np.float32)
+    for m, cam in enumerate(cams):
+        zb = np.full(zbuffer_shape(cam, p), np.inf)
+        for part in parts:  # the z-buffer of every point, part by part
+            add_to_zbuffer(zb, xyz[part], cam, params=p)
+        near = zbuffer_near(zb)
+        for part in parts:
+            idx, u, v, z = visible_points(xyz[part], cam, zb, near, params=p)
+            g = part[idx]
+            win = 1 / z > best[g]
+            best[g[win]] = 1 / z[win]
+            photo[g[win]] = m
+            rgb[g[win]] = sample_photo(photos[m], u[win], v[win])
+    np.testing.assert_array_equal(photo, ref.photo)
+    np.testing.assert_allclose(rgb, ref.rgb, atol=1e-4)
+    far = np.linalg.norm(xyz - cams[0].centre, axis=1) > 9.5
+    assert not (ref.photo[far] == 0).any()  # max_range
