@@ -17,7 +17,14 @@ import numpy as np
 
 from workers.colour_mapping import Camera
 
-__all__ = ["PhotoScene", "occluded_by_box", "render_photo", "scene_points", "wall_colour"]
+__all__ = [
+    "PhotoScene",
+    "occluded_by_box",
+    "pixel_rays",
+    "render_photo",
+    "scene_points",
+    "wall_colour",
+]
 
 
 @dataclass(frozen=True)
@@ -50,7 +57,7 @@ def _box_hit(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np
     return np.where((tf >= tn) & (tf > 0), np.maximum(tn, 0.0), np.inf)
 
 
-def _pixel_rays(cam: Camera) -> np.ndarray:
+def pixel_rays(cam: Camera) -> np.ndarray:
     """Unit world directions of every pixel centre, (H * W, 3), rows first."""
     vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
     xd = ((uu - cam.cx) / cam.fx).ravel()
@@ -69,7 +76,7 @@ def _pixel_rays(cam: Camera) -> np.ndarray:
 def render_photo(cam: Camera, scene: PhotoScene, background: float = 0.0) -> np.ndarray:
     """The photo the camera takes of the scene, (H, W, 3) float32 in 0..255."""
     o = cam.centre
-    d = _pixel_rays(cam)
+    d = pixel_rays(cam)
     with np.errstate(divide="ignore", invalid="ignore"):
         tw = (scene.wall_x - o[0]) / d[:, 0]
     pw = o + np.where(np.isfinite(tw), tw, 0)[:, None] * d

@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from pipeline.sim.camera import _pixel_rays
+from pipeline.sim.camera import pixel_rays
 from pipeline.sim.config import SceneConfig, resolve_config
 from pipeline.sim.geometry import ABSORB, RayBlock, salt_of
 from pipeline.sim.scene import Scene
@@ -84,7 +84,7 @@ def render_city_photo(cfg: SceneConfig, cam: Camera, *, salt: int = 7) -> np.nda
     static surfaces, (H, W, 3) uint8 RGB (module notes)."""
     scene = _scene(cfg)
     o = cam.centre - np.asarray(scene.cfg.origin, dtype=np.float64)
-    d = _pixel_rays(cam)
+    d = pixel_rays(cam)
     t, s = _cast(scene, o, d, salt_of(scene.cfg.seed, 77, salt))
     rgb = _colours(scene, o, d, t, s)
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(cam.height, cam.width, 3)
