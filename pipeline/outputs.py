@@ -29,21 +29,23 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import laspy
 import numpy as np
 
 from pipeline.classes import UNCLASSIFIED, code_colours
 from pipeline.engine.stages import Stage
 from pipeline.engine.store import TileStore
 from pipeline.errors import InputError, StoreError
-from pipeline.io.atomic import atomic_write, part_path
+from pipeline.io.atomic import atomic_write, fsync_dir, part_path
 from pipeline.io.las import input_record, output_header, set_dim, write_las
 from pipeline.io.ply import rectangle_triangles, write_mesh_ply
 from pipeline.io.png import write_png
 from pipeline.io.readers import Source
+from pipeline.io.vpc import VpcTile, point_schema, vpc_document, write_vpc
 from workers.divisions import grouped_points
 from workers.surface_models import Raster, fill_holes, hillshade, surface_rasters
 
-__all__ = ["LazDim", "merge_divisions", "write_points"]
+__all__ = ["LazDim", "merge_divisions", "write_points", "write_tile_task", "write_tiles"]
 
 
 @dataclass(frozen=True)
@@ -444,6 +446,155 @@ def _spill_dtype(dims: Sequence[LazDim]) -> np.dtype:
     return np.dtype([("i", "<i8")] + [(d.name, np.dtype(d.dtype).str) for d in dims])
 
 
+@dataclass
+class _PointPlan:
+    """What the writers of the job's points share: the result dimensions, the
+    plane lookup, the spill's record layout and folder."""
+
+    store_dims: list[LazDim]
+    dims: list[LazDim]  # written to the file: store_dims, plane, moving
+    cols: list[LazDim]  # spilled: dims and, for the tiles, the point's block
+    lut: tuple[np.ndarray, np.ndarray] | None
+    moving: bool
+    tmp_dir: Path
+    window: int
+    with_block: bool
+
+    @property
+    def dt(self) -> np.dtype:
+        return _spill_dtype(self.cols)
+
+
+BLOCK_COL = "__block__"  # the spill column of a point's block (tiles only)
+
+
+def _plan(
+    store: TileStore,
+    stages: Sequence[Stage],
+    tmp_dir: Path,
+    *,
+    window: int,
+    plane_of_patch: tuple[np.ndarray, np.ndarray] | None,
+    with_block: bool,
+) -> _PointPlan:
+    store_dims = laz_dims(stages)
+    dims = list(store_dims)
+    lut = None
+    if plane_of_patch is not None and any(d.name == "patch" for d in dims):
+        keys = np.asarray(plane_of_patch[0], dtype=np.int64)
+        order = np.argsort(keys, kind="stable")
+        lut = (keys[order], np.asarray(plane_of_patch[1], dtype=np.int32)[order])
+        dims.append(LazDim("plane", "int32", -1))
+    moving = bool((store.attrs.get("occlusion") or {}).get("complete")) and store.has_point_field(
+        "moving"
+    )
+    if moving:  # the scans' occlusion removal (pipeline.engine.occlusion)
+        dims.append(LazDim("moving", "uint8", 0))
+    cols = dims + ([LazDim(BLOCK_COL, "int32", -1)] if with_block else [])
+    return _PointPlan(store_dims, dims, cols, lut, moving, tmp_dir, window, with_block)
+
+
+def _spill_blocks(store: TileStore, blocks: Sequence[int], plan: _PointPlan) -> None:
+    """Step 1: the blocks' results, spilled into one file per (source, window)."""
+    grid = store.grid
+    off = store.offsets()
+    dt, window = plan.dt, plan.window
+    handles: dict[tuple[int, int], Any] = {}
+    try:
+        for b in blocks:
+            if not plan.cols:
+                break
+            f, last = grid.block_divisions(b)
+            a, e = int(off[f]), int(off[last])
+            src = store.read_range("source", a, e).astype(np.int64)
+            idx = store.read_range("index", a, e)
+            rec = np.empty(e - a, dtype=dt)
+            rec["i"] = idx
+            for d, arr in zip(
+                plan.store_dims,
+                store.read_block_arrays(b, [d.name for d in plan.store_dims]),
+                strict=True,
+            ):
+                rec[d.name] = arr
+            if plan.lut is not None:
+                rec["plane"] = _lookup(plan.lut, rec["patch"])
+            if plan.moving:
+                rec["moving"] = store.read_range("moving", a, e)
+            if plan.with_block:
+                rec[BLOCK_COL] = b
+            key = src * (1 << 40) + idx // window
+            order = np.argsort(key, kind="stable")
+            key, rec = key[order], rec[order]
+            cuts = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
+            for lo, hi in itertools.pairwise(cuts):
+                k = (int(key[lo] >> 40), int(key[lo] & ((1 << 40) - 1)))
+                fh = handles.get(k)
+                if fh is None:
+                    fh = handles[k] = open(plan.tmp_dir / f"w_{k[0]:05d}_{k[1]:06d}.bin", "ab")
+                rec[lo:hi].tofile(fh)
+                if len(handles) > 256:
+                    for h in handles.values():
+                        h.close()
+                    handles.clear()
+    finally:
+        for h in handles.values():
+            h.close()
+
+
+def _points_header(store: TileStore, sources: Sequence[Source], plan: _PointPlan) -> Any:
+    return output_header(
+        sources,
+        dims=[(d.name, d.dtype) for d in plan.dims],
+        truth="label" in store.fields,
+        crs_wkt=store.attrs.get("crs_wkt"),
+        mins=store.attrs["bounds"]["mins"],
+    )
+
+
+def _point_records(
+    store: TileStore,
+    sources: Sequence[Source],
+    plan: _PointPlan,
+    hdr: Any,
+    written: list[int],
+) -> Iterator[tuple[Any, dict[str, np.ndarray]]]:
+    """Step 2: each window of every source, in input order, as the records of
+    ``hdr``'s format (the input's dimensions and the results), with its spilled
+    columns (the results, and the points' blocks for the tiles). ``written[0]``
+    counts the points of the sources read to their end."""
+    counts = [int(c) for c in store.attrs["source_counts"]]
+    window, dims = plan.window, plan.dims
+    for si, s in enumerate(sources):
+        n_src = 0
+        for ch in s.chunks(window):
+            if ch.start % window:
+                raise InputError(f"{s.info.path}: reader chunks are not window-aligned")
+            wk = ch.start // window
+            rec = input_record(ch, s, hdr)
+            res = _window_results(plan.tmp_dir, si, wk, len(ch), window, plan.dt, plan.cols)
+            for d in dims:
+                set_dim(rec, d.name, res[d.name])
+            if not any(d.name == "classification" for d in dims):
+                set_dim(rec, "classification", UNCLASSIFIED)
+            if plan.moving:  # a moving point is withheld (the input's bit kept)
+                rec["withheld"] = np.asarray(rec["withheld"]).astype(bool) | (res["moving"] == 1)
+            yield rec, res
+            n_src += len(ch)
+        if n_src != counts[si]:
+            raise InputError(
+                f"{s.info.path}: {n_src} points now but {counts[si]} at ingest; "
+                "an input changed during the job - re-run it"
+            )
+        written[0] += n_src
+
+
+def _fresh_dir(path: Path) -> Path:
+    if path.exists():
+        shutil.rmtree(path)
+    path.mkdir(parents=True)
+    return path
+
+
 def write_points(
     path: str | os.PathLike[str],
     store: TileStore,
@@ -461,63 +612,129 @@ def write_points(
     dimension: a point takes its patch's plane (-1 without a patch or plane).
 
     The file is written under a temporary name and renamed at the end, so a
-    crash never leaves a file that looks complete.
+    crash never leaves a file that looks complete. The records are those the
+    tiles get (:func:`pipeline.tiles.write_tiles` uses the same steps).
     """
-    store_dims = laz_dims(stages)
-    dims = list(store_dims)
-    lut = None
-    if plane_of_patch is not None and any(d.name == "patch" for d in dims):
-        keys = np.asarray(plane_of_patch[0], dtype=np.int64)
-        order = np.argsort(keys, kind="stable")
-        lut = (keys[order], np.asarray(plane_of_patch[1], dtype=np.int32)[order])
-        dims.append(LazDim("plane", "int32", -1))
-    moving = bool((store.attrs.get("occlusion") or {}).get("complete")) and store.has_point_field(
-        "moving"
-    )
-    if moving:  # the scans' occlusion removal (pipeline.engine.occlusion)
-        dims.append(LazDim("moving", "uint8", 0))
     out = Path(path)
-    tmp_dir = out.parent / (out.name + ".spill")
-    if tmp_dir.exists():
-        shutil.rmtree(tmp_dir)
-    tmp_dir.mkdir(parents=True)
-    counts = [int(c) for c in store.attrs["source_counts"]]
-    dt = _spill_dtype(dims)
-    grid = store.grid
-    off = store.offsets()
+    tmp_dir = _fresh_dir(out.parent / (out.name + ".spill"))
+    plan = _plan(
+        store, stages, tmp_dir, window=window, plane_of_patch=plane_of_patch, with_block=False
+    )
     try:
-        # 1. spill block results keyed by (source, window)
-        handles: dict[tuple[int, int], Any] = {}
+        _spill_blocks(store, blocks, plan)  # 1. block results keyed by (source, window)
+        hdr = _points_header(store, sources, plan)  # 2. each window while re-reading its source
+        written = [0]
+        recs = (rec for rec, _ in _point_records(store, sources, plan, hdr, written))
+        write_las(out, hdr, recs, laz=laz)  # NAME.part, fsync, rename
+        return written[0]
+    except BaseException:
+        part_path(out).unlink(missing_ok=True)  # also a stale one when the spill failed
+        raise
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+# -------------------------------------------------------------------- tiles
+TILES_DIR = "tiles"  # DIR/tiles/<block>.laz
+VPC_NAME = "points.vpc"
+TILES_JOB = "job.json"  # DIR/tiles/job.json: whose tiles these are (the job's inputs)
+
+
+def tile_name(block: int, n_blocks: int) -> str:
+    """A tile's file stem: the block id, zero-padded to the job's largest (4 digits or more)."""
+    return f"{int(block):0{max(4, len(str(max(n_blocks - 1, 0))))}d}"
+
+
+def write_tile_task(records: str, tile: str, header: str, laz: bool) -> dict[str, Any]:
+    """A Dask task: the tile file ``tile`` from one block's point records.
+
+    ``records`` holds the block's records (the format of the LAS file
+    ``header``, which has no points), in input order; the tile is written under
+    a temporary name and renamed, and ``records`` removed. Returns the tile's
+    point count and bounds, read back from its header.
+    """
+    with laspy.open(header) as r:
+        hdr = r.header
+    arr = np.fromfile(records, dtype=hdr.point_format.dtype())
+    rec = laspy.ScaleAwarePointRecord(arr, hdr.point_format, hdr.scales, hdr.offsets)
+    write_las(tile, hdr, [rec], laz=laz)  # NAME.part, fsync, rename
+    os.unlink(records)
+    with laspy.open(tile) as r:
+        h = r.header
+        return {
+            "count": int(h.point_count),
+            "mins": [float(v) for v in h.mins],
+            "maxs": [float(v) for v in h.maxs],
+        }
+
+
+def write_tiles(
+    out_dir: str | os.PathLike[str],
+    store: TileStore,
+    sources: Sequence[Source],
+    stages: Sequence[Stage],
+    blocks: Sequence[int],
+    client: Any,
+    *,
+    window: int,
+    laz: bool = True,
+    plane_of_patch: tuple[np.ndarray, np.ndarray] | None = None,
+    owner: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write the tiled outputs: ``tiles/<block>.laz`` (one file per block with core
+    points) and their index ``points.vpc`` in ``out_dir``.
+
+    A tile holds its block's core points (no halo), in input order, as the very
+    records of ``points.laz`` (:func:`write_points`' two steps: the blocks'
+    results spilled per input window, then each window assembled while its
+    source is read again, here cut by block into one record file per block).
+    The tile files are then written and compressed by Dask tasks
+    (:func:`write_tile_task`, one per block). Every point is in exactly one tile.
+
+    Nothing is half-written: the tiles are made in ``tiles.staging/``, which
+    replaces ``tiles/`` once every tile is in; ``points.vpc`` is renamed into
+    place last, so a folder without it is incomplete. ``owner`` (the job's
+    inputs) is written as ``tiles/job.json``
+    (:func:`pipeline.engine.outdir.check_tiles_dir`).
+
+    Returns the number of points and tiles and the tiles' records.
+    """
+    out = Path(out_dir)
+    final, staging, old = (out / n for n in (TILES_DIR, TILES_DIR + ".staging", TILES_DIR + ".old"))
+    _fresh_dir(staging)
+    spill, parts = staging / ".spill", staging / ".blocks"
+    spill.mkdir()
+    parts.mkdir()
+    plan = _plan(
+        store, stages, spill, window=window, plane_of_patch=plane_of_patch, with_block=True
+    )
+    n_blocks = store.grid.n_blocks
+    try:
+        _spill_blocks(store, blocks, plan)
+        hdr = _points_header(store, sources, plan)
+        header = staging / ".header.las"
+        write_las(header, hdr, [], laz=False)
+        written = [0]
+        handles: dict[int, Any] = {}
+        have: set[int] = set()
         try:
-            for b in blocks:
-                if not dims:
-                    break
-                f, last = grid.block_divisions(b)
-                a, e = int(off[f]), int(off[last])
-                src = store.read_range("source", a, e).astype(np.int64)
-                idx = store.read_range("index", a, e)
-                rec = np.empty(e - a, dtype=dt)
-                rec["i"] = idx
-                for d, arr in zip(
-                    store_dims,
-                    store.read_block_arrays(b, [d.name for d in store_dims]),
-                    strict=True,
-                ):
-                    rec[d.name] = arr
-                if lut is not None:
-                    rec["plane"] = _lookup(lut, rec["patch"])
-                if moving:
-                    rec["moving"] = store.read_range("moving", a, e)
-                key = src * (1 << 40) + idx // window
-                order = np.argsort(key, kind="stable")
-                key, rec = key[order], rec[order]
-                cuts = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
+            for rec, res in _point_records(store, sources, plan, hdr, written):
+                b = res[BLOCK_COL]
+                if b.size and int(b.min()) < 0:
+                    raise StoreError(
+                        f"{store.path}: {int((b < 0).sum())} points of the inputs are in no "
+                        "done block; re-run the job"
+                    )
+                order = np.argsort(b, kind="stable")  # input order kept within a block
+                arr, b = rec.array[order], b[order]
+                cuts = np.flatnonzero(np.r_[True, b[1:] != b[:-1], True])
                 for lo, hi in itertools.pairwise(cuts):
-                    k = (int(key[lo] >> 40), int(key[lo] & ((1 << 40) - 1)))
+                    k = int(b[lo])
                     fh = handles.get(k)
                     if fh is None:
-                        fh = handles[k] = open(tmp_dir / f"w_{k[0]:05d}_{k[1]:06d}.bin", "ab")
-                    rec[lo:hi].tofile(fh)
+                        fh = handles[k] = open(parts / f"{k}.rec", "ab")
+                    have.add(k)
+                    arr[lo:hi].tofile(fh)
                     if len(handles) > 256:
                         for h in handles.values():
                             h.close()
@@ -525,49 +742,56 @@ def write_points(
         finally:
             for h in handles.values():
                 h.close()
-        # 2. assemble each window while re-reading its source
-        hdr = output_header(
-            sources,
-            dims=[(d.name, d.dtype) for d in dims],
-            truth="label" in store.fields,
-            crs_wkt=store.attrs.get("crs_wkt"),
-            mins=store.attrs["bounds"]["mins"],
+        ids = sorted(have)
+        names = [tile_name(b, n_blocks) for b in ids]
+        futs = client.map(
+            write_tile_task,
+            [str(parts / f"{b}.rec") for b in ids],
+            [str(staging / f"{n}.laz") for n in names],
+            header=str(header),
+            laz=laz,
+            pure=False,
         )
-        written = [0]
-
-        def records() -> Iterator[Any]:
-            for si, s in enumerate(sources):
-                n_src = 0
-                for ch in s.chunks(window):
-                    if ch.start % window:
-                        raise InputError(f"{s.info.path}: reader chunks are not window-aligned")
-                    wk = ch.start // window
-                    rec = input_record(ch, s, hdr)
-                    res = _window_results(tmp_dir, si, wk, len(ch), window, dt, dims)
-                    for d in dims:
-                        set_dim(rec, d.name, res[d.name])
-                    if not any(d.name == "classification" for d in dims):
-                        set_dim(rec, "classification", UNCLASSIFIED)
-                    if moving:  # a moving point is withheld (the input's bit kept)
-                        rec["withheld"] = np.asarray(rec["withheld"]).astype(bool) | (
-                            res["moving"] == 1
-                        )
-                    yield rec
-                    n_src += len(ch)
-                if n_src != counts[si]:
-                    raise InputError(
-                        f"{s.info.path}: {n_src} points now but {counts[si]} at ingest; "
-                        "an input changed during the job - re-run it"
-                    )
-                written[0] += n_src
-
-        write_las(out, hdr, records(), laz=laz)  # NAME.part, fsync, rename
-        return written[0]
+        got = client.gather(futs)
+        total = sum(int(g["count"]) for g in got)
+        if total != written[0]:
+            raise StoreError(
+                f"{store.path}: the tiles hold {total} points but the inputs {written[0]}; re-run"
+            )
+        shutil.rmtree(spill)
+        shutil.rmtree(parts)
+        header.unlink()
+        (staging / TILES_JOB).write_text(json.dumps(owner or {}, indent=1) + "\n")
+        tiles = [
+            VpcTile(f"{n}", f"./{TILES_DIR}/{n}.laz", int(g["count"]), tuple(g["mins"]),
+                    tuple(g["maxs"]))
+            for n, g in zip(names, got, strict=True)
+        ]  # fmt: skip
+        doc = vpc_document(
+            tiles,
+            crs_wkt=hdr.parse_crs().to_wkt() if hdr.parse_crs() is not None else None,
+            date=hdr.creation_date,
+            schema=point_schema(hdr.point_format),
+            laz=laz,
+        )
+        # swap the folders, then the index last: a crash leaves no points.vpc
+        (out / VPC_NAME).unlink(missing_ok=True)
+        if old.exists():
+            shutil.rmtree(old)
+        if final.exists():
+            os.replace(final, old)
+        os.replace(staging, final)
+        fsync_dir(out)
+        write_vpc(out / VPC_NAME, doc)
+        shutil.rmtree(old, ignore_errors=True)
+        return {
+            "points": int(total),
+            "tiles": len(tiles),
+            "blocks": {n: int(g["count"]) for n, g in zip(names, got, strict=True)},
+        }
     except BaseException:
-        part_path(out).unlink(missing_ok=True)  # also a stale one when the spill failed
+        shutil.rmtree(staging, ignore_errors=True)
         raise
-    finally:
-        shutil.rmtree(tmp_dir, ignore_errors=True)
 
 
 def _lookup(lut: tuple[np.ndarray, np.ndarray], key: np.ndarray) -> np.ndarray:
