@@ -67,6 +67,11 @@ def _add_job_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--class-map", metavar="NAME|FILE", help="class map: thesis, oakland5 or a TOML file"
     )
+    p.add_argument(
+        "--output",
+        choices=("file", "tiles"),
+        help="points.laz (file, default) or one LAZ per block + points.vpc (tiles)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
 
@@ -208,6 +213,7 @@ def _config(args: argparse.Namespace) -> JobConfig:
         "seed": args.seed,
         "mcrf.model_file": str(args.model) if getattr(args, "model", None) else None,
         "mcrf.class_map": getattr(args, "class_map", None),
+        "output.layout": getattr(args, "output", None),
     }
     if args.no_progress:
         over["graph.progress"] = False

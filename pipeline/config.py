@@ -571,6 +571,12 @@ class OutputConfig(Section):
         True, flag(), source="beyond the thesis",
         doc="points.laz (compressed); false writes points.las.",
     )  # fmt: skip
+    layout: str = param(
+        "file", choice("file", "tiles"), source="beyond the thesis (issue 22)",
+        doc="file: one points.laz written by the driver; tiles: one LAZ per block written "
+        "by the workers (DIR/tiles/<block>.laz) and their index DIR/points.vpc. Switch to "
+        "tiles above about 20 M points (README, Outputs).",
+    )  # fmt: skip
     write_chunk: int = param(
         2_000_000, integer(10_000, 100_000_000), unit="points", source="beyond the thesis",
         doc="Points assembled and written per chunk (bounds the writer's memory).",

@@ -37,7 +37,14 @@ from pipeline.engine.graph import (
 )
 from pipeline.engine.ingest import ingest, open_sources, store_fields
 from pipeline.engine.occlusion import check_occlusion, run_occlusion
-from pipeline.engine.outdir import OUTPUT_NAMES, OutputLock, check_out_dir
+from pipeline.engine.outdir import (
+    OUTPUT_NAMES,
+    TILE_NAMES,
+    OutputLock,
+    check_out_dir,
+    check_tiles_dir,
+    tiles_owner,
+)
 from pipeline.engine.stages import check_chain, dry_run
 from pipeline.engine.store import TileStore
 from pipeline.engine.tiling import make_grid
@@ -47,6 +54,8 @@ from pipeline.manifest import Manifest
 from pipeline.model.classifier import load_model
 from pipeline.model.classmaps import load_class_map
 from pipeline.outputs import (
+    TILES_DIR,
+    VPC_NAME,
     merge_divisions,
     merge_tables,
     patches_summary,
@@ -55,6 +64,7 @@ from pipeline.outputs import (
     write_patches,
     write_points,
     write_surface_models,
+    write_tiles,
 )
 from pipeline.planes import planes_summary, planes_task, read_planes, write_planes
 from pipeline.report.drawing import write_confusion_png
@@ -139,6 +149,9 @@ def run_job(
         say(f"warning: {w}")
     keep = preflight(config, sources)
     check_out_dir(out, [s.info.path for s in sources] + keep)
+    owner = tiles_owner([s.info.path for s in sources])
+    if config.output.layout == "tiles":
+        check_tiles_dir(out, owner)  # another job's tiles: an error before anything is written
     with contextlib.ExitStack() as stack:
         lock = stack.enter_context(OutputLock(out))
         if (stale := lock.stale_message()) is not None:
@@ -151,7 +164,7 @@ def run_job(
         )
         try:
             return _run_locked(
-                inputs, out, config, sources, c, cluster.close, say, t_job, manifest
+                inputs, out, config, sources, c, cluster.close, say, t_job, manifest, owner
             )
         except OSError as exc:
             if exc.filename:  # the CLI names the path and the cause
@@ -229,14 +242,18 @@ def _run_locked(
     say: Callable[[str], None],
     t_job: float,
     manifest: Manifest | None = None,
+    owner: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The job proper, with the output folder locked and the cluster connected.
 
-    ``close_cluster`` is called once the Dask work is over (after the planes), so
-    a local cluster's workers give their memory back before the outputs.
+    ``close_cluster`` is called once the Dask work is over (after the planes, or
+    after the tiles with ``[output] layout = "tiles"``), so a local cluster's
+    workers give their memory back before the outputs.
     """
     for stale in OUTPUT_NAMES:
         (out / stale).unlink(missing_ok=True)
+    owner = owner or tiles_owner([s.info.path for s in sources])
+    _remove_stale_tiles(out, owner, keep=config.output.layout == "tiles")
     timings: dict[str, float] = {}
 
     checkpoint("ingest")
@@ -341,29 +358,46 @@ def _run_locked(
             f"{timings['planes']:.2f} s, the rasters and patches written meanwhile)"
         )
 
+    plane_lut = None
+    if planes_info is not None:
+        pl = read_planes(store)
+        if pl is not None:
+            plane_lut = (pl["patch_id"], pl["patch_plane"])
+    tiles_info: dict[str, Any] | None = None
+    if config.output.layout == "tiles":
+        # one LAZ per block, written by the workers (before the cluster closes)
+        checkpoint("outputs")
+        t = time.perf_counter()
+        name = VPC_NAME
+        tiles_info = write_tiles(
+            out, store, sources, stages, blocks, c, window=config.output.write_chunk,
+            laz=config.output.laz, plane_of_patch=plane_lut, owner=owner,
+        )  # fmt: skip
+        written = tiles_info["points"]
+        timings["write_tiles"] = time.perf_counter() - t
+        say(
+            f"tiles: {written} points in {tiles_info['tiles']} tiles ({TILES_DIR}/, "
+            f"{VPC_NAME}; {timings['write_tiles']:.2f} s)"
+        )
     # the Dask work is over: the workers shut down while the driver writes the points
     closer = threading.Thread(target=close_cluster, name="urbanmodel-close-cluster")
     closer.start()
     try:
-        checkpoint("outputs")
-        t = time.perf_counter()
-        name = "points.laz" if config.output.laz else "points.las"
-        plane_lut = None
-        if planes_info is not None:
-            pl = read_planes(store)
-            if pl is not None:
-                plane_lut = (pl["patch_id"], pl["patch_plane"])
-        written = write_points(
-            out / name,
-            store,
-            sources,
-            stages,
-            blocks,
-            window=config.output.write_chunk,
-            laz=config.output.laz,
-            plane_of_patch=plane_lut,
-        )
-        timings["write_points"] = time.perf_counter() - t
+        if tiles_info is None:
+            checkpoint("outputs")
+            t = time.perf_counter()
+            name = "points.laz" if config.output.laz else "points.las"
+            written = write_points(
+                out / name,
+                store,
+                sources,
+                stages,
+                blocks,
+                window=config.output.write_chunk,
+                laz=config.output.laz,
+                plane_of_patch=plane_lut,
+            )
+            timings["write_points"] = time.perf_counter() - t
     finally:
         closer.join()
     points_in = int(sum(store.attrs["source_counts"]))
@@ -397,11 +431,14 @@ def _run_locked(
     report["points_out"] = written
     report["outputs"] = {
         "points": name,
+        **({"tiles": f"{TILES_DIR}/"} if tiles_info is not None else {}),
         "store": "tiles.zarr",
         "recording": "recording.rrd" if config.recording.enabled else None,
         **patch_outputs,
     }
     report["recording"] = report_rec
+    if tiles_info is not None:
+        report["tiles"] = tiles_info
     if tables.get("supervoxels") is not None:
         report["supervoxels"] = supervoxel_summary(store)
     if "mcrf" in gres.stages and "label" in store.fields:
@@ -418,6 +455,23 @@ def _run_locked(
     }
     _write_json(out / "report.json", report)
     return report
+
+
+def _remove_stale_tiles(out: Path, owner: dict[str, Any], *, keep: bool) -> None:
+    """Remove what a killed tiled job left (``tiles.staging/``, ``tiles.old/``) and, for
+    a job that writes one ``points.laz``, its own earlier ``tiles/`` (they must not look
+    current); another job's tiles are never touched."""
+    for n in TILE_NAMES[1:]:
+        if (out / n).is_dir():
+            shutil.rmtree(out / n)
+    if keep:
+        return
+    try:
+        ours = check_tiles_dir(out, owner)
+    except JobError:
+        return
+    if ours:
+        shutil.rmtree(out / TILES_DIR)
 
 
 def evaluation_class_map(config: JobConfig, model: Any) -> Any:

@@ -700,7 +700,9 @@ def write_tiles(
     Returns the number of points and tiles and the tiles' records.
     """
     out = Path(out_dir)
-    final, staging, old = (out / n for n in (TILES_DIR, TILES_DIR + ".staging", TILES_DIR + ".old"))
+    final, staging, old = (
+        out / n for n in (TILES_DIR, TILES_DIR + ".staging", TILES_DIR + ".old")
+    )
     _fresh_dir(staging)
     spill, parts = staging / ".spill", staging / ".blocks"
     spill.mkdir()

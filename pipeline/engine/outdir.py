@@ -30,16 +30,23 @@ from typing import Any
 
 from pipeline.errors import JobError
 
-__all__ = ["LOCK_NAME", "OUTPUT_NAMES", "STORE_NAMES", "OutputLock", "check_out_dir"]
+__all__ = [
+    "LOCK_NAME", "OUTPUT_NAMES", "STORE_NAMES", "TILE_NAMES", "OutputLock", "check_out_dir",
+    "check_tiles_dir", "tiles_owner",
+]  # fmt: skip
 
 # files a job writes (or removes as stale) at the top of --out
 OUTPUT_NAMES = (
     "points.laz", "points.las", "report.json", "recording.rrd", "confusion.png",
     "patches.json", "patches.ply", "dtm.png", "dsm.png", "planes.json", "planes.ply",
-    "planes_convergence.png",
+    "planes_convergence.png", "points.vpc",
 )  # fmt: skip
 # folders a job rebuilds: the store and the ingest's staging area
 STORE_NAMES = ("tiles.zarr", "tiles.zarr.staging")
+# the tiled outputs' folders (``[output] layout = "tiles"``): the tiles, their staging
+# area and the previous tiles while they are replaced
+TILE_NAMES = ("tiles", "tiles.staging", "tiles.old")
+TILES_OWNER = "job.json"  # tiles/job.json: the inputs of the job that wrote the tiles
 LOCK_NAME = ".urbanmodel.lock"
 
 
@@ -83,7 +90,7 @@ def check_out_dir(out: str | os.PathLike[str], inputs: Iterable[str | os.PathLik
         raise JobError(f"--out {o}: is a file, not a folder; give a folder for the outputs")
     res = o.resolve()
     owned = _owned(res)
-    stores = [res / n for n in STORE_NAMES]
+    stores = [res / n for n in (*STORE_NAMES, *TILE_NAMES)]
     for p in inputs:
         ip = Path(p)
         real = ip.resolve()
@@ -97,6 +104,54 @@ def check_out_dir(out: str | os.PathLike[str], inputs: Iterable[str | os.PathLik
                 "choose another --out or move the input out of the way"
             )
     return res
+
+
+def tiles_owner(inputs: Iterable[str | os.PathLike[str]]) -> dict[str, Any]:
+    """What ``tiles/job.json`` records of the job that writes the tiles: its inputs
+    (resolved paths, in order). A job with the same inputs owns the tiles."""
+    return {"urbanmodel": "tiles/1", "inputs": [str(Path(p).resolve()) for p in inputs]}
+
+
+def check_tiles_dir(out: str | os.PathLike[str], owner: dict[str, Any]) -> bool:
+    """Whether ``out/tiles`` may be replaced by the tiles of the job ``owner``
+    (:func:`tiles_owner`); False when there is no such folder.
+
+    Raises
+    ------
+    JobError
+        ``out/tiles`` is a file, or holds files that are not the tiles of a job
+        with these inputs (another job's tiles, or files without the
+        ``job.json`` a job writes there): checked before any work, so nothing
+        is written.
+    """
+    d = Path(out) / "tiles"
+    if not d.exists() and not d.is_symlink():
+        return False
+    if not d.is_dir() or d.is_symlink():
+        raise JobError(
+            f"--out {out}: {d} is not a folder the job made; the tiled outputs go there: "
+            "move it away or choose another --out"
+        )
+    entries = list(d.iterdir())
+    if not entries:
+        return True
+    rec = None
+    try:
+        rec = json.loads((d / TILES_OWNER).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        rec = None
+    if not isinstance(rec, dict) or rec.get("inputs") != owner["inputs"]:
+        if isinstance(rec, dict) and isinstance(rec.get("inputs"), list):
+            names = [str(v) for v in rec["inputs"]]
+            more = " ..." if len(names) > 2 else ""
+            theirs = f"the tiles of another job (inputs {', '.join(names[:2])}{more})"
+        else:
+            theirs = f"{len(entries)} files that no urbanmodel job of these inputs wrote"
+        raise JobError(
+            f"--out {out}: {d} holds {theirs}; the job would replace them. Remove the folder "
+            "or choose another --out (nothing was written)"
+        )
+    return True
 
 
 class OutputLock:

@@ -24,7 +24,9 @@ FAKE = Stage(
 
 
 def _fake_job(tmp_path, rng, *, crs=None):
-    parts = [np.round(rng.uniform(0, 20, (n, 3)), 3) + [500_000, 4_000_000, 0] for n in (2500, 1700)]
+    parts = [
+        np.round(rng.uniform(0, 20, (n, 3)), 3) + [500_000, 4_000_000, 0] for n in (2500, 1700)
+    ]
     paths = [write_las(tmp_path / f"s{i}.las", p) for i, p in enumerate(parts)]
     if crs is not None:
         for p in paths:
@@ -53,7 +55,9 @@ def _tile_positions(store, tile_stem):
     off = store.offsets()
     a, e = int(off[f]), int(off[last])
     counts = np.r_[0, np.cumsum(store.attrs["source_counts"])]
-    pos = counts[store.read_range("source", a, e).astype(np.int64)] + store.read_range("index", a, e)
+    pos = counts[store.read_range("source", a, e).astype(np.int64)] + store.read_range(
+        "index", a, e
+    )
     return np.sort(pos)
 
 
@@ -116,7 +120,110 @@ def test_the_vpc_gives_the_crs_and_wgs84_bounds(tmp_path, rng, dask_client):
         lo, hi = p["proj:bbox"][:3], p["proj:bbox"][3:]
         lon, lat = to.transform(lo[0], lo[1])
         assert f["bbox"][0] <= lon + 1e-9 and f["bbox"][1] <= lat + 1e-9
+        lon, lat = to.transform(hi[0], hi[1])
+        assert f["bbox"][3] >= lon - 1e-9 and f["bbox"][4] >= lat - 1e-9
         assert 14 < f["bbox"][0] < 16 and 35 < f["bbox"][1] < 37  # UTM 33N, near 36 N
         ring = f["geometry"]["coordinates"][0]
         assert ring[0] == ring[-1] and len(ring) == 5
         assert laspy.read(out / f["assets"]["data"]["href"]).header.parse_crs() == crs
+
+
+# ------------------------------------------------------------------- whole jobs
+def _scan(tmp_path, rng, n=4000):
+    xyz = np.round(np.c_[rng.uniform(0, 30, (n, 2)), rng.uniform(0, 8, n)], 3)
+    xyz[: n // 3, 2] = rng.normal(0, 0.02, n // 3)  # some ground
+    return write_las(
+        tmp_path / "scan.las",
+        xyz + [500_000, 4_000_000, 10],
+        rgb=rng.integers(0, 65535, (n, 3)),
+        classification=rng.choice(np.array([2, 5, 6, 11, 64]), n),
+    )
+
+
+def _job_cfg(layout="tiles"):
+    return JobConfig().replace(
+        **{"grid.divisions": 24, "grid.block": 8, "grid.halo": 1.0, "graph.progress": False,
+           "recording.enabled": False, "output.layout": layout}
+    )  # fmt: skip
+
+
+def test_a_tiled_job_equals_its_points_laz_and_refuses_another_jobs_tiles(
+    tmp_path, rng, dask_client
+):
+    from pipeline.engine.graph import plan_blocks
+    from pipeline.engine.stages import check_chain
+    from pipeline.engine.store import TileStore
+    from pipeline.errors import JobError
+    from pipeline.job import run_job
+    from pipeline.planes import read_planes
+
+    src = _scan(tmp_path, rng)
+    out = tmp_path / "o"
+    cfg = _job_cfg()
+    rep = run_job([src], out, cfg, client=dask_client, log=lambda m: None)
+    assert rep["state"] == "done" and rep["points_out"] == 4000 == rep["tiles"]["points"]
+    assert rep["outputs"]["points"] == "points.vpc" and rep["outputs"]["tiles"] == "tiles/"
+    assert not (out / "points.laz").exists() and not (out / "tiles.staging").exists()
+    assert (out / "planes.json").exists() and (out / "patches.json").exists()  # the tables
+    # the same job's points.laz, from its store: the tiles are its records
+    store = TileStore.open(out / "tiles.zarr")
+    stages, _ = check_chain(cfg.graph.stages, store.fields)
+    pl = read_planes(store)
+    lut = (pl["patch_id"], pl["patch_plane"]) if pl is not None else None
+    whole_path = tmp_path / "points.laz"
+    sources = open_sources([src], cfg)
+    write_points(whole_path, store, sources, stages, plan_blocks(store),
+                 window=cfg.output.write_chunk, plane_of_patch=lut)  # fmt: skip
+    whole = laspy.read(whole_path)
+    assert "plane" in whole.point_format.extra_dimension_names
+    doc = json.loads((out / "points.vpc").read_text())
+    tiles = [laspy.read(out / f["assets"]["data"]["href"]) for f in doc["features"]]
+    assert [f["properties"]["pc:count"] for f in doc["features"]] == [len(t.points) for t in tiles]
+    assert len(doc["features"]) == len(list((out / "tiles").glob("*.laz"))) == rep["tiles"]["tiles"]
+    pos = np.concatenate([_tile_positions(store, f["id"]) for f in doc["features"]])
+    cat = np.concatenate([t.points.array for t in tiles])
+    order = np.argsort(pos)
+    assert np.array_equal(pos[order], np.arange(4000))  # every point in exactly one tile
+    assert cat[order].tobytes() == whole.points.array.tobytes()
+
+    # a re-run of the same job replaces its own tiles
+    first = sorted(p.name for p in (out / "tiles").iterdir())
+    run_job([src], out, cfg, client=dask_client, log=lambda m: None)
+    assert sorted(p.name for p in (out / "tiles").iterdir()) == first
+
+    # another job's tiles (other inputs) in --out: a clear error before anything is written
+    other = tmp_path / "other"
+    other.mkdir()
+    src2 = _scan(other, rng, n=500)
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
+    with pytest.raises(JobError, match=r"holds the tiles of another job .*scan\.las"):
+        run_job([src2], out, cfg, client=dask_client, log=lambda m: None)
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
+    # ... or files no job wrote
+    stray = tmp_path / "stray"
+    (stray / "tiles").mkdir(parents=True)
+    (stray / "tiles" / "0001.laz").write_bytes(b"not ours")
+    with pytest.raises(JobError, match=r"holds 1 files that no urbanmodel job"):
+        run_job([src], stray, cfg, client=dask_client, log=lambda m: None)
+    assert sorted(p.name for p in stray.iterdir()) == ["tiles"]
+
+    # a single-file job in the same folder removes its own stale tiles and index
+    run_job([src], out, _job_cfg("file"), client=dask_client, log=lambda m: None)
+    assert (out / "points.laz").exists() and not (out / "points.vpc").exists()
+    assert not (out / "tiles").exists()
+    assert laspy.read(out / "points.laz").points.array.tobytes() == whole.points.array.tobytes()
+
+
+def test_cli_output_tiles_and_its_error_line(tmp_path, rng, capsys):
+    from pipeline.cli import main
+
+    src = _scan(tmp_path, rng, n=300)
+    (tmp_path / "o" / "tiles").mkdir(parents=True)
+    (tmp_path / "o" / "tiles" / "x.laz").write_bytes(b"x")
+    code = main(["run", str(src), "--out", str(tmp_path / "o"), "--output", "tiles"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "tiles holds 1 files" in err[0], err
+    with pytest.raises(SystemExit) as exc:  # argparse: the valid choices, exit 2
+        main(["run", str(src), "--out", str(tmp_path / "p"), "--output", "tile"])
+    assert exc.value.code == 2 and "choose from 'file', 'tiles'" in capsys.readouterr().err
+    assert not (tmp_path / "p").exists()
