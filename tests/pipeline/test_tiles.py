@@ -179,7 +179,9 @@ def test_a_tiled_job_equals_its_points_laz_and_refuses_another_jobs_tiles(
     doc = json.loads((out / "points.vpc").read_text())
     tiles = [laspy.read(out / f["assets"]["data"]["href"]) for f in doc["features"]]
     assert [f["properties"]["pc:count"] for f in doc["features"]] == [len(t.points) for t in tiles]
-    assert len(doc["features"]) == len(list((out / "tiles").glob("*.laz"))) == rep["tiles"]["tiles"]
+    assert (
+        len(doc["features"]) == len(list((out / "tiles").glob("*.laz"))) == rep["tiles"]["tiles"]
+    )
     pos = np.concatenate([_tile_positions(store, f["id"]) for f in doc["features"]])
     cat = np.concatenate([t.points.array for t in tiles])
     order = np.argsort(pos)
