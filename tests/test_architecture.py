@@ -52,6 +52,7 @@ LAZY: dict[tuple[str, str], str] = {
     # an optional dependency: CRS conversions only when an input has a CRS
     ("pipeline.engine.ingest", "pyproj"): "optional (only for inputs with a CRS)",
     ("pipeline.io.las", "pyproj"): "optional (only for inputs with a CRS)",
+    ("pipeline.io.vpc", "pyproj"): "import time (~90 ms): only tiled outputs with a CRS",
 }
 
 

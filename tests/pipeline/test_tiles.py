@@ -229,3 +229,52 @@ def test_cli_output_tiles_and_its_error_line(tmp_path, rng, capsys):
         main(["run", str(src), "--out", str(tmp_path / "p"), "--output", "tile"])
     assert exc.value.code == 2 and "choose from 'file', 'tiles'" in capsys.readouterr().err
     assert not (tmp_path / "p").exists()
+
+
+def test_points_vpc_is_valid_stac_for_pystac_and_the_schemas(tmp_path, rng, dask_client):
+    """The reference STAC reader (pystac, the test extra) parses every Item with its
+    point cloud and projection fields, and each Item validates against the schemas
+    pystac ships: the point cloud v1.0.0 and projection v1.1.0 extensions and the
+    core Item (v1.1.0, the core schema pystac bundles; we write 1.0.0, which
+    ``pdal_wrench`` and QGIS require: the Item is checked with its version swapped)."""
+    pystac = pytest.importorskip("pystac")
+    jsonschema = pytest.importorskip("jsonschema")
+    from importlib import resources
+
+    from pystac.extensions.pointcloud import PointcloudExtension
+    from pystac.extensions.projection import ProjectionExtension
+
+    pyproj = pytest.importorskip("pyproj")
+    _, sources, store = _fake_job(tmp_path, rng, crs=pyproj.CRS.from_epsg(32633))
+    out = tmp_path / "o"
+    out.mkdir()
+    write_tiles(out, store, sources, [FAKE], range(store.grid.n_blocks), dask_client, window=1000)
+    doc = json.loads((out / "points.vpc").read_text())
+    items = pystac.ItemCollection.from_dict(doc)
+    assert len(items) == len(doc["features"]) == len(list((out / "tiles").glob("*.laz")))
+    for item in items:
+        pc = PointcloudExtension.ext(item)
+        proj = ProjectionExtension.ext(item)
+        las = laspy.read(out / item.assets["data"].href)
+        assert pc.count == len(las.points) and pc.type == "lidar"
+        assert proj.bbox == pytest.approx([*las.header.mins, *las.header.maxs])
+
+    def schema(pkg, name):
+        return json.loads(resources.files(pkg).joinpath(name).read_text())
+
+    ext = "pystac.extensions"
+    checks = [
+        schema(ext, "json-schema/pointcloud/v1.0.0.json"),
+        schema(ext, "json-schema/projection/v1.1.0.json"),
+    ]
+    core = schema("pystac.validation.jsonschemas", "stac-spec/v1.1.0/item.json")
+    from pystac.validation.local_validator import get_local_schema_cache
+    from referencing import Registry, Resource
+
+    reg = Registry().with_resources(
+        (uri, Resource.from_contents(s)) for uri, s in get_local_schema_cache().items()
+    )
+    for f in doc["features"]:
+        for s in checks:
+            jsonschema.Draft7Validator(s, registry=reg).validate(f)
+        jsonschema.Draft7Validator(core, registry=reg).validate({**f, "stac_version": "1.1.0"})
