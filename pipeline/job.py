@@ -326,18 +326,6 @@ def _run_locked(
             report["planes"] = planes_summary(pl, planes_info)
         timings["planes_out"] = time.perf_counter() - t
 
-    if config.recording.enabled:
-        checkpoint("recording")
-        t = time.perf_counter()
-
-        report_rec = write_job_recording(out / "recording.rrd", store, config, gres)
-        timings["recording"] = time.perf_counter() - t
-    else:
-        report_rec = {}
-
-    checkpoint("report")
-    timings["total"] = time.perf_counter() - t_job
-    report["state"] = "done"
     report["points_out"] = written
     report["outputs"] = {
         "points": name,
@@ -345,7 +333,6 @@ def _run_locked(
         "recording": "recording.rrd" if config.recording.enabled else None,
         **patch_outputs,
     }
-    report["recording"] = report_rec
     if tables.get("supervoxels") is not None:
         report["supervoxels"] = supervoxel_summary(store)
     if "mcrf" in gres.stages and "label" in store.fields:
@@ -353,6 +340,22 @@ def _run_locked(
         report["metrics"] = evaluate_job(store, config, out)
         report["outputs"]["confusion"] = "confusion.png"
         timings["evaluate"] = time.perf_counter() - t
+
+    # the recording last: its report document shows the scores, counts and times above
+    if config.recording.enabled:
+        checkpoint("recording")
+        t = time.perf_counter()
+        report["timings"] = {k: round(v, 4) for k, v in timings.items()}
+        report_rec = write_job_recording(out / "recording.rrd", store, config, gres, report)
+        timings["recording"] = time.perf_counter() - t
+        report_rec["bytes"] = (out / "recording.rrd").stat().st_size
+    else:
+        report_rec = {}
+
+    checkpoint("report")
+    timings["total"] = time.perf_counter() - t_job
+    report["state"] = "done"
+    report["recording"] = report_rec
     report["timings"] = {k: round(v, 4) for k, v in timings.items()}
     report["throughput_points_per_s"] = round(points_in / max(timings["total"], 1e-9), 1)
     worker_rss = max((r.max_rss_kb for r in gres.done), default=0)

@@ -14,7 +14,7 @@ and written while its source is read again, so memory is bounded by the window.
 
 This module assembles the job's outputs from the store; the file formats are
 written by :mod:`pipeline.io.las` (``points.laz``), :mod:`pipeline.io.ply`
-(meshes) and :mod:`pipeline.io.png` (hillshades), and the store is read and
+(meshes) and :mod:`pipeline.io.png` (the raster maps), and the store is read and
 written through :class:`~pipeline.engine.store.TileStore`.
 """
 
@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.classes import UNCLASSIFIED, code_colours
+from pipeline.classes import CLASSES, UNCLASSIFIED, code_colours
 from pipeline.engine.stages import Stage
 from pipeline.engine.store import TileStore
 from pipeline.errors import InputError, StoreError
@@ -40,6 +40,7 @@ from pipeline.io.las import input_record, output_header, set_dim, write_las
 from pipeline.io.ply import rectangle_triangles, write_mesh_ply
 from pipeline.io.png import write_png
 from pipeline.io.readers import Source
+from pipeline.report.drawing import elevation_map
 from workers.divisions import grouped_points
 from workers.surface_models import Raster, fill_holes, hillshade, surface_rasters
 
@@ -328,6 +329,14 @@ def surface_rasters_by_block(
     return out[0], out[1]
 
 
+def _raster_title(name: str, codes: Sequence[int], cell: float) -> str:
+    """``DTM: lowest pathway/terrain point per 0.5 m cell`` (class names of the codes)."""
+    names = {c.las_code: c.name for c in CLASSES}
+    what = "/".join(names.get(int(c), f"code {int(c)}") for c in codes)
+    which = "lowest" if name == "dtm" else "highest"
+    return f"{name.upper()}: {which} {what} point per {cell:g} m cell"
+
+
 def write_surface_models(
     store: TileStore,
     codes: str,
@@ -340,7 +349,9 @@ def write_surface_models(
 ) -> dict[str, Any]:
     """DTM and DSM of the job's points (``workers.surface_models``): ``rasters/dtm``
     and ``rasters/dsm`` in the store (float32, NaN = no data; attrs origin, cell)
-    and their hillshades ``dtm.png``, ``dsm.png``. ``codes`` says whose LAS codes
+    and their maps ``dtm.png``, ``dsm.png`` (coloured by height over the hillshade,
+    with a colour bar and a scale bar in metres, at least
+    ``pipeline.report.drawing.MIN_MAP_PIXELS`` on the long side). ``codes`` says whose LAS codes
     choose the points: ``"classification"`` (the blocks' output) or ``"label"``
     (the inputs'); the points are read block by block
     (:func:`surface_rasters_by_block`)."""
@@ -348,6 +359,7 @@ def write_surface_models(
         store, codes, cell=cell, ground_codes=dtm_codes, surface_codes=dsm_codes
     )
     info: dict[str, Any] = {"cell_m": cell, "shape": list(dtm.shape)}
+    titles = {"dtm": dtm_codes, "dsm": dsm_codes}
     for name, r in (("dtm", fill_holes(dtm, fill)), ("dsm", fill_holes(dsm, fill))):
         store.write_array(
             f"rasters/{name}", r.z, dtype="float32",
@@ -355,7 +367,9 @@ def write_surface_models(
             attrs={"origin": list(r.origin), "cell": r.cell, "north_up": True},
         )  # fmt: skip
         png = out_dir / f"{name}.png"
-        write_png(png, hillshade(r), what=f"the {name.upper()} hillshade")
+        title = _raster_title(name, titles[name], r.cell)
+        img = elevation_map(r.z, hillshade(r), cell=r.cell, title=title)
+        write_png(png, img, what=f"the {name.upper()} map")
         info[name] = {
             "file": png.name,
             "cells_with_data": int(np.isfinite(r.z).sum()),

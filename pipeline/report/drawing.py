@@ -424,3 +424,133 @@ def write_convergence_png(
     if data is None:
         raise JobError(f"{path}: could not encode the convergence figure")
     write_bytes(path, data)  # NAME.part, fsync, rename
+
+
+# ------------------------------------------------------------------ elevation maps
+
+MIN_MAP_PIXELS = 800
+"""Long side of an elevation map's raster area, at least (pixels)."""
+
+
+def nice_step(span: float, target: int) -> float:
+    """A round step (1, 2 or 5 x 10^k) giving about ``target`` intervals over ``span``."""
+    if not (np.isfinite(span) and span > 0):
+        return 1.0
+    raw = span / max(target, 1)
+    mag = 10.0 ** np.floor(np.log10(raw))
+    for m in (1.0, 2.0, 5.0, 10.0):
+        if raw <= m * mag:
+            return float(m * mag)
+    return float(10.0 * mag)  # pragma: no cover - the loop always returns
+
+
+def _fmt_m(v: float, step: float) -> str:
+    v = round(v / step) * step + 0.0  # no "-0"
+    decimals = max(0, -int(np.floor(np.log10(step)))) if step < 1 else 0
+    return f"{v:.{decimals}f}"
+
+
+def elevation_map(
+    z: np.ndarray,
+    shade: np.ndarray,
+    *,
+    cell: float,
+    title: str,
+    z_range: tuple[float, float] | None = None,
+    min_pixels: int = MIN_MAP_PIXELS,
+) -> np.ndarray:
+    """An elevation raster drawn as a map: coloured by height (viridis, the viewer's
+    colormap for the same raster) under its hillshade, a colour bar in metres, a scale
+    bar in metres and a north arrow; no-data cells light grey.
+
+    Parameters
+    ----------
+    z : (H, W) float array
+        Heights (metres), row 0 the north edge, NaN where there is no data.
+    shade : (H, W) uint8
+        Its hillshade (``workers.surface_models.hillshade``).
+    cell : float
+        Cell side in metres (> 0).
+    title : str
+        Drawn above the map (ASCII).
+    z_range : (float, float), optional
+        Heights of the colour bar's ends (default: the finite heights' range).
+    min_pixels : int
+        Long side of the map area at least this many pixels: each cell becomes a
+        square of ``ceil(min_pixels / max(H, W))`` pixels (rasters already that
+        large keep one pixel per cell).
+
+    Returns
+    -------
+    (h, w, 3) uint8 BGR image.
+    """
+    a = np.asarray(z, dtype=np.float64)
+    s = np.asarray(shade)
+    if a.ndim != 2 or a.size == 0 or s.shape != a.shape:
+        raise InputError(f"elevation_map: z {a.shape} and shade {s.shape} must be one (H, W)")
+    if not (np.isfinite(cell) and cell > 0):
+        raise InputError(f"elevation_map: cell = {cell!r} must be > 0 metres")
+    ok = np.isfinite(a)
+    if z_range is None:
+        lo, hi = (float(a[ok].min()), float(a[ok].max())) if ok.any() else (0.0, 1.0)
+    else:
+        lo, hi = float(z_range[0]), float(z_range[1])
+    if not hi > lo:
+        lo, hi = lo - 0.5, lo + 0.5
+    t = np.clip((np.where(ok, a, lo) - lo) / (hi - lo), 0.0, 1.0)
+    colour = cv2.applyColorMap(np.rint(t * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+    light = 0.45 + 0.55 * (s.astype(np.float64) / 255.0)  # the relief darkens, never hides
+    rgb = np.clip(colour * light[..., None], 0, 255).astype(np.uint8)
+    rgb[~ok] = (225, 225, 225)
+    k = max(1, int(np.ceil(min_pixels / max(a.shape))))
+    rgb = np.repeat(np.repeat(rgb, k, axis=0), k, axis=1)
+    mh, mw = rgb.shape[:2]
+    px_per_m = k / cell
+
+    m, top, bar_w, label_w, bottom = 24, 48, 22, 90, 70
+    w = m + mw + m + bar_w + label_w
+    h = top + mh + bottom
+    img = np.full((h, w, 3), 255, np.uint8)
+    img[top : top + mh, m : m + mw] = rgb
+    cv2.rectangle(img, (m - 1, top - 1), (m + mw, top + mh), _INK, 1)
+    put_text(img, _ascii(title, 90), m, 14, 0.6, _INK, 1)
+
+    # colour bar, high at the top, ticks at round heights
+    bx = m + mw + m
+    ramp = cv2.applyColorMap(
+        np.linspace(255, 0, mh).astype(np.uint8)[:, None], cv2.COLORMAP_VIRIDIS
+    ).reshape(mh, 3)
+    img[top : top + mh, bx : bx + bar_w] = ramp[:, None, :]
+    cv2.rectangle(img, (bx - 1, top - 1), (bx + bar_w, top + mh), _INK, 1)
+    step = nice_step(hi - lo, 6)
+    tick = np.ceil(lo / step) * step
+    while tick <= hi + 1e-9:
+        y = top + round(float((hi - tick) / (hi - lo) * (mh - 1)))
+        cv2.line(img, (bx + bar_w, y), (bx + bar_w + 5, y), _INK, 1)
+        put_text(img, _fmt_m(tick, step), bx + bar_w + 8, y - 6, 0.42, _INK)
+        tick += step
+    put_text(img, "height (m)", bx - 4, top + mh + 8, 0.42, _INK)
+
+    # scale bar: a round length of about a quarter of the map's width
+    width_m = mw / px_per_m
+    length = nice_step(width_m / 4, 1)
+    if length * px_per_m > mw * 0.6:
+        length = nice_step(width_m / 8, 1)
+    sx, sy = m, top + mh + 26
+    seg = round(float(length * px_per_m))
+    for i in range(4):
+        x0, x1 = sx + i * seg // 4, sx + (i + 1) * seg // 4
+        cv2.rectangle(img, (x0, sy), (x1, sy + 8), _INK, -1 if i % 2 == 0 else 1)
+    put_text(img, "0", sx - 3, sy + 12, 0.42, _INK)
+    label = f"{_fmt_m(length, length)} m"
+    put_text(img, label, sx + seg - text_size(label, 0.42)[0] // 2, sy + 12, 0.42, _INK)
+    info = f"cell {cell:g} m; {a.shape[1]} x {a.shape[0]} cells; grey: no data"
+    put_text(img, info, sx + seg + 60, sy - 2, 0.42, _GREY_INK)
+
+    # north arrow in the map's top-right corner
+    nx, ny = m + mw - 22, top + 14
+    cv2.arrowedLine(img, (nx, ny + 34), (nx, ny), _WHITE, 3, cv2.LINE_AA, tipLength=0.35)
+    cv2.arrowedLine(img, (nx, ny + 34), (nx, ny), _INK, 1, cv2.LINE_AA, tipLength=0.35)
+    put_text(img, "N", nx - 5, ny + 38, 0.45, _WHITE, 2)
+    put_text(img, "N", nx - 5, ny + 38, 0.45, _INK, 1)
+    return img

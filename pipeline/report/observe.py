@@ -27,6 +27,8 @@ What a job recording holds (entity paths):
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,8 +43,9 @@ from pipeline.io.ply import rectangle_triangles
 from pipeline.model.classifier import load_model
 from pipeline.outputs import read_patches, read_raster
 from pipeline.planes import read_planes
+from pipeline.report.blueprint import job_blueprint
 from pipeline.report.drawing import height_colours, id_colours
-from pipeline.report.recording import Recording
+from pipeline.report.recording import FAILED_STATES, Recording
 from workers.surface_models import hillshade
 
 __all__ = ["sample_store", "supervoxel_region", "write_job_recording"]
@@ -219,9 +222,20 @@ def _log_planes(
 
 
 def write_job_recording(
-    path: str | os.PathLike[str], store: TileStore, config: JobConfig, gres: GraphResult
+    path: str | os.PathLike[str],
+    store: TileStore,
+    config: JobConfig,
+    gres: GraphResult,
+    report: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Write ``recording.rrd`` for a finished job; returns what was logged."""
+    """Write ``recording.rrd`` for a finished job; returns what was logged.
+
+    ``report`` is the job's report so far (``report.json``'s keys: timings, metrics,
+    counts), summarised in the recording's ``report`` document; with ``metrics``,
+    the ``confusion.png`` beside ``path`` is shown too. The default viewer layout
+    (:mod:`pipeline.report.blueprint`) is sent last.
+    """
+    report = dict(report or {})
     rc = config.recording
     grid = store.grid
     fields = tuple(f for f in ("xyz", "rgb", "label") if f in store.fields)
@@ -272,6 +286,7 @@ def write_job_recording(
                 logged["errors"] = rec.log_points("world/errors", xyz, rgb=col)
                 logged["error_rate"] = float(1.0 - right[known].mean()) if known.any() else None
         every = rc.grid_every or max(1, int(np.ceil(max(grid.nx, grid.ny) / 100)))
+        # the block borders are the per-block boxes (world/grid/blocks/<id>), selectable
         rec.log_grid(
             "world/grid",
             x0=grid.x0,
@@ -282,7 +297,6 @@ def write_job_recording(
             ny=grid.ny,
             z=float(mins[2]),
             every=every,
-            block=(grid.bx, grid.by),
         )
         logged["grid_every"] = every
         reg = supervoxel_region(store, rc.supervoxel_region, rc.supervoxel_budget)
@@ -305,10 +319,10 @@ def write_job_recording(
                 pl = read_planes(store)
                 if pl is not None and pl["patch_id"].size == pt["id"].size:
                     logged.update(_log_planes(rec, pt, pl, rc.patch_budget, config.seed))
-        for name in ("dtm", "dsm"):
-            r = read_raster(store, name)
-            if r is not None:
-                logged[name] = list(rec.log_image(f"rasters/{name}", hillshade(r)))
+        logged.update(_log_rasters(rec, store, float(np.floor(mins[2]))))
+        confusion = Path(path).parent / "confusion.png"
+        if report.get("metrics") and confusion.is_file():
+            rec.log_encoded_image("evaluation/confusion", confusion)
         states = store.block_states()
         ids = np.array(sorted(states), dtype=np.int64)
         if ids.size:
@@ -322,19 +336,171 @@ def write_job_recording(
                 np.array([int(states[int(b)].get("points", 0)) for b in ids]),
                 [str(states[int(b)].get("state")) for b in ids],
             )
+            logged["block_entities"] = _log_block_boxes(
+                rec, store, states, gres, z=float(mins[2]), start=start
+            )
         logged["blocks"] = int(ids.size)
-        rec.log_text(
-            "report",
-            "\n".join(
-                [
-                    "# urbanmodel job",
-                    f"- points: {store.n_points}",
-                    f"- grid: {grid.nx} x {grid.ny} divisions of {grid.dx:.3f} x {grid.dy:.3f} m, "
-                    f"{grid.n_blocks} blocks of {grid.bx} x {grid.by}",
-                    f"- stages: {', '.join(gres.stages)}",
-                    f"- blocks run: {len(gres.done)}, resumed: {len(gres.skipped_blocks)}, "
-                    f"failed: {len(gres.failed)}",
-                ]
-            ),
-        )
+        logged["points_total"] = int(store.n_points)
+        logged["points_share"] = round(logged["points"] / max(store.n_points, 1), 6)
+        rec.log_text("report", report_markdown(store, gres, report, logged))
+        maxs = np.asarray(store.attrs["bounds"]["maxs"], dtype=np.float64)
+        o = np.floor(mins)
+        rec.send_blueprint(job_blueprint(rec.entities, scene_bounds=(mins - o, maxs - o)))
+        logged["blueprint"] = True
     return logged
+
+
+_BLOCK_COLOUR = (255, 170, 0)
+_FAILED_COLOUR = (230, 30, 30)
+MAX_BLOCK_ENTITIES = 4096
+"""Most blocks logged as one selectable entity each (``world/grid/blocks/<id>``); a job
+with more logs their borders as one entity (``world/grid/blocks``) instead."""
+
+
+def _log_rasters(rec: Recording, store: TileStore, base: float) -> dict[str, Any]:
+    """The DTM and DSM as elevation images in metres above ``base`` (``rasters/<name>``)
+    with their hillshade over them (``rasters/<name>/hillshade``)."""
+    out: dict[str, Any] = {}
+    for name in ("dtm", "dsm"):
+        r = read_raster(store, name)
+        if r is None:
+            continue
+        lo = float(np.nanmin(r.z)) if np.isfinite(r.z).any() else base
+        got = rec.log_elevation(f"rasters/{name}", r.z, base=min(base, np.floor(lo)))
+        if got is not None:
+            rec.log_overlay(f"rasters/{name}/hillshade", hillshade(r), opacity=0.35)
+        out[name] = list(r.shape)
+    return out
+
+
+def _count(store: TileStore, block: int, name: str) -> int | None:
+    """Rows of a block's stored table (``sv_id``, ``patch_id``), None when it has none."""
+    if name not in store.block_arrays(block):
+        return None
+    return int(store.block_array_info(block, name)[0][0])
+
+
+def _log_block_boxes(
+    rec: Recording,
+    store: TileStore,
+    states: Mapping[int, Mapping[str, Any]],
+    gres: GraphResult,
+    *,
+    z: float,
+    start: Mapping[int, float],
+) -> int:
+    """Each block's footprint as a flat box at ``world/grid/blocks/<id>`` (red when it
+    failed) with its timings, counts and failure as values: selecting it in the scene
+    shows them in the selection panel. Returns the entities logged (0 when there are
+    more than :data:`MAX_BLOCK_ENTITIES` blocks: one entity of borders instead)."""
+    grid = store.grid
+    ids = sorted(int(b) for b in states)
+    if len(ids) > MAX_BLOCK_ENTITIES:
+        lo = np.array([[*grid.block_bounds(b)[:2], z] for b in ids])
+        hi = np.array([[*grid.block_bounds(b)[2:], z] for b in ids])
+        failed = [str(states[b].get("state", "")).lower() in FAILED_STATES for b in ids]
+        col = np.array([_FAILED_COLOUR if f else _BLOCK_COLOUR for f in failed], np.uint8)
+        rec.log_boxes("world/grid/blocks", lo, hi, colours=col)
+        return 0
+    for b in ids:
+        st = states[b]
+        state = str(st.get("state", ""))
+        x0, y0, x1, y1 = grid.block_bounds(b)
+        bad = state.lower() in FAILED_STATES
+        entity = f"world/grid/blocks/{b:06d}"
+        rec.log_boxes(
+            entity,
+            np.array([[x0, y0, z]]),
+            np.array([[x1, y1, z]]),
+            colours=np.array(_FAILED_COLOUR if bad else _BLOCK_COLOUR, np.uint8),
+        )
+        secs = float(st.get("seconds", 0.0))
+        pts = int(st.get("points", 0))
+        values: dict[str, Any] = {
+            "block": b,
+            "state": state,
+            "seconds": round(secs, 4),
+            "points": pts,
+            "points_per_second": round(pts / secs, 1) if secs > 0 and not bad else None,
+            "halo_points": int(st["halo_points"]) if "halo_points" in st else None,
+            "start_s": round(float(start[b]), 4) if b in start else None,
+            "resumed": b in set(gres.skipped_blocks) or None,
+            "supervoxels": _count(store, b, "sv_id") if not bad else None,
+            "patches": _count(store, b, "patch_id") if not bad else None,
+            "failure": (gres.failed.get(b) or st.get("error")) if bad else None,
+        }
+        for stage, v in (st.get("stage_seconds") or {}).items():
+            values[f"seconds_{stage}"] = round(float(v), 4)
+        rec.log_values(entity, values)
+    return len(ids)
+
+
+def report_markdown(
+    store: TileStore,
+    gres: GraphResult,
+    report: Mapping[str, Any],
+    logged: Mapping[str, Any],
+) -> str:
+    """The recording's ``report`` document: what is shown, per-stage times, accuracy,
+    counts, and where to look (markdown)."""
+    grid = store.grid
+    n = int(store.n_points)
+    shown = int(logged.get("points", 0))
+    lines = [
+        "# urbanmodel job",
+        "",
+        f"**{n:,} points**; the scene shows **{shown:,} ({100 * shown / max(n, 1):.1f} %)**, "
+        "a uniform random sample (`[recording] point_budget`).",
+        "",
+        f"Grid: {grid.nx} x {grid.ny} divisions of {grid.dx:.3f} x {grid.dy:.3f} m, "
+        f"{grid.n_blocks} blocks of {grid.bx} x {grid.by}; blocks run {len(gres.done)}, "
+        f"resumed {len(gres.skipped_blocks)}, failed {len(gres.failed)}.",
+    ]
+    timings = report.get("timings") or {}
+    stages = report.get("stages") or {}
+    rows = [(k, v.get("seconds_this_run")) for k, v in stages.items() if isinstance(v, dict)]
+    rows = [(k, v) for k, v in rows if v is not None]
+    if timings or rows:
+        lines += ["", "## Times", "", "| step | seconds |", "|---|---:|"]
+        lines += [f"| {k} | {float(v):.2f} |" for k, v in timings.items()]
+        lines += [f"| block stage {k} (sum over blocks) | {float(v):.2f} |" for k, v in rows]
+    m = report.get("metrics")
+    if m:
+        lines += [
+            "",
+            "## Accuracy",
+            "",
+            f"OA **{m['overall_accuracy']:.4f}**, mIoU **{m['miou']:.4f}** "
+            f"({m.get('points_evaluated', 0):,} points, model `{m.get('model', '')}`).",
+            "",
+            "| class | precision | recall | IoU | points |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for name, c in (m.get("per_class") or {}).items():
+            vals = [c.get(k) for k in ("precision", "recall", "iou")]
+            txt = [("-" if v is None else f"{v:.3f}") for v in vals]
+            lines.append(f"| {name} | {' | '.join(txt)} | {int(c.get('support', 0)):,} |")
+    counts = []
+    if (sv := report.get("supervoxels")) and "supervoxels" in sv:
+        counts.append(f"| super-voxels | {int(sv['supervoxels']):,} |")
+    if (pt := report.get("patches")) and "patches" in pt:
+        counts.append(f"| plane patches | {int(pt['patches']):,} |")
+    if (pl := report.get("planes")) and "planes" in pl:
+        counts.append(f"| planes | {int(pl['planes']):,} |")
+    if counts:
+        lines += ["", "## Counts", "", "| what | count |", "|---|---:|", *counts]
+    if "error_rate" in logged and logged["error_rate"] is not None:
+        lines += ["", f"Error rate of the shown points: {100 * logged['error_rate']:.2f} %."]
+    lines += [
+        "",
+        "## Where to look",
+        "",
+        "- **Scene layers**: the eye icons in the left panel switch on `world/truth`, "
+        "`world/errors` (green right, red wrong), `world/points` (scan colours), "
+        "`world/supervoxels`, `world/patches` (by class) and `world/planes` (by plane).",
+        "- **A block**: click its border in the scene (`world/grid/blocks/<id>`) and open "
+        "the selection panel (right) for its seconds, counts and failure.",
+        "- **Time series** (bottom) are on the `step` timeline; `block` and `sweep` show "
+        "them one family at a time.",
+    ]
+    return "\n".join(lines)

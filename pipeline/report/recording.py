@@ -21,7 +21,7 @@ division grid (:meth:`Recording.log_grid`, static)
     ``LineStrips3D``, one strip per drawn grid line; block borders at
     ``<entity>/blocks`` in another colour.
 block timings (:meth:`Recording.log_block_timings`)
-    ``Scalars`` on the sequence timeline ``block`` (block id) and the duration
+    ``Scalars`` on the sequence timelines ``block`` and ``step`` (block id) and the duration
     timeline ``job_time`` (block start): ``<entity>/seconds``,
     ``<entity>/points_per_second``, ``<entity>/failed`` (seconds of failed
     blocks) and a ``TextLog`` error per failed block at ``<entity>/events``.
@@ -54,6 +54,7 @@ from pipeline.errors import ConfigError
 __all__ = [
     "FAILED_STATES",
     "ORIGIN_ENTITY",
+    "STEP_TIMELINE",
     "UNCLASSIFIED_CLASS_ID",
     "WORLD",
     "Recording",
@@ -72,6 +73,13 @@ Rerun class ids are uint16, so the project's ``-1`` (see
 ``pipeline.classes.code_to_index``) cannot be logged as is; 255 is outside the
 thesis's class indices 0..4 and mirrors the 8-bit "no class" convention.
 """
+
+STEP_TIMELINE = "step"
+"""The sequence timeline every series is also logged on, beside its own (``block``,
+``sweep``): the block id for the block series, the step for the others. The viewer
+plots all time series views against the one timeline its time panel selects, so
+series on two timelines show together only on a shared one
+(:mod:`pipeline.report.blueprint`)."""
 
 FAILED_STATES = frozenset({"failed", "error"})
 """Block states (compared case-insensitively) that mark a block as failed."""
@@ -157,6 +165,7 @@ class Recording:
         self._seed = int(seed)
         self._origin: np.ndarray | None = None
         self._translated: set[str] = set()
+        self._entities: set[str] = set()
         self._closed = False
         self._stream = rr.RecordingStream(
             application_id,
@@ -200,6 +209,11 @@ class Recording:
     def origin(self) -> np.ndarray | None:
         """The world origin (copy, float64 (3,)), or None while none is set."""
         return None if self._origin is None else self._origin.copy()
+
+    @property
+    def entities(self) -> frozenset[str]:
+        """The entity paths logged so far (without the leading ``/``)."""
+        return frozenset(self._entities)
 
     @property
     def closed(self) -> bool:
@@ -706,6 +720,101 @@ class Recording:
         self._log(entity, rr.Image(a), static=True)
         return int(a.shape[0]), int(a.shape[1])
 
+    def log_overlay(self, entity: str, image: np.ndarray, *, opacity: float) -> tuple[int, int]:
+        """Log a grey (H, W) uint8 image drawn over its parent's image (static), e.g. a
+        hillshade over an elevation image; ``opacity`` in 0..1."""
+        self._check_open()
+        _check_entity(entity)
+        a = np.asarray(image)
+        if a.dtype != np.uint8 or a.ndim != 2:
+            raise ValueError(f"{entity}: overlay must be (H, W) uint8, got {a.shape} {a.dtype}")
+        if not 0.0 <= float(opacity) <= 1.0:
+            raise ValueError(f"{entity}: opacity = {opacity!r} must be in 0..1")
+        self._log(entity, rr.Image(a, opacity=float(opacity), draw_order=1.0), static=True)
+        return int(a.shape[0]), int(a.shape[1])
+
+    def log_elevation(
+        self,
+        entity: str,
+        z: np.ndarray,
+        *,
+        base: float,
+        z_range: tuple[float, float] | None = None,
+    ) -> tuple[float, float] | None:
+        """Log a raster of heights as a depth image in metres (static), coloured by height.
+
+        The viewer shows a depth image's values in metres on hover and colours them
+        with a colormap; depths must be positive, so the image holds ``z - base``
+        (``base`` <= every height, e.g. the world origin's z: then the hover value
+        is the height above the origin) and no-data cells (NaN) become 0, which the
+        viewer leaves out.
+
+        Parameters
+        ----------
+        entity : str
+        z : ndarray, shape (H, W)
+            Heights in metres (row 0 the image's top), NaN where there is no data.
+        base : float
+            The height subtracted (metres), <= every finite height.
+        z_range : (float, float), optional
+            Heights of the colormap's ends (default: the finite heights' range),
+            e.g. one range for the DTM and the DSM so that their colours compare.
+
+        Returns
+        -------
+        (float, float) or None
+            The range of the logged values (metres above ``base``), None when the
+            raster has no data (nothing logged).
+        """
+        self._check_open()
+        _check_entity(entity)
+        a = np.asarray(z, dtype=np.float64)
+        if a.ndim != 2 or a.size == 0:
+            raise ValueError(f"{entity}: z must be a non-empty (H, W) array, got {a.shape}")
+        if not math.isfinite(float(base)):
+            raise ValueError(f"{entity}: base = {base!r} must be finite")
+        ok = np.isfinite(a)
+        if not ok.any():
+            return None
+        if float(a[ok].min()) < float(base):
+            raise ValueError(f"{entity}: base = {base!r} is above the lowest height {a[ok].min()}")
+        lo, hi = (float(a[ok].min()), float(a[ok].max())) if z_range is None else z_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            raise ValueError(f"{entity}: z_range = {z_range!r} must be finite with lo <= hi")
+        # 0 is the viewer's "no depth": a height exactly at the base is lifted by 1 mm
+        depth = np.where(ok, np.maximum(a - base, 1e-3), 0.0).astype(np.float32)
+        rng = (lo - float(base), max(hi - float(base), lo - float(base) + 1e-3))
+        self._log(
+            entity,
+            rr.DepthImage(depth, meter=1.0, colormap="viridis", depth_range=rng),
+            static=True,
+        )
+        return rng
+
+    def log_encoded_image(self, entity: str, path: str | os.PathLike[str]) -> None:
+        """Log an image file (PNG, JPEG) as it is (static), e.g. ``confusion.png``."""
+        self._check_open()
+        _check_entity(entity)
+        p = Path(path)
+        if not p.is_file():
+            raise ValueError(f"{entity}: {str(p)!r} is not a file")
+        self._log(entity, rr.EncodedImage(path=p), static=True)
+
+    def log_values(self, entity: str, values: dict[str, Any]) -> None:
+        """Log named values (numbers, strings, or arrays of them) at an entity (static):
+        the viewer's selection panel shows them when the entity is selected."""
+        self._check_open()
+        _check_entity(entity)
+        clean = {str(k): v for k, v in values.items() if v is not None}
+        if clean:
+            self._log(entity, rr.AnyValues(**clean), static=True)
+
+    def send_blueprint(self, blueprint: Any) -> None:
+        """Send the viewer layout (a ``rerun.blueprint.Blueprint``) with the recording:
+        the default and active layout of this application when the file is opened."""
+        self._check_open()
+        self._stream.send_blueprint(blueprint, make_active=True, make_default=True)
+
     # --- reports -------------------------------------------------------------
 
     def log_block_timings(
@@ -719,8 +828,8 @@ class Recording:
     ) -> None:
         """Log per-block timings on the timelines ``block`` and ``job_time``.
 
-        Each block is one row on the sequence timeline ``block`` (its id) and
-        the duration timeline ``job_time`` (its start, seconds since the job
+        Each block is one row on the sequence timelines ``block`` and
+        :data:`STEP_TIMELINE` (its id) and the duration timeline ``job_time`` (its start, seconds since the job
         started), sent column-wise (one ``send_columns`` per series). Series:
 
         ``<entity>/seconds``
@@ -784,24 +893,25 @@ class Recording:
 
         self._log(
             f"{entity}/seconds",
-            rr.SeriesPoints(names=["seconds per block"], markers=["circle"], marker_sizes=[2.0]),
+            rr.SeriesPoints(names=["seconds per block"], markers=["circle"], marker_sizes=[4.0]),
             static=True,
         )
         self._log(
             f"{entity}/points_per_second",
-            rr.SeriesPoints(names=["points per second"], markers=["diamond"], marker_sizes=[2.0]),
+            rr.SeriesPoints(names=["points per second"], markers=["diamond"], marker_sizes=[4.0]),
             static=True,
         )
-        self._log(
-            f"{entity}/failed",
-            rr.SeriesPoints(
-                names=["failed block (seconds)"],
-                colors=[_FAILED_COLOUR],
-                markers=["cross"],
-                marker_sizes=[4.0],
-            ),
-            static=True,
-        )
+        if failed.any():
+            self._log(
+                f"{entity}/failed",
+                rr.SeriesPoints(
+                    names=["failed block (seconds)"],
+                    colors=[_FAILED_COLOUR],
+                    markers=["cross"],
+                    marker_sizes=[6.0],
+                ),
+                static=True,
+            )
         self._send_scalars(f"{entity}/seconds", ids[ok], start[ok], secs[ok])
         rate = ok & (secs > 0)
         self._send_scalars(
@@ -815,7 +925,7 @@ class Recording:
                 f"(started at {start[i]:.3f} s, {int(npts[i])} points)"
                 for i in fidx
             ]
-            self._stream.send_columns(
+            self._send(
                 f"{entity}/events",
                 indexes=_time_columns(ids[fidx], start[fidx]),
                 columns=rr.TextLog.columns(text=texts, level=["ERROR"] * len(texts)),
@@ -824,18 +934,20 @@ class Recording:
     def log_series(
         self, entity: str, values: np.ndarray, *, name: str, timeline: str = "sweep"
     ) -> int:
-        """Log one scalar per step on the sequence timeline ``timeline`` (0, 1, ...),
-        e.g. the IGMM's log-likelihood per Gibbs sweep; non-finite values are left
-        out. Returns the number of values logged."""
+        """Log one scalar per step on the sequence timeline ``timeline`` (0, 1, ...)
+        and on :data:`STEP_TIMELINE`, e.g. the IGMM's log-likelihood per Gibbs sweep;
+        non-finite values are left out. Returns the number of values logged."""
         self._check_open()
         _check_entity(entity)
         v = np.asarray(values, dtype=np.float64).reshape(-1)
         steps = np.flatnonzero(np.isfinite(v))
         self._log(entity, rr.SeriesLines(names=[name]), static=True)
         if steps.size:
-            self._stream.send_columns(
+            seq = steps.astype(np.int64)
+            names = dict.fromkeys([timeline, STEP_TIMELINE])
+            self._send(
                 entity,
-                indexes=[rr.TimeColumn(timeline, sequence=steps.astype(np.int64))],
+                indexes=[rr.TimeColumn(t, sequence=seq) for t in names],
                 columns=rr.Scalars.columns(scalars=v[steps]),
             )
         return int(steps.size)
@@ -868,6 +980,11 @@ class Recording:
 
     def _log(self, entity: str, *archetypes: Any, static: bool = False) -> None:
         self._stream.log(entity, *archetypes, static=static, strict=True)
+        self._entities.add(entity.strip("/"))
+
+    def _send(self, entity: str, **kwargs: Any) -> None:
+        self._stream.send_columns(entity, **kwargs)
+        self._entities.add(entity.strip("/"))
 
     def _transform_for(
         self, entity: str, origin: np.ndarray | None, local_origin: np.ndarray
@@ -886,7 +1003,7 @@ class Recording:
     ) -> None:
         if ids.size == 0:
             return
-        self._stream.send_columns(
+        self._send(
             entity,
             indexes=_time_columns(ids, start),
             columns=rr.Scalars.columns(scalars=values),
@@ -975,5 +1092,6 @@ def _grid_strips(
 def _time_columns(ids: np.ndarray, start: np.ndarray) -> list[rr.TimeColumn]:
     return [
         rr.TimeColumn("block", sequence=ids),
+        rr.TimeColumn(STEP_TIMELINE, sequence=ids),
         rr.TimeColumn("job_time", duration=start),
     ]

@@ -12,13 +12,23 @@ are ignored) and reads a file without a footer (not closed) by a full scan.
     with the world origin and the entity's translation added back).
 :func:`read_origin`
     the world origin (``world/origin``).
+:func:`read_series`
+    per entity, the rows of scalars on each timeline.
+:func:`layout_problems`
+    what keeps the recording's layout from showing the scene and every time series.
+:func:`read_blueprint`
+    the default viewer layout sent with the recording (views, containers, the time
+    panel's timeline) and each view's share of the window (:meth:`Layout.areas`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import uuid
 import warnings
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +40,16 @@ from rerun.error_utils import RerunWarning
 from pipeline.errors import InputError
 from pipeline.report.recording import ORIGIN_ENTITY
 
-__all__ = ["read_origin", "read_points", "read_recording"]
+__all__ = [
+    "Layout",
+    "LayoutView",
+    "layout_problems",
+    "read_blueprint",
+    "read_origin",
+    "read_points",
+    "read_recording",
+    "read_series",
+]
 
 _NO_FOOTER = "no footer"
 
@@ -224,3 +243,225 @@ def read_points(
     if translation is not None and len(translation):
         shift += np.asarray(translation.flatten().to_numpy(zero_copy_only=False), np.float64)
     return pts.astype(np.float64) + shift
+
+
+def read_series(path: str | os.PathLike[str]) -> dict[str, dict[str, int]]:
+    """Per entity holding scalars (``Scalars:scalars``): timeline -> rows with a value.
+
+    Static rows are counted under ``""`` (they show on every timeline).
+
+    Raises
+    ------
+    InputError
+        As :func:`read_recording`.
+    """
+    reader = _open(path, require_complete=False)
+    out: dict[str, dict[str, int]] = {}
+    try:
+        for chunk in reader.stream():
+            batch = chunk.to_record_batch()
+            col = next((c for n, c in _data_columns(batch) if n == "Scalars:scalars"), None)
+            if col is None:
+                continue
+            rows = len(col) - col.null_count
+            per = out.setdefault(chunk.entity_path.lstrip("/"), {})
+            names = list(chunk.timeline_names) or [""]
+            for t in names:
+                per[t] = per.get(t, 0) + rows
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise InputError(f"{str(path)!r} is not a readable rerun recording: {exc}") from exc
+    return out
+
+
+_CONTAINER_KINDS = {1: "tabs", 2: "horizontal", 3: "vertical", 4: "grid"}
+
+
+@dataclass(frozen=True)
+class LayoutView:
+    """One view of a blueprint: ``kind`` is rerun's class (``3D``, ``2D``,
+    ``TimeSeries``, ``TextDocument``, ...), ``contents`` its query expressions,
+    ``timelines`` those of its visible time ranges, ``hidden`` the entities it hides."""
+
+    path: str
+    kind: str
+    name: str
+    origin: str
+    contents: tuple[str, ...] = ()
+    timelines: tuple[str, ...] = ()
+    hidden: tuple[str, ...] = ()
+
+    def entities(self) -> list[str]:
+        """The entities its contents include by name (``+ path`` expressions)."""
+        out = []
+        for q in self.contents:
+            q = q.strip()
+            if q.startswith("+"):
+                q = q[1:].strip()
+            if q.startswith("-") or "*" in q or "$origin" in q:
+                continue
+            out.append(q.strip("/"))
+        return out
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A recording's blueprint: views and containers by path (``view/<uuid>``,
+    ``container/<uuid>``), the root container, the time panel's timeline."""
+
+    views: dict[str, LayoutView]
+    containers: dict[str, tuple[str, tuple[str, ...], tuple[float, ...]]]
+    root: str | None
+    timeline: str | None
+    panels: dict[str, int] = dataclasses.field(default_factory=dict)
+
+    def areas(self) -> dict[str, float]:
+        """Each view's share of the viewport (tabs share their container's area: every
+        tab gets all of it, as when it is the one shown)."""
+        out: dict[str, float] = {}
+
+        def walk(path: str, area: float) -> None:
+            if path in self.views:
+                out[path] = area
+                return
+            if path not in self.containers:
+                return
+            kind, kids, shares = self.containers[path]
+            if not kids:
+                return
+            if kind == "tabs":
+                for k in kids:
+                    walk(k, area)
+                return
+            w = list(shares) if len(shares) == len(kids) else [1.0] * len(kids)
+            total = sum(w) or 1.0
+            for k, s in zip(kids, w, strict=True):
+                walk(k, area * s / total)
+
+        if self.root is not None:
+            walk(self.root, 1.0)
+        return out
+
+
+def _values(batch: pa.RecordBatch) -> dict[str, object]:
+    """Component -> the last row's value (a Python list of its items)."""
+    out: dict[str, object] = {}
+    for name, column in _data_columns(batch):
+        for i in range(len(column) - 1, -1, -1):
+            if column[i].is_valid:
+                out[name] = column[i].as_py()
+                break
+    return out
+
+
+def read_blueprint(path: str | os.PathLike[str]) -> Layout | None:
+    """The default blueprint sent with a recording, or None when it has none.
+
+    Raises
+    ------
+    InputError
+        As :func:`read_recording`.
+    """
+    reader = _open(path, require_complete=False)
+    stores = reader.blueprints()
+    if not stores:
+        return None
+    ents: dict[str, dict[str, object]] = {}
+    try:
+        for chunk in reader.stream(store=stores[-1]):
+            ents.setdefault(chunk.entity_path.strip("/"), {}).update(
+                _values(chunk.to_record_batch())
+            )
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise InputError(f"{str(path)!r} is not a readable rerun recording: {exc}") from exc
+
+    def first(v: object) -> object:
+        return v[0] if isinstance(v, list) and v else v
+
+    views: dict[str, LayoutView] = {}
+    containers: dict[str, tuple[str, tuple[str, ...], tuple[float, ...]]] = {}
+    for e, comps in ents.items():
+        parts = e.split("/")
+        if len(parts) == 2 and parts[0] == "view":
+            sub = {k: v for k, v in ents.items() if k.startswith(e + "/")}
+            ranges = sub.get(f"{e}/VisibleTimeRanges", {}).get("VisibleTimeRanges:ranges") or []
+            prefix = f"{e}/ViewContents/overrides/"
+            hidden = tuple(
+                k[len(prefix) :].removesuffix("/visualizers")
+                for k, v in sub.items()
+                if k.startswith(prefix) and v.get("EntityBehavior:visible") == [False]
+            )
+            views[e] = LayoutView(
+                path=e,
+                kind=str(first(comps.get("ViewBlueprint:class_identifier"))),
+                name=str(first(comps.get("ViewBlueprint:display_name")) or ""),
+                origin=str(first(comps.get("ViewBlueprint:space_origin")) or "/"),
+                contents=tuple(
+                    sub.get(f"{e}/ViewContents", {}).get("ViewContents:query") or []  # type: ignore[arg-type]
+                ),
+                timelines=tuple(str(r["timeline"]) for r in ranges),  # type: ignore[union-attr, index]
+                hidden=tuple(sorted(hidden)),
+            )
+        elif len(parts) == 2 and parts[0] == "container":
+            kind = _CONTAINER_KINDS.get(
+                int(first(comps.get("ContainerBlueprint:container_kind")) or 0), "?"
+            )  # type: ignore[call-overload]
+            shares = comps.get("ContainerBlueprint:col_shares") or comps.get(
+                "ContainerBlueprint:row_shares"
+            )
+            containers[e] = (
+                kind,
+                tuple(comps.get("ContainerBlueprint:contents") or []),  # type: ignore[arg-type]
+                tuple(float(x) for x in (shares or [])),  # type: ignore[union-attr]
+            )
+    root_bytes = first(ents.get("viewport", {}).get("ViewportBlueprint:root_container"))
+    root = f"container/{uuid.UUID(bytes=bytes(root_bytes))}" if root_bytes else None  # type: ignore[arg-type]
+    timeline = first(ents.get("time_panel", {}).get("TimePanelBlueprint:timeline"))
+    panels = {
+        p: int(first(ents[p]["PanelBlueprint:state"]))  # type: ignore[call-overload]
+        for p in ("blueprint_panel", "selection_panel")
+        if "PanelBlueprint:state" in ents.get(p, {})
+    }
+    return Layout(views, containers, root, None if timeline is None else str(timeline), panels)
+
+
+def layout_problems(path: str | os.PathLike[str]) -> list[str]:
+    """What keeps a recording from opening as issue 23 asks; empty when nothing does.
+
+    * the file carries a blueprint;
+    * the 3-D view of ``world`` is the largest pane, at least half the viewport;
+    * every time series view names its timelines (its visible time ranges), among
+      them the time panel's, and each of its entities has scalars on each of them
+      (so no plot is empty when the recording opens, nor on its own timeline).
+
+    Raises
+    ------
+    InputError
+        As :func:`read_recording`.
+    """
+    layout = read_blueprint(path)
+    if layout is None:
+        return ["the recording carries no blueprint"]
+    out: list[str] = []
+    areas = layout.areas()
+    if not areas:
+        return ["the blueprint has no view"]
+    largest = max(areas, key=lambda v: areas[v])
+    big = layout.views[largest]
+    if big.kind != "3D" or big.origin.strip("/") != "world":
+        out.append(f"the largest pane is {big.kind} {big.name!r}, not the 3-D scene")
+    if areas[largest] < 0.5:
+        out.append(f"the scene takes {areas[largest]:.0%} of the viewport (< 50 %)")
+    series = read_series(path)
+    views = [v for v in layout.views.values() if v.kind == "TimeSeries"]
+    if not views:
+        out.append("no time series view")
+    for v in views:
+        if not v.entities():
+            out.append(f"{v.name}: no entity")
+        if layout.timeline not in v.timelines:
+            out.append(f"{v.name}: not on the time panel's timeline {layout.timeline!r}")
+        for e in v.entities():
+            for t in dict.fromkeys([*v.timelines, layout.timeline]):
+                if not series.get(e, {}).get(str(t), 0):
+                    out.append(f"{v.name}: {e} has no data on {t}")
+    return out

@@ -13,7 +13,7 @@ from pipeline.engine.graph import FAIL_ENV
 from pipeline.engine.store import TileStore
 from pipeline.errors import BlockFailedError, InputError
 from pipeline.job import run_job
-from pipeline.report.rrd_reader import read_points, read_recording
+from pipeline.report.rrd_reader import layout_problems, read_points, read_recording
 from workers.colour import normalised_rgb
 
 
@@ -175,8 +175,17 @@ def test_recording_holds_points_and_grid(tmp_path, dask_client, rng):
     assert ents["world/points"]["Points3D:positions"] == 1000 == rep["recording"]["points"]
     assert ents["world/truth"]["Points3D:class_ids"] == 1000
     assert ents["world/grid"]["LineStrips3D:strips"] > 0
-    assert ents["world/grid/blocks"]["LineStrips3D:strips"] > 0
     assert ents["blocks/seconds"]["Scalars:scalars"] == rep["blocks"]["run"]
+    # every block a selectable box with its timings and counts (issue 23)
+    states = TileStore.open(tmp_path / "o" / "tiles.zarr").block_states()
+    assert rep["recording"]["block_entities"] == len(states) > 1
+    for b in states:
+        e = ents[f"world/grid/blocks/{b:06d}"]
+        assert e["Boxes3D:half_sizes"] == 1
+        assert {"seconds", "points", "supervoxels", "patches", "state"} <= set(e)
+    assert rep["recording"]["points_share"] == round(1000 / 5000, 6)
+    assert rep["recording"]["bytes"] == (tmp_path / "o" / "recording.rrd").stat().st_size
+    assert layout_problems(tmp_path / "o" / "recording.rrd") == []
     assert "AnnotationContext:context" in ents["world"]
     pts = read_points(tmp_path / "o" / "recording.rrd", "world/points", absolute=True)
     # every logged point is an input point (float32 in the viewer, relative to the origin)

@@ -165,7 +165,7 @@ def test_full_recording_values(full: Full) -> None:
     assert batch.column("block").to_pylist() == full.failed
     got = [v[0] for v in batch.column("Scalars:scalars").to_pylist()]
     np.testing.assert_allclose(got, full.seconds[full.failed])
-    assert set(failed_chunk.timeline_names) == {"block", "job_time"}
+    assert set(failed_chunk.timeline_names) == {"block", "step", "job_time"}
     # job_time is a duration timeline: the block starts, in ns.
     starts = np.linspace(0.0, 120.0, full.n_blocks)[full.failed]
     job_time = batch.column("job_time").cast("int64").to_numpy()
