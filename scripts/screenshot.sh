@@ -54,4 +54,16 @@ if [ ! -s "$png" ]; then
     echo "screenshot: the viewer wrote no $png" >&2
     exit 1
 fi
+# the viewer's pixels are twice the window's points: back to the window's size
+"$VENV/bin/python" - "$png" "$w" "$h" << 'EOF'
+import sys
+
+import cv2
+
+path, w, h = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+img = cv2.imread(path, cv2.IMREAD_COLOR)
+if img.shape[1] > w:
+    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+cv2.imwrite(path, img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+EOF
 echo "screenshot: $png ($(stat -c %s "$png") bytes) of $rec"

@@ -133,3 +133,70 @@ def test_convergence_png_is_deterministic(tmp_path):
     assert data == (tmp_path / "b.png").read_bytes()
     assert img.shape == (560, 900, 3)
     assert (img == 235).all(axis=2).sum() > 1000  # the burn-in is shaded
+
+
+# ------------------------------------------------------------------ elevation maps
+
+
+def _slope(h=120, w=121, cell=0.5):
+    """Heights rising 0 -> 12 m from west to east, a no-data hole in the middle."""
+    z = np.tile(np.linspace(0.0, 12.0, w), (h, 1))
+    z[50:60, 50:60] = np.nan
+    return z, np.full((h, w), 200, np.uint8), cell
+
+
+def test_elevation_map_is_at_least_800_px_and_scaled_by_whole_cells():
+    from pipeline.report.drawing import MIN_MAP_PIXELS, elevation_map
+
+    z, shade, cell = _slope()
+    img = elevation_map(z, shade, cell=cell, title="DTM")
+    assert img.dtype == np.uint8 and img.ndim == 3
+    assert max(img.shape[:2]) >= MIN_MAP_PIXELS
+    # 121 cells -> 7 px a cell (ceil(800 / 121)): the map area is 847 px wide
+    big = elevation_map(z, shade, cell=cell, title="DTM", min_pixels=1600)
+    assert big.shape[1] - img.shape[1] == (14 - 7) * 121
+    # a raster already that large keeps one pixel per cell
+    z2, s2, _ = _slope(900, 1000)
+    assert elevation_map(z2, s2, cell=cell, title="x").shape[1] < 1000 + 300
+
+
+def test_elevation_map_colours_follow_height_and_no_data_is_grey():
+    from pipeline.report.drawing import elevation_map
+
+    z, shade, cell = _slope()
+    img = elevation_map(z, shade, cell=cell, title="DTM")
+    k = 7
+    top, left = 48, 24  # the map's corner (title band, margin)
+    row = top + 10 * k
+    west = img[row, left + 2 * k].astype(int)
+    east = img[row, left + 118 * k].astype(int)
+    hole = img[top + 55 * k, left + 55 * k]
+    # viridis: low is dark purple (blue > red), high is yellow (red and green > blue)
+    assert west[0] > west[2] and east[2] > east[0] and east.sum() > west.sum()
+    assert tuple(hole) == (225, 225, 225)
+    # the colour bar (right of the map) runs from yellow at its top to purple at its foot
+    bx = left + 121 * k + 24 + 10
+    assert img[top + 2, bx, 2] > img[top + 2, bx, 0]
+    assert img[top + 120 * k - 3, bx, 0] > img[top + 120 * k - 3, bx, 2]
+
+
+def test_elevation_map_draws_a_scale_bar_of_round_metres():
+    from pipeline.report.drawing import elevation_map, nice_step
+
+    assert nice_step(30.25, 1) == 50.0 and nice_step(7.0, 1) == 10.0 and nice_step(0.3, 6) == 0.05
+    z, shade, cell = _slope()
+    img = elevation_map(z, shade, cell=cell, title="DTM")
+    # 121 cells of 0.5 m = 60.5 m; a quarter rounds to 20 m = 280 px at 14 px/m
+    sy = 48 + 120 * 7 + 26 + 4  # 120 rows of 7 px, the bar 26 px below
+    dark = np.flatnonzero((img[sy, :, :] < 100).all(axis=1))
+    assert dark.min() == 24 and 24 + 280 - 3 <= dark.max() <= 24 + 280 + 1
+
+
+def test_elevation_map_rejects_bad_inputs():
+    from pipeline.report.drawing import elevation_map
+
+    z, shade, _ = _slope()
+    with pytest.raises(InputError, match="one"):
+        elevation_map(z, shade[:, :-1], cell=0.5, title="x")
+    with pytest.raises(InputError, match="cell"):
+        elevation_map(z, shade, cell=0.0, title="x")
