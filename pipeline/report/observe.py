@@ -368,7 +368,7 @@ def _log_rasters(rec: Recording, store: TileStore, base: float) -> dict[str, Any
         lo = float(np.nanmin(r.z)) if np.isfinite(r.z).any() else base
         got = rec.log_elevation(f"rasters/{name}", r.z, base=min(base, np.floor(lo)))
         if got is not None:
-            rec.log_overlay(f"rasters/{name}/hillshade", hillshade(r), opacity=0.35)
+            rec.log_shading(f"rasters/{name}/hillshade", hillshade(r), nodata=~np.isfinite(r.z))
         out[name] = list(r.shape)
     return out
 

@@ -86,6 +86,7 @@ FAILED_STATES = frozenset({"failed", "error"})
 
 _UNCLASSIFIED_COLOUR = (128, 128, 128)
 _GRID_COLOUR = (110, 110, 110)
+_NODATA_GREY = (75, 75, 75)
 _BLOCK_COLOUR = (255, 170, 0)
 _FAILED_COLOUR = (230, 30, 30)
 _AUTO_GRID_LINES = 100
@@ -720,17 +721,37 @@ class Recording:
         self._log(entity, rr.Image(a), static=True)
         return int(a.shape[0]), int(a.shape[1])
 
-    def log_overlay(self, entity: str, image: np.ndarray, *, opacity: float) -> tuple[int, int]:
-        """Log a grey (H, W) uint8 image drawn over its parent's image (static), e.g. a
-        hillshade over an elevation image; ``opacity`` in 0..1."""
+    def log_shading(
+        self,
+        entity: str,
+        shade: np.ndarray,
+        *,
+        nodata: np.ndarray | None = None,
+        flat: int = 180,
+    ) -> tuple[int, int]:
+        """Log a hillshade (grey (H, W) uint8) as a shading layer over its parent's
+        image (static): slopes darker than ``flat`` (the shade of level ground, 255 sin
+        45 deg) are drawn in translucent black, brighter ones in translucent white,
+        level ground fully transparent, so the colours underneath keep their hue;
+        ``nodata`` cells (a (H, W) bool mask) are opaque grey."""
         self._check_open()
         _check_entity(entity)
-        a = np.asarray(image)
+        a = np.asarray(shade)
         if a.dtype != np.uint8 or a.ndim != 2:
-            raise ValueError(f"{entity}: overlay must be (H, W) uint8, got {a.shape} {a.dtype}")
-        if not 0.0 <= float(opacity) <= 1.0:
-            raise ValueError(f"{entity}: opacity = {opacity!r} must be in 0..1")
-        self._log(entity, rr.Image(a, opacity=float(opacity), draw_order=1.0), static=True)
+            raise ValueError(f"{entity}: shade must be (H, W) uint8, got {a.shape} {a.dtype}")
+        s = a.astype(np.float64)
+        dark = np.clip((flat - s) / max(flat, 1), 0.0, 1.0)
+        light = np.clip((s - flat) / max(255 - flat, 1), 0.0, 1.0)
+        rgba = np.zeros((*a.shape, 4), np.uint8)
+        rgba[..., :3] = np.where((light > 0)[..., None], 255, 0).astype(np.uint8)
+        alpha = np.where(light > 0, 0.5 * light, 0.85 * dark)
+        rgba[..., 3] = np.rint(255 * alpha).astype(np.uint8)
+        if nodata is not None:
+            m = np.asarray(nodata, dtype=bool)
+            if m.shape != a.shape:
+                raise ValueError(f"{entity}: nodata {m.shape} must have the shade's shape")
+            rgba[m] = (_NODATA_GREY[0], _NODATA_GREY[1], _NODATA_GREY[2], 255)
+        self._log(entity, rr.Image(rgba, color_model="RGBA", draw_order=1.0), static=True)
         return int(a.shape[0]), int(a.shape[1])
 
     def log_elevation(

@@ -43,7 +43,7 @@ def _write(path: Path, *, failed: bool = True, planes: bool = True) -> None:
         z = 40.0 + rng.random((30, 40)) * 5
         z[0, :3] = np.nan
         assert rec.log_elevation("rasters/dtm", z, base=40.0) is not None
-        rec.log_overlay("rasters/dtm/hillshade", np.zeros((30, 40), np.uint8), opacity=0.3)
+        rec.log_shading("rasters/dtm/hillshade", np.full((30, 40), 200, np.uint8))
         rec.log_block_timings(
             "blocks",
             np.arange(n_blocks),
