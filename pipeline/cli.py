@@ -67,6 +67,13 @@ def _add_job_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
+    p.add_argument(
+        "--region-recordings",
+        type=int,
+        metavar="K",
+        help="also write one recording per square of K x K blocks to recordings/ "
+        "([recording] region_blocks)",
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -157,6 +164,7 @@ def _config(args: argparse.Namespace) -> JobConfig:
         "seed": args.seed,
         "mcrf.model_file": str(args.model) if getattr(args, "model", None) else None,
         "mcrf.class_map": getattr(args, "class_map", None),
+        "recording.region_blocks": args.region_recordings,
     }
     if args.no_progress:
         over["graph.progress"] = False

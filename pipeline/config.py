@@ -588,6 +588,11 @@ class RecordingConfig(Section):
         200_000, integer(0, 10_000_000), unit="patches", source="5.4",
         doc="Plane patches drawn as a mesh (uniform sample with the job seed; 0 = all).",
     )  # fmt: skip
+    region_blocks: int = param(
+        0, integer(0, 100_000), unit="blocks", source="beyond the thesis",
+        doc="Also write one recording per square of region_blocks x region_blocks blocks "
+        "(recordings/r<ix>_<iy>.rrd, each with the whole point budget); 0 = none.",
+    )  # fmt: skip
 
     def _check(self) -> None:
         r = self.supervoxel_region

@@ -56,7 +56,7 @@ from pipeline.outputs import (
 from pipeline.planes import planes_summary, planes_task, read_planes, write_planes
 from pipeline.report.drawing import write_confusion_png
 from pipeline.report.evaluate import StreamingEvaluation
-from pipeline.report.observe import write_job_recording
+from pipeline.report.observe import write_job_recording, write_region_recordings
 
 # dask_client, worker_environ and WORKER_MALLOC live in .cluster; importable from here too
 __all__ = ["WORKER_MALLOC", "dask_client", "run_job", "worker_environ"]
@@ -347,8 +347,12 @@ def _run_locked(
         t = time.perf_counter()
         report["timings"] = {k: round(v, 4) for k, v in timings.items()}
         report_rec = write_job_recording(out / "recording.rrd", store, config, gres, report)
-        timings["recording"] = time.perf_counter() - t
         report_rec["bytes"] = (out / "recording.rrd").stat().st_size
+        regions = write_region_recordings(out, store, config, gres, report)
+        if regions:
+            report_rec["regions"] = regions
+            report["outputs"]["recordings"] = [r["file"] for r in regions]
+        timings["recording"] = time.perf_counter() - t
     else:
         report_rec = {}
 

@@ -27,7 +27,8 @@ What a job recording holds (entity paths):
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,9 +47,16 @@ from pipeline.planes import read_planes
 from pipeline.report.blueprint import job_blueprint
 from pipeline.report.drawing import height_colours, id_colours
 from pipeline.report.recording import FAILED_STATES, Recording
-from workers.surface_models import hillshade
+from workers.surface_models import Raster, hillshade
 
-__all__ = ["sample_store", "supervoxel_region", "write_job_recording"]
+__all__ = [
+    "Region",
+    "recording_regions",
+    "sample_store",
+    "supervoxel_region",
+    "write_job_recording",
+    "write_region_recordings",
+]
 
 
 def sample_store(
@@ -57,6 +65,7 @@ def sample_store(
     rng: np.random.Generator,
     fields: tuple[str, ...],
     results: tuple[str, ...] = (),
+    only: Collection[int] | None = None,
 ) -> dict[str, np.ndarray]:
     """A uniform random sample of at most ``budget`` stored points, drawn and read
     block by block.
@@ -85,6 +94,8 @@ def sample_store(
     results : tuple of str
         Per-point block outputs to read as well (every non-empty block must hold
         them), returned under ``"result:<name>"``.
+    only : collection of int, optional
+        Draw from these blocks' points alone (a region's recording).
 
     Returns
     -------
@@ -92,6 +103,9 @@ def sample_store(
         The fields, the results and ``_pos``: the sample's store indices (sorted).
     """
     blocks = store.point_blocks()
+    if only is not None:
+        keep = set(int(b) for b in only)
+        blocks = [t for t in blocks if t[0] in keep]
     sizes = np.array([hi - lo for _, lo, hi in blocks], dtype=np.int64)
     n = int(sizes.sum())
     k = min(max(int(budget), 0), n)
@@ -227,8 +241,12 @@ def write_job_recording(
     config: JobConfig,
     gres: GraphResult,
     report: Mapping[str, Any] | None = None,
+    region: Region | None = None,
 ) -> dict[str, Any]:
     """Write ``recording.rrd`` for a finished job; returns what was logged.
+
+    With ``region``, the recording shows that region alone (its blocks' points at
+    the whole point budget, its patches, super-voxels, raster cells and blocks).
 
     ``report`` is the job's report so far (``report.json``'s keys: timings, metrics,
     counts), summarised in the recording's ``report`` document; with ``metrics``,
@@ -244,18 +262,29 @@ def write_job_recording(
         results = ("classification",)
         if "label" in fields and store.has_point_results("label"):
             results = ("classification", "label")
+    only = None if region is None else region.blocks
     sample = sample_store(
-        store, rc.point_budget, np.random.default_rng([config.seed, 7]), fields, results
+        store, rc.point_budget, np.random.default_rng([config.seed, 7]), fields, results, only
     )
     xyz = sample["xyz"].reshape(-1, 3)
     mins = np.asarray(store.attrs["bounds"]["mins"], dtype=np.float64)
+    maxs = np.asarray(store.attrs["bounds"]["maxs"], dtype=np.float64)
     logged: dict[str, Any] = {}
+    rid = f"urbanmodel-{store.attrs.get('fingerprint', '')[:16]}-{config.seed}"
+    ix0, iy0, ix1, iy1 = 0, 0, grid.nx, grid.ny
+    if region is not None:
+        rid += f"-{region.name}"
+        ix0, iy0, ix1, iy1 = region.cells
+        x0, y0, x1, y1 = region.bounds
+        mins = np.array([max(mins[0], x0), max(mins[1], y0), mins[2]])
+        maxs = np.array([min(maxs[0], x1), min(maxs[1], y1), maxs[2]])
+        logged["region"] = {"name": region.name, "bounds": list(region.bounds)}
     # recording.rrd.part, flushed by the sink's close, then fsynced and renamed
     with (
         atomic_path(path) as part,
         Recording(
             part,
-            recording_id=f"urbanmodel-{store.attrs.get('fingerprint', '')[:16]}-{config.seed}",
+            recording_id=rid,
             point_budget=rc.point_budget,
             seed=config.seed,
         ) as rec,
@@ -285,21 +314,25 @@ def write_job_recording(
                 col[known & ~right] = (230, 40, 40)
                 logged["errors"] = rec.log_points("world/errors", xyz, rgb=col)
                 logged["error_rate"] = float(1.0 - right[known].mean()) if known.any() else None
-        every = rc.grid_every or max(1, int(np.ceil(max(grid.nx, grid.ny) / 100)))
+        nx, ny = ix1 - ix0, iy1 - iy0
+        every = rc.grid_every or max(1, int(np.ceil(max(nx, ny) / 100)))
         # the block borders are the per-block boxes (world/grid/blocks/<id>), selectable
         rec.log_grid(
             "world/grid",
-            x0=grid.x0,
-            y0=grid.y0,
+            x0=grid.x0 + ix0 * grid.dx,
+            y0=grid.y0 + iy0 * grid.dy,
             dx=grid.dx,
             dy=grid.dy,
-            nx=grid.nx,
-            ny=grid.ny,
+            nx=nx,
+            ny=ny,
             z=float(mins[2]),
             every=every,
         )
         logged["grid_every"] = every
-        reg = supervoxel_region(store, rc.supervoxel_region, rc.supervoxel_budget)
+        sv_region = rc.supervoxel_region
+        if not sv_region and region is not None:
+            sv_region = region.bounds  # about the budget nearest the region's centre
+        reg = supervoxel_region(store, sv_region, rc.supervoxel_budget)
         if reg is None and (store.path / "supervoxels").exists():
             logged["supervoxels"] = 0  # none in the region (or a budget of 0)
         if reg is not None:
@@ -314,16 +347,27 @@ def write_job_recording(
             )
         if "ransac" in gres.stages:
             pt = read_patches(store)
+            pl = read_planes(store) if pt is not None else None
+            if pt is not None and pl is not None and pl["patch_id"].size != pt["id"].size:
+                pl = None
+            if pt is not None and region is not None:
+                inside = region.contains(pt["centroid"].reshape(-1, 3))
+                pt = {k: v[inside] for k, v in pt.items()}
+                if pl is not None:
+                    pl = {**pl, "patch_plane": pl["patch_plane"][inside]}
             if pt is not None and pt["id"].size:
                 logged["patches"] = _log_patches(rec, pt, rc.patch_budget, config.seed)
-                pl = read_planes(store)
-                if pl is not None and pl["patch_id"].size == pt["id"].size:
+                if pl is not None:
                     logged.update(_log_planes(rec, pt, pl, rc.patch_budget, config.seed))
-        logged.update(_log_rasters(rec, store, float(np.floor(mins[2]))))
+        logged.update(
+            _log_rasters(rec, store, float(np.floor(mins[2])), None if region is None else region)
+        )
         confusion = Path(path).parent / "confusion.png"
         if report.get("metrics") and confusion.is_file():
             rec.log_encoded_image("evaluation/confusion", confusion)
         states = store.block_states()
+        if region is not None:
+            states = {b: v for b, v in states.items() if b in region.blocks}
         ids = np.array(sorted(states), dtype=np.int64)
         if ids.size:
             t0 = min(float(r.start) for r in gres.done) if gres.done else 0.0
@@ -340,11 +384,13 @@ def write_job_recording(
                 rec, store, states, gres, z=float(mins[2]), start=start
             )
         logged["blocks"] = int(ids.size)
-        logged["points_total"] = int(store.n_points)
-        logged["points_share"] = round(logged["points"] / max(store.n_points, 1), 6)
+        total = int(store.n_points)
+        if region is not None:
+            total = sum(hi - lo for b, lo, hi in store.point_blocks() if b in region.blocks)
+        logged["points_total"] = total
+        logged["points_share"] = round(logged["points"] / max(total, 1), 6)
         rec.log_text("report", report_markdown(store, gres, report, logged))
-        maxs = np.asarray(store.attrs["bounds"]["maxs"], dtype=np.float64)
-        o = np.floor(mins)
+        o = np.floor(np.asarray(store.attrs["bounds"]["mins"], dtype=np.float64))
         rec.send_blueprint(job_blueprint(rec.entities, scene_bounds=(mins - o, maxs - o)))
         logged["blueprint"] = True
     return logged
@@ -357,12 +403,30 @@ MAX_BLOCK_ENTITIES = 4096
 with more logs their borders as one entity (``world/grid/blocks``) instead."""
 
 
-def _log_rasters(rec: Recording, store: TileStore, base: float) -> dict[str, Any]:
+def _crop(r: Raster, bounds: tuple[float, float, float, float]) -> Raster | None:
+    """The cells of a north-up raster inside ``bounds`` (None when there are none)."""
+    h, w = r.shape
+    c0 = max(0, int(np.floor((bounds[0] - r.origin[0]) / r.cell)))
+    c1 = min(w, int(np.ceil((bounds[2] - r.origin[0]) / r.cell)))
+    j0 = max(0, int(np.floor((bounds[1] - r.origin[1]) / r.cell)))  # rows from the south
+    j1 = min(h, int(np.ceil((bounds[3] - r.origin[1]) / r.cell)))
+    if c1 <= c0 or j1 <= j0:
+        return None
+    z = r.z[h - j1 : h - j0, c0:c1]
+    return Raster(z, (r.origin[0] + c0 * r.cell, r.origin[1] + j0 * r.cell), r.cell)
+
+
+def _log_rasters(
+    rec: Recording, store: TileStore, base: float, region: Region | None = None
+) -> dict[str, Any]:
     """The DTM and DSM as elevation images in metres above ``base`` (``rasters/<name>``)
-    with their hillshade over them (``rasters/<name>/hillshade``)."""
+    with their hillshade over them (``rasters/<name>/hillshade``); with ``region``,
+    its cells alone."""
     out: dict[str, Any] = {}
     for name in ("dtm", "dsm"):
         r = read_raster(store, name)
+        if r is not None and region is not None:
+            r = _crop(r, region.bounds)
         if r is None:
             continue
         lo = float(np.nanmin(r.z)) if np.isfinite(r.z).any() else base
@@ -444,12 +508,18 @@ def report_markdown(
     """The recording's ``report`` document: what is shown, per-stage times, accuracy,
     counts, and where to look (markdown)."""
     grid = store.grid
-    n = int(store.n_points)
+    n = int(logged.get("points_total", store.n_points))
     shown = int(logged.get("points", 0))
+    title = "# urbanmodel job"
+    if "region" in logged:
+        x0, y0, x1, y1 = logged["region"]["bounds"]
+        title += (
+            f", region {logged['region']['name']} ({x0:.1f} .. {x1:.1f}, {y0:.1f} .. {y1:.1f})"
+        )
     lines = [
-        "# urbanmodel job",
+        title,
         "",
-        f"**{n:,} points**; the scene shows **{shown:,} ({100 * shown / max(n, 1):.1f} %)**, "
+        f"**{n:,} points**{' in the region' if 'region' in logged else ''}; the scene shows **{shown:,} ({100 * shown / max(n, 1):.1f} %)**, "
         "a uniform random sample (`[recording] point_budget`).",
         "",
         f"Grid: {grid.nx} x {grid.ny} divisions of {grid.dx:.3f} x {grid.dy:.3f} m, "
@@ -504,3 +574,78 @@ def report_markdown(
         "them one family at a time.",
     ]
     return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class Region:
+    """A square of ``k x k`` blocks with its own recording: its name (``r<ix>_<iy>``),
+    block ids, division range (ix0, iy0, ix1, iy1, end-exclusive) and bounds (m)."""
+
+    name: str
+    blocks: frozenset[int]
+    cells: tuple[int, int, int, int]
+    bounds: tuple[float, float, float, float]
+
+    def contains(self, xyz: np.ndarray) -> np.ndarray:
+        """Which points (N, 3) lie in the region's area (x0 <= x < x1, y0 <= y < y1)."""
+        x0, y0, x1, y1 = self.bounds
+        x, y = xyz[:, 0], xyz[:, 1]
+        return (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+
+
+def recording_regions(store: TileStore, k: int) -> list[Region]:
+    """The job cut into squares of ``k x k`` blocks (from the grid's south-west
+    corner), those holding points."""
+    if k < 1:
+        raise ValueError(f"region_blocks = {k!r} must be >= 1")
+    grid = store.grid
+    nonempty = {b for b, lo, hi in store.point_blocks() if hi > lo}
+    out = []
+    for ry in range(-(-grid.nby // k)):
+        for rx in range(-(-grid.nbx // k)):
+            ids = frozenset(
+                by * grid.nbx + bx
+                for by in range(ry * k, min((ry + 1) * k, grid.nby))
+                for bx in range(rx * k, min((rx + 1) * k, grid.nbx))
+            )
+            if not ids & nonempty:
+                continue
+            ix0, iy0 = rx * k * grid.bx, ry * k * grid.by
+            ix1, iy1 = min((rx + 1) * k * grid.bx, grid.nx), min((ry + 1) * k * grid.by, grid.ny)
+            bounds = (
+                grid.x0 + ix0 * grid.dx,
+                grid.y0 + iy0 * grid.dy,
+                grid.x0 + ix1 * grid.dx,
+                grid.y0 + iy1 * grid.dy,
+            )
+            out.append(Region(f"r{rx}_{ry}", ids, (ix0, iy0, ix1, iy1), bounds))
+    return out
+
+
+def write_region_recordings(
+    out_dir: Path,
+    store: TileStore,
+    config: JobConfig,
+    gres: GraphResult,
+    report: Mapping[str, Any] | None = None,
+) -> list[dict[str, Any]]:
+    """One recording per region of ``[recording] region_blocks`` x that many blocks,
+    ``recordings/<region>.rrd`` (each with the whole point budget and its own
+    recording id, so ``rerun recordings/*.rrd`` opens them side by side and
+    ``rerun rrd merge recordings/*.rrd -o all.rrd`` makes one file of them)."""
+    k = config.recording.region_blocks
+    folder = out_dir / "recordings"
+    if folder.exists():
+        for old in folder.glob("*.rrd"):
+            old.unlink()
+    if k <= 0:
+        return []
+    folder.mkdir(exist_ok=True)
+    out = []
+    for region in recording_regions(store, k):
+        path = folder / f"{region.name}.rrd"
+        got = write_job_recording(path, store, config, gres, report, region)
+        got["file"] = f"recordings/{path.name}"
+        got["bytes"] = path.stat().st_size
+        out.append(got)
+    return out

@@ -195,6 +195,41 @@ def test_recording_holds_points_and_grid(tmp_path, dask_client, rng):
     assert dist.max() < 1e-2
 
 
+def test_one_recording_per_region(tmp_path, dask_client, rng):
+    """``[recording] region_blocks``: a file per square of blocks, each with its own
+    points (inside its area, the whole budget each), blocks and blueprint."""
+    n = 6000
+    xyz = np.round(rng.uniform(0, 30, (n, 3)) + [500_000, 4_000_000, 10], 3)
+    src = write_las(tmp_path / "scan.las", xyz, classification=rng.choice([2, 5, 6, 11, 64], n))
+    cfg = _cfg(**{"recording.point_budget": 800, "recording.region_blocks": 2})
+    out = tmp_path / "o"
+    rep = run_job([src], out, cfg, client=dask_client, log=lambda m: None)
+    regions = rep["recording"]["regions"]
+    assert len(regions) == 9  # 40 divisions in blocks of 8: 5 x 5 blocks, squares of 2 x 2
+    assert sorted(rep["outputs"]["recordings"]) == sorted(r["file"] for r in regions)
+    assert sum(r["points_total"] for r in regions) == n
+    seen_blocks = set()
+    for r in regions:
+        path = out / r["file"]
+        assert path.stat().st_size == r["bytes"]
+        assert r["points"] == min(800, r["points_total"])
+        x0, y0, x1, y1 = r["region"]["bounds"]
+        pts = read_points(path, "world/points", absolute=True)
+        assert len(pts) == r["points"]
+        assert (pts[:, 0] >= x0 - 1e-2).all() and (pts[:, 0] <= x1 + 1e-2).all()
+        assert (pts[:, 1] >= y0 - 1e-2).all() and (pts[:, 1] <= y1 + 1e-2).all()
+        ents = read_recording(path)
+        blocks = {e for e in ents if e.startswith("world/grid/blocks/")}
+        assert blocks and not blocks & seen_blocks
+        seen_blocks |= blocks
+        assert layout_problems(path) == []
+    # a run without the option leaves no stale region files
+    run_job(
+        [src], out, _cfg(**{"recording.point_budget": 800}), client=dask_client, log=lambda m: None
+    )
+    assert not list((out / "recordings").glob("*.rrd"))
+
+
 def test_two_stores_never_share_task_keys_and_stale_tables_go(tmp_path, dask_client, rng):
     from pipeline.engine.graph import chain_fingerprint, task_key
     from pipeline.engine.stages import check_chain
