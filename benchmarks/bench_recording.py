@@ -39,7 +39,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     report = json.loads((args.out / "report.json").read_text())
-    config = JobConfig.from_dict(report["config"])
+    # keys this version does not know (added later, at their defaults) are left out
+    known = JobConfig().to_dict()
+    cfg = {
+        sec: ({k: v for k, v in val.items() if k in known[sec]} if isinstance(val, dict) else val)
+        for sec, val in report["config"].items()
+        if sec in known
+    }
+    config = JobConfig.from_dict(cfg)
     store = TileStore.open(args.out / "tiles.zarr")
     stages = [k for k, v in report["stages"].items() if k != "ingest" and "skipped" not in v]
     gres = GraphResult(stages=stages)

@@ -437,11 +437,20 @@ def _log_rasters(
     return out
 
 
-def _count(store: TileStore, block: int, name: str) -> int | None:
-    """Rows of a block's stored table (``sv_id``, ``patch_id``), None when it has none."""
-    if name not in store.block_arrays(block):
+def _per_block(store: TileStore, group: str) -> np.ndarray | None:
+    """Rows of a merged table (``supervoxels``, ``patches``) per block, from its
+    ``division`` column (a block's divisions are one ordinal range); None without it."""
+    arrays = store.group_arrays(group)
+    if arrays is None or "division" not in arrays:
         return None
-    return int(store.block_array_info(block, name)[0][0])
+    t = store.read_group(group, ("division",))
+    assert t is not None  # the group exists: it has arrays
+    grid = store.grid
+    firsts = np.array([grid.block_divisions(b)[0] for b in range(grid.n_blocks)], np.int64)
+    order = np.argsort(firsts, kind="stable")
+    div = np.asarray(t["division"], dtype=np.int64).reshape(-1)
+    block = order[np.searchsorted(firsts[order], div, side="right") - 1]
+    return np.bincount(block, minlength=grid.n_blocks)
 
 
 def _log_block_boxes(
@@ -466,6 +475,8 @@ def _log_block_boxes(
         col = np.array([_FAILED_COLOUR if f else _BLOCK_COLOUR for f in failed], np.uint8)
         rec.log_boxes("world/grid/blocks", lo, hi, colours=col)
         return 0
+    sv_counts = _per_block(store, "supervoxels")
+    patch_counts = _per_block(store, "patches")
     for b in ids:
         st = states[b]
         state = str(st.get("state", ""))
@@ -489,8 +500,8 @@ def _log_block_boxes(
             "halo_points": int(st["halo_points"]) if "halo_points" in st else None,
             "start_s": round(float(start[b]), 4) if b in start else None,
             "resumed": b in set(gres.skipped_blocks) or None,
-            "supervoxels": _count(store, b, "sv_id") if not bad else None,
-            "patches": _count(store, b, "patch_id") if not bad else None,
+            "supervoxels": None if bad or sv_counts is None else int(sv_counts[b]),
+            "patches": None if bad or patch_counts is None else int(patch_counts[b]),
             "failure": (gres.failed.get(b) or st.get("error")) if bad else None,
         }
         for stage, v in (st.get("stage_seconds") or {}).items():

@@ -199,9 +199,18 @@ def test_the_sample_is_uniform_over_blocks(fake_store):
     assert hits.sum() == runs * budget
 
 
-def test_output_phase_memory_is_bounded_by_a_block_not_the_scan(fake_store):
+def test_output_phase_memory_is_bounded_by_a_block_not_the_scan(fake_store, monkeypatch):
     """tracemalloc peak of each output function against the largest block: the whole
-    scan's coordinates alone (N x 24 bytes, 5.8 MB) would break the bound."""
+    scan's coordinates alone (N x 24 bytes, 5.8 MB) would break the bound.
+
+    The DTM/DSM maps are drawn by a stub here: a map is at least 800 px on its long
+    side (2-8 MB of pixels, bounded by the raster's cells, not by the points;
+    tests/pipeline/report/test_drawing.py tests it)."""
+    import pipeline.outputs as outputs_mod
+
+    monkeypatch.setattr(
+        outputs_mod, "elevation_map", lambda z, *a, **k: np.zeros((*z.shape, 3), np.uint8)
+    )
     store, _, tmp = fake_store
     out = tmp / "out_memory"
     out.mkdir()
@@ -221,7 +230,10 @@ def test_output_phase_memory_is_bounded_by_a_block_not_the_scan(fake_store):
     }
     peaks = {}
     for name, fn in calls.items():
-        fn()  # warm: imports, the model file, caches
+        # warm: imports, the model file, caches; twice, since the recording's second
+        # call grows an interpreter table once (a single 3.7 MB block, whatever the scan)
+        fn()
+        fn()
         tracemalloc.start()
         try:
             fn()

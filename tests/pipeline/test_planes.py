@@ -22,7 +22,7 @@ from pipeline.job import run_job
 from pipeline.outputs import read_patches
 from pipeline.planes import cluster_patches, patch_scatter, read_planes
 from pipeline.report.evaluate import patch_truth, plane_evaluation
-from pipeline.report.rrd_reader import read_recording
+from pipeline.report.rrd_reader import layout_problems, read_blueprint, read_recording
 from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
 
 
@@ -219,6 +219,13 @@ def test_recording_shows_the_planes_and_the_convergence(run) -> None:
     sweeps = rep["planes"]["sweeps"]
     assert rep["recording"]["planes_sweeps"] == sweeps > 0
     assert "planes/convergence/loglik" in ents and "planes/convergence/clusters" in ents
+    # the demo's recording opens on the scene with every time series showing (issue 23)
+    assert layout_problems(out / "recording.rrd") == []
+    layout = read_blueprint(out / "recording.rrd")
+    assert layout is not None
+    names = {v.name for v in layout.views.values()}
+    assert {"IGMM log-likelihood per sweep", "seconds per block", "confusion"} <= names
+    assert "rasters/dtm" in ents and "evaluation/confusion" in ents
 
 
 @pytest.mark.slow
