@@ -427,7 +427,7 @@ def _log_rasters(
         r = read_raster(store, name)
         if r is not None and region is not None:
             r = _crop(r, region.bounds)
-        if r is None:
+        if r is None or min(r.shape) < 2:  # a single row or column of cells: no image
             continue
         lo = float(np.nanmin(r.z)) if np.isfinite(r.z).any() else base
         got = rec.log_elevation(f"rasters/{name}", r.z, base=min(base, np.floor(lo)))
@@ -510,6 +510,11 @@ def _log_block_boxes(
     return len(ids)
 
 
+def _score(v: Any, digits: int = 4) -> str:
+    """A score in 0..1 with ``digits`` decimals, "-" when there is none (no support)."""
+    return "-" if v is None else f"{float(v):.{digits}f}"
+
+
 def report_markdown(
     store: TileStore,
     gres: GraphResult,
@@ -539,8 +544,11 @@ def report_markdown(
     ]
     timings = report.get("timings") or {}
     stages = report.get("stages") or {}
-    rows = [(k, v.get("seconds_this_run")) for k, v in stages.items() if isinstance(v, dict)]
-    rows = [(k, v) for k, v in rows if v is not None]
+    rows = [
+        (k, float(v["seconds_this_run"]))
+        for k, v in stages.items()
+        if isinstance(v, dict) and v.get("seconds_this_run") is not None
+    ]
     if timings or rows:
         lines += ["", "## Times", "", "| step | seconds |", "|---|---:|"]
         lines += [f"| {k} | {float(v):.2f} |" for k, v in timings.items()]
@@ -551,16 +559,15 @@ def report_markdown(
             "",
             "## Accuracy",
             "",
-            f"OA **{m['overall_accuracy']:.4f}**, mIoU **{m['miou']:.4f}** "
-            f"({m.get('points_evaluated', 0):,} points, model `{m.get('model', '')}`).",
+            f"OA **{_score(m.get('overall_accuracy'))}**, mIoU **{_score(m.get('miou'))}** "
+            f"({int(m.get('points_evaluated') or 0):,} points, model `{m.get('model', '')}`).",
             "",
             "| class | precision | recall | IoU | points |",
             "|---|---:|---:|---:|---:|",
         ]
         for name, c in (m.get("per_class") or {}).items():
-            vals = [c.get(k) for k in ("precision", "recall", "iou")]
-            txt = [("-" if v is None else f"{v:.3f}") for v in vals]
-            lines.append(f"| {name} | {' | '.join(txt)} | {int(c.get('support', 0)):,} |")
+            txt = [_score(c.get(k), 3) for k in ("precision", "recall", "iou")]
+            lines.append(f"| {name} | {' | '.join(txt)} | {int(c.get('support') or 0):,} |")
     counts = []
     if (sv := report.get("supervoxels")) and "supervoxels" in sv:
         counts.append(f"| super-voxels | {int(sv['supervoxels']):,} |")

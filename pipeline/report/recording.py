@@ -737,8 +737,10 @@ class Recording:
         self._check_open()
         _check_entity(entity)
         a = np.asarray(shade)
-        if a.dtype != np.uint8 or a.ndim != 2:
-            raise ValueError(f"{entity}: shade must be (H, W) uint8, got {a.shape} {a.dtype}")
+        if a.dtype != np.uint8 or a.ndim != 2 or min(a.shape) < 2:
+            raise ValueError(
+                f"{entity}: shade must be (H, W) uint8, H and W >= 2, got {a.shape} {a.dtype}"
+            )
         s = a.astype(np.float64)
         dark = np.clip((flat - s) / max(flat, 1), 0.0, 1.0)
         light = np.clip((s - flat) / max(255 - flat, 1), 0.0, 1.0)
@@ -790,8 +792,8 @@ class Recording:
         self._check_open()
         _check_entity(entity)
         a = np.asarray(z, dtype=np.float64)
-        if a.ndim != 2 or a.size == 0:
-            raise ValueError(f"{entity}: z must be a non-empty (H, W) array, got {a.shape}")
+        if a.ndim != 2 or min(a.shape) < 2:
+            raise ValueError(f"{entity}: z must be an (H, W) array, H and W >= 2, got {a.shape}")
         if not math.isfinite(float(base)):
             raise ValueError(f"{entity}: base = {base!r} must be finite")
         ok = np.isfinite(a)

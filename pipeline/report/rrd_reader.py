@@ -30,6 +30,7 @@ import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -342,9 +343,9 @@ class Layout:
         return out
 
 
-def _values(batch: pa.RecordBatch) -> dict[str, object]:
+def _values(batch: pa.RecordBatch) -> dict[str, Any]:
     """Component -> the last row's value (a Python list of its items)."""
-    out: dict[str, object] = {}
+    out: dict[str, Any] = {}
     for name, column in _data_columns(batch):
         for i in range(len(column) - 1, -1, -1):
             if column[i].is_valid:
@@ -365,7 +366,7 @@ def read_blueprint(path: str | os.PathLike[str]) -> Layout | None:
     stores = reader.blueprints()
     if not stores:
         return None
-    ents: dict[str, dict[str, object]] = {}
+    ents: dict[str, dict[str, Any]] = {}
     try:
         for chunk in reader.stream(store=stores[-1]):
             ents.setdefault(chunk.entity_path.strip("/"), {}).update(
@@ -374,7 +375,7 @@ def read_blueprint(path: str | os.PathLike[str]) -> Layout | None:
     except (RuntimeError, ValueError, OSError) as exc:
         raise InputError(f"{str(path)!r} is not a readable rerun recording: {exc}") from exc
 
-    def first(v: object) -> object:
+    def first(v: Any) -> Any:
         return v[0] if isinstance(v, list) and v else v
 
     views: dict[str, LayoutView] = {}
@@ -395,29 +396,27 @@ def read_blueprint(path: str | os.PathLike[str]) -> Layout | None:
                 kind=str(first(comps.get("ViewBlueprint:class_identifier"))),
                 name=str(first(comps.get("ViewBlueprint:display_name")) or ""),
                 origin=str(first(comps.get("ViewBlueprint:space_origin")) or "/"),
-                contents=tuple(
-                    sub.get(f"{e}/ViewContents", {}).get("ViewContents:query") or []  # type: ignore[arg-type]
-                ),
-                timelines=tuple(str(r["timeline"]) for r in ranges),  # type: ignore[union-attr, index]
+                contents=tuple(sub.get(f"{e}/ViewContents", {}).get("ViewContents:query") or []),
+                timelines=tuple(str(r["timeline"]) for r in ranges),
                 hidden=tuple(sorted(hidden)),
             )
         elif len(parts) == 2 and parts[0] == "container":
             kind = _CONTAINER_KINDS.get(
                 int(first(comps.get("ContainerBlueprint:container_kind")) or 0), "?"
-            )  # type: ignore[call-overload]
+            )
             shares = comps.get("ContainerBlueprint:col_shares") or comps.get(
                 "ContainerBlueprint:row_shares"
             )
             containers[e] = (
                 kind,
-                tuple(comps.get("ContainerBlueprint:contents") or []),  # type: ignore[arg-type]
-                tuple(float(x) for x in (shares or [])),  # type: ignore[union-attr]
+                tuple(comps.get("ContainerBlueprint:contents") or []),
+                tuple(float(x) for x in (shares or [])),
             )
     root_bytes = first(ents.get("viewport", {}).get("ViewportBlueprint:root_container"))
-    root = f"container/{uuid.UUID(bytes=bytes(root_bytes))}" if root_bytes else None  # type: ignore[arg-type]
+    root = f"container/{uuid.UUID(bytes=bytes(root_bytes))}" if root_bytes else None
     timeline = first(ents.get("time_panel", {}).get("TimePanelBlueprint:timeline"))
     panels = {
-        p: int(first(ents[p]["PanelBlueprint:state"]))  # type: ignore[call-overload]
+        p: int(first(ents[p]["PanelBlueprint:state"]))
         for p in ("blueprint_panel", "selection_panel")
         if "PanelBlueprint:state" in ents.get(p, {})
     }

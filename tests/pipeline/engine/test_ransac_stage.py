@@ -169,8 +169,11 @@ def test_dtm_and_dsm_rasters(run, city):
         np.median(scan.xyz[scan.classification == 2, 2]), abs=0.3
     )
     assert np.nanmax(dsm) > np.nanmax(dtm) + 2.0
+    # the map: each cell a square of whole pixels, at least 800 px on the long side
     img = cv2.imread(str(out / r["dtm"]["file"]), cv2.IMREAD_UNCHANGED)
-    assert img is not None and img.shape == dtm.shape and img.dtype == np.uint8
+    assert img is not None and img.ndim == 3 and img.dtype == np.uint8
+    k = -(-800 // max(dtm.shape))
+    assert img.shape[0] > k * dtm.shape[0] and img.shape[1] > k * dtm.shape[1]
 
 
 def test_hansen_baseline_is_selectable_and_keeps_fewer_plane_points(
