@@ -39,7 +39,7 @@ from pipeline.engine.outdir import OUTPUT_NAMES, OutputLock, check_out_dir
 from pipeline.engine.stages import check_chain, dry_run
 from pipeline.engine.store import TileStore
 from pipeline.engine.tiling import make_grid
-from pipeline.errors import ConfigError, InputError, JobError
+from pipeline.errors import ConfigError, InputError, JobError, StoreError
 from pipeline.io.atomic import write_bytes
 from pipeline.model.classifier import load_model
 from pipeline.model.classmaps import load_class_map
@@ -238,6 +238,13 @@ def _run_locked(
         report["state"] = "failed"
         report["failed_blocks"] = {str(k): v for k, v in sorted(gres.failed.items())}
         report["timings"] = {k: round(v, 4) for k, v in timings.items()}
+        if config.recording.enabled:  # the done blocks and the failed ones, to inspect
+            try:
+                report["recording"] = write_job_recording(
+                    out / "recording.rrd", store, config, gres, report, failed=True
+                )
+            except (JobError, StoreError, InputError, OSError, ValueError) as exc:
+                say(f"recording of the failed job not written: {exc}")
         _write_json(out / "report.json", report)
         raise_for_failures(gres, store.path)
 

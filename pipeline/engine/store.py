@@ -483,10 +483,11 @@ class TileStore:
                 out.append((b, int(off[f]), int(off[last])))
         return out
 
-    def has_point_results(self, name: str) -> bool:
-        """Whether every non-empty block holds the per-point output ``name`` (the
-        condition under which :meth:`point_results` is not None)."""
-        blocks = self.point_blocks()
+    def has_point_results(self, name: str, only: Container[int] | None = None) -> bool:
+        """Whether every non-empty block (of ``only``, when given) holds the per-point
+        output ``name`` (without ``only``: the condition under which
+        :meth:`point_results` is not None)."""
+        blocks = [t for t in self.point_blocks() if only is None or t[0] in only]
         return bool(blocks) and all(self._has_block_array(b, name) for b, _, _ in blocks)
 
     def _has_block_array(self, block: int, name: str) -> bool:

@@ -242,8 +242,15 @@ def write_job_recording(
     gres: GraphResult,
     report: Mapping[str, Any] | None = None,
     region: Region | None = None,
+    *,
+    failed: bool = False,
 ) -> dict[str, Any]:
     """Write ``recording.rrd`` for a finished job; returns what was logged.
+
+    With ``failed`` (a job whose blocks failed, before the merge), the recording
+    shows the done blocks' points and results, the grid and every block (the failed
+    ones red, with their errors), and no merged table (super-voxels, patches,
+    planes, rasters).
 
     With ``region``, the recording shows that region alone (its blocks' points at
     the whole point budget, its patches, super-voxels, raster cells and blocks).
@@ -257,12 +264,15 @@ def write_job_recording(
     rc = config.recording
     grid = store.grid
     fields = tuple(f for f in ("xyz", "rgb", "label") if f in store.fields)
+    only: Collection[int] | None = None if region is None else region.blocks
+    if failed:
+        done = {b for b, st in store.block_states().items() if st.get("state") == "done"}
+        only = done if only is None else done & set(only)
     results: tuple[str, ...] = ()
-    if "mcrf" in gres.stages and store.has_point_results("classification"):
+    if "mcrf" in gres.stages and store.has_point_results("classification", only):
         results = ("classification",)
-        if "label" in fields and store.has_point_results("label"):
+        if "label" in fields and store.has_point_results("label", only):
             results = ("classification", "label")
-    only = None if region is None else region.blocks
     sample = sample_store(
         store, rc.point_budget, np.random.default_rng([config.seed, 7]), fields, results, only
     )
@@ -332,8 +342,8 @@ def write_job_recording(
         sv_region = rc.supervoxel_region
         if not sv_region and region is not None:
             sv_region = region.bounds  # about the budget nearest the region's centre
-        reg = supervoxel_region(store, sv_region, rc.supervoxel_budget)
-        if reg is None and (store.path / "supervoxels").exists():
+        reg = None if failed else supervoxel_region(store, sv_region, rc.supervoxel_budget)
+        if reg is None and not failed and (store.path / "supervoxels").exists():
             logged["supervoxels"] = 0  # none in the region (or a budget of 0)
         if reg is not None:
             logged["supervoxels"] = rec.log_spheres(
@@ -345,7 +355,7 @@ def write_job_recording(
                 reg["member_xyz"],
                 rgb=id_colours(reg["member_sv"]),
             )
-        if "ransac" in gres.stages:
+        if "ransac" in gres.stages and not failed:
             pt = read_patches(store)
             pl = read_planes(store) if pt is not None else None
             if pt is not None and pl is not None and pl["patch_id"].size != pt["id"].size:
@@ -359,11 +369,10 @@ def write_job_recording(
                 logged["patches"] = _log_patches(rec, pt, rc.patch_budget, config.seed)
                 if pl is not None:
                     logged.update(_log_planes(rec, pt, pl, rc.patch_budget, config.seed))
-        logged.update(
-            _log_rasters(rec, store, float(np.floor(mins[2])), None if region is None else region)
-        )
+        if not failed:
+            logged.update(_log_rasters(rec, store, float(np.floor(mins[2])), region))
         confusion = Path(path).parent / "confusion.png"
-        if report.get("metrics") and confusion.is_file():
+        if report.get("metrics") and confusion.is_file() and not failed:
             rec.log_encoded_image("evaluation/confusion", confusion)
         states = store.block_states()
         if region is not None:
@@ -385,8 +394,8 @@ def write_job_recording(
             )
         logged["blocks"] = int(ids.size)
         total = int(store.n_points)
-        if region is not None:
-            total = sum(hi - lo for b, lo, hi in store.point_blocks() if b in region.blocks)
+        if only is not None:
+            total = sum(hi - lo for b, lo, hi in store.point_blocks() if b in only)
         logged["points_total"] = total
         logged["points_share"] = round(logged["points"] / max(total, 1), 6)
         rec.log_text("report", report_markdown(store, gres, report, logged))
@@ -542,6 +551,21 @@ def report_markdown(
         f"{grid.n_blocks} blocks of {grid.bx} x {grid.by}; blocks run {len(gres.done)}, "
         f"resumed {len(gres.skipped_blocks)}, failed {len(gres.failed)}.",
     ]
+    if gres.failed:
+        lines += [
+            "",
+            f"## {len(gres.failed)} failed blocks",
+            "",
+            "The job stopped before its outputs; the scene shows the done blocks' points, "
+            "the failed blocks' borders in red (`world/grid/blocks/<id>`: select one for "
+            "its error). Fix the cause and re-run the same command to resume.",
+            "",
+            "| block | error |",
+            "|---:|---|",
+        ]
+        for b, err in sorted(gres.failed.items())[:50]:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            lines.append(f"| {b} | {first[:160].replace('|', '/')} |")
     timings = report.get("timings") or {}
     stages = report.get("stages") or {}
     rows = [

@@ -136,6 +136,18 @@ def test_resume_after_failed_blocks_gives_the_uninterrupted_output(
     assert not (run_dir / "points.laz").exists()  # nothing half-written looks complete
     states = TileStore.open(run_dir / "tiles.zarr").block_states()
     assert states[7]["state"] == "failed" and "injected failure" in states[7]["error"]
+    # the failed job's recording: the done blocks' points, every block selectable, the
+    # failed ones with their error (issue 23)
+    rec = run_dir / "recording.rrd"
+    ents = read_recording(rec)
+    for b in (3, 7, 12):
+        e = ents[f"world/grid/blocks/{b:06d}"]
+        assert "failure" in e and "supervoxels" not in e
+    assert "failure" not in ents["world/grid/blocks/000000"]
+    assert ents["blocks/failed"]["Scalars:scalars"] == 3
+    n_done_points = sum(s["points"] for s in states.values() if s["state"] == "done")
+    assert rep["recording"]["points"] == rep["recording"]["points_total"] == n_done_points
+    assert layout_problems(rec) == []
     n_done = sum(1 for s in states.values() if s["state"] == "done")
 
     monkeypatch.delenv(FAIL_ENV)
