@@ -598,6 +598,13 @@ class TileStore:
         attrs: dict[str, Any] = dict(a.attrs)
         return np.asarray(a[...]), attrs
 
+    def array_shape(self, key: str) -> tuple[int, ...] | None:
+        """The shape of the array ``key`` (its metadata only), or None when there is none."""
+        if not (self.path / key / "zarr.json").is_file():
+            return None
+        a: Any = zarr.open_array(str(self.path / key), mode="r")
+        return tuple(int(n) for n in a.shape)
+
     def create_array(
         self, key: str, *, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...]
     ) -> zarr.Array:

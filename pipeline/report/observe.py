@@ -12,21 +12,32 @@ What a job recording holds (entity paths):
 ``world/errors``        the same points, green where the class is the ground truth's
                         (through the model's class map), red where it is not, grey
                         where the truth has no class (with labels)
-``world/grid``          the division grid at the scan's lowest z; ``world/grid/blocks``
-                        the block borders
+``world/grid``          the division grid at the scan's lowest z; ``world/grid/blocks/<id>``
+                        each block's border (red: failed) with its state, seconds,
+                        points, super-voxels, patches and error as values
 ``world/supervoxels``   the super-voxels of a region (``[recording] supervoxel_region``,
                         or about ``supervoxel_budget`` of them around the scan's
                         centre): ``spheres`` (seed and radius, wireframe) and
                         ``members`` (the region's points coloured by primary
                         super-voxel, the same colour as its sphere)
-``blocks/...``          per-block seconds and points/s on the ``block`` and
+``world/patches``, ``world/planes``  the patches' rectangles by class and by plane
+``planes/convergence/*`` the IGMM's log-likelihood and clusters per sweep
+``rasters/dtm``, ``rasters/dsm``  elevation (depth) images in metres, ``*/hillshade``
+                        a shading layer over them
+``evaluation/confusion`` ``confusion.png`` (with labels)
+``blocks/...``          per-block seconds and points/s on the ``block``, ``step`` and
                         ``job_time`` timelines; failed blocks as error events
-``report``              the job summary as markdown
+``report``              the job summary as markdown (:func:`report_markdown`)
+
+and the default viewer layout (:mod:`pipeline.report.blueprint`). With
+``[recording] region_blocks`` a recording per region of blocks is written too
+(:func:`write_region_recordings`).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +63,7 @@ from workers.surface_models import Raster, hillshade
 __all__ = [
     "Region",
     "recording_regions",
+    "report_markdown",
     "sample_store",
     "supervoxel_region",
     "write_job_recording",
@@ -289,6 +301,7 @@ def write_job_recording(
         mins = np.array([max(mins[0], x0), max(mins[1], y0), mins[2]])
         maxs = np.array([min(maxs[0], x1), min(maxs[1], y1), maxs[2]])
         logged["region"] = {"name": region.name, "bounds": list(region.bounds)}
+    _check_space(Path(path), store, len(xyz))
     # recording.rrd.part, flushed by the sink's close, then fsynced and renamed
     with (
         atomic_path(path) as part,
@@ -412,6 +425,41 @@ MAX_BLOCK_ENTITIES = 4096
 with more logs their borders as one entity (``world/grid/blocks``) instead."""
 
 
+MAX_RASTER_PIXELS = 1024
+"""Longest side of the DTM and DSM images in a recording (cells); larger rasters are
+shown every n-th cell (the PNG maps and ``tiles.zarr`` keep every cell)."""
+
+
+def _raster_step(shape: tuple[int, ...]) -> int:
+    return max(1, -(-max(shape) // MAX_RASTER_PIXELS))
+
+
+def _check_space(path: Path, store: TileStore, points: int) -> None:
+    """Refuse to start a recording that would not fit on the disk: rerun's file sink
+    does not report a full disk (its writer stalls, :meth:`Recording.close` gives up
+    after a while, and the process may then hang at exit), so the free space is
+    checked first against a generous estimate (16 B a point of four layers, 200 B a
+    patch, 20 B a raster cell, 2 MB)."""
+    patches = store.read_group("patches", ("id",)) if store.has_group("patches") else None
+    n_patches = 0 if patches is None else int(patches["id"].size)
+    cells = 0
+    for name in ("dtm", "dsm"):
+        shape = store.array_shape(f"rasters/{name}")
+        if shape is not None:
+            cells += int(np.prod([-(-n // _raster_step(shape)) for n in shape]))
+    need = 4 * 16 * points + 200 * n_patches + 20 * cells + (2 << 20)
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        return
+    if free < need:
+        raise StoreError(
+            f"not enough free space for the recording {str(path)!r}: about "
+            f"{need / 1e6:.1f} MB needed, {free / 1e6:.1f} MB free; free some space, or lower "
+            "[recording] point_budget, or set [recording] enabled = false"
+        )
+
+
 def _crop(r: Raster, bounds: tuple[float, float, float, float]) -> Raster | None:
     """The cells of a north-up raster inside ``bounds`` (None when there are none)."""
     h, w = r.shape
@@ -438,6 +486,12 @@ def _log_rasters(
             r = _crop(r, region.bounds)
         if r is None or min(r.shape) < 2:  # a single row or column of cells: no image
             continue
+        step = _raster_step(r.shape)
+        if step > 1:  # every step-th cell: at most MAX_RASTER_PIXELS on the long side
+            z = r.z[::step, ::step]
+            top = r.origin[1] + r.shape[0] * r.cell  # the north edge stays
+            r = Raster(z, (r.origin[0], top - z.shape[0] * r.cell * step), r.cell * step)
+            out[f"{name}_step"] = step
         lo = float(np.nanmin(r.z)) if np.isfinite(r.z).any() else base
         got = rec.log_elevation(f"rasters/{name}", r.z, base=min(base, np.floor(lo)))
         if got is not None:

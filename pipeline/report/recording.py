@@ -49,7 +49,7 @@ from typing import Any, Protocol, Self
 import numpy as np
 import rerun as rr
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, StoreError
 
 __all__ = [
     "FAILED_STATES",
@@ -84,6 +84,8 @@ series on two timelines show together only on a shared one
 FAILED_STATES = frozenset({"failed", "error"})
 """Block states (compared case-insensitively) that mark a block as failed."""
 
+_FLUSH_STEP_S = 1.0
+_FLUSH_STALL_S = 10.0
 _UNCLASSIFIED_COLOUR = (128, 128, 128)
 _GRID_COLOUR = (110, 110, 110)
 _NODATA_GREY = (75, 75, 75)
@@ -242,7 +244,7 @@ class Recording:
         keeps a long job's recording useful if the driver dies.
         """
         self._check_open()
-        self._stream.flush()
+        self._flush()
 
     def close(self) -> None:
         """Flush everything logged and finalise the file (footer written). Idempotent.
@@ -253,9 +255,32 @@ class Recording:
         if self._closed:
             return
         self._closed = True
-        self._stream.flush()
+        self._flush()
         # Dropping the file sink writes the RRD footer (the chunk manifest).
         self._stream.disconnect()
+
+    def _flush(self) -> None:
+        """Flush to the file, raising ``StoreError`` when the file sink cannot write.
+
+        rerun's file sink does not report a write error (a full disk): its writer
+        stops and a plain flush then waits forever (so would ``disconnect``). The
+        flush is therefore waited for in steps of :data:`_FLUSH_STEP_S`, and given
+        up once the file has not grown for :data:`_FLUSH_STALL_S` seconds.
+        """
+        last, stalled = -1, 0.0
+        while True:
+            try:
+                self._stream.flush(timeout_sec=_FLUSH_STEP_S)
+                return
+            except RuntimeError as exc:
+                size = self._path.stat().st_size if self._path.exists() else 0
+                stalled = stalled + _FLUSH_STEP_S if size == last else 0.0
+                last = size
+                if "timed out" not in str(exc) or stalled >= _FLUSH_STALL_S:
+                    raise StoreError(
+                        f"cannot write the recording {str(self._path)!r}: {exc} (the file "
+                        f"stopped at {size} bytes; is the disk full?)"
+                    ) from exc
 
     # --- world ---------------------------------------------------------------
 

@@ -3,6 +3,7 @@ RrdReader and pipeline/report/rrd_reader.py."""
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -472,3 +473,45 @@ def test_log_classes_rejects_reserved_index(tmp_path: Path) -> None:
 
     with Recording(tmp_path / "r.rrd") as rec, pytest.raises(ValueError, match="reserved"):
         rec.log_classes([Fake()])
+
+
+def test_a_full_disk_raises_instead_of_hanging(tmp_path: Path) -> None:
+    """rerun's file sink stalls on a full disk; closing gives up with a StoreError
+    (a tmpfs of 256 KiB in a private mount namespace, in a child process)."""
+    import shutil
+    import subprocess
+    import sys
+
+    if (
+        os.geteuid() != 0
+        or shutil.which("unshare") is None
+        or subprocess.run(
+            ["unshare", "-m", "--propagation", "private", "true"], capture_output=True
+        ).returncode
+    ):
+        pytest.skip("needs root and `unshare -m` (a tmpfs in a private mount namespace)")
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    code = (
+        "import os, sys, numpy as np\n"
+        "from pipeline.errors import StoreError\n"
+        "from pipeline.report.recording import Recording\n"
+        "try:\n"
+        f"    with Recording({str(mnt / 'r.rrd')!r}) as rec:\n"
+        "        rec.log_points('world/points', np.random.default_rng(0).random((300000, 3)))\n"
+        "except StoreError as exc:\n"
+        "    print('StoreError', exc, flush=True)\n"
+        "    os._exit(3)\n"
+        "os._exit(0)\n"
+    )
+    script = f'mount -t tmpfs -o size=256k tmpfs {mnt} && {sys.executable} -c "$0"'
+    res = subprocess.run(
+        ["unshare", "-m", "--propagation", "private", "sh", "-c", script, code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[3])},
+    )
+    assert res.returncode == 3, res.stdout + res.stderr
+    assert "StoreError cannot write the recording" in res.stdout
+    assert "is the disk full?" in res.stdout
