@@ -246,7 +246,9 @@ class GridConfig(Section):
     block: int = param(
         0, integer(0, 1024), unit="divisions", source="5.5",
         doc="Block side: one Dask task, one zarr writer and one resume state per block; "
-        "0 = auto from block_points (and at least 4 halos wide).",
+        "0 = auto from block_points (and at least 4 halos wide; a job of fewer than "
+        "4 x block_points points gets about 4 blocks of >= 25,000 points; the side is "
+        "evened out so the last block of a row is not a sliver).",
     )  # fmt: skip
     block_points: int = param(
         150_000, integer(1_000, 100_000_000), unit="points", source="5.5",
@@ -317,6 +319,13 @@ class GraphConfig(Section):
     )  # fmt: skip
     threads_per_worker: int = param(
         1, integer(1, 64), unit="threads", source="beyond the thesis", doc="Threads per worker."
+    )  # fmt: skip
+    in_process_points: int = param(
+        500_000, integer(0, 10**12), unit="points", source="beyond the thesis (issue 20)",
+        doc="A job on a LocalCluster (no scheduler) with at most this many input points "
+        "runs its workers as threads of the job's own process: no worker processes to "
+        "start, no imports and no compiled-kernel loads per worker (about 5 s of a "
+        "small job); 0 = always worker processes.",
     )  # fmt: skip
     memory_limit: str = param(
         "auto", text(), source="beyond the thesis",
