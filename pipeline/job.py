@@ -16,6 +16,7 @@ import platform
 import resource
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -35,12 +36,14 @@ from pipeline.engine.graph import (
     stage_params,
 )
 from pipeline.engine.ingest import ingest, open_sources, store_fields
+from pipeline.engine.occlusion import check_occlusion, run_occlusion
 from pipeline.engine.outdir import OUTPUT_NAMES, OutputLock, check_out_dir
 from pipeline.engine.stages import check_chain, dry_run
 from pipeline.engine.store import TileStore
 from pipeline.engine.tiling import make_grid
 from pipeline.errors import ConfigError, InputError, JobError, StoreError
 from pipeline.io.atomic import write_bytes
+from pipeline.manifest import Manifest
 from pipeline.model.classifier import load_model
 from pipeline.model.classmaps import load_class_map
 from pipeline.outputs import (
@@ -107,8 +110,14 @@ def run_job(
     *,
     log: Callable[[str], None] | None = None,
     client: Any = None,
+    manifest: Manifest | None = None,
 ) -> dict[str, Any]:
     """Run the whole job and return its report (also written to ``report.json``).
+
+    ``manifest`` (:func:`pipeline.manifest.load_manifest`) gives each input's
+    station; its scans must be ``inputs``, in order. With it (and ``[occlusion]
+    enabled`` not false) the moving points of repeated scans are flagged before the
+    blocks (:mod:`pipeline.engine.occlusion`).
 
     Everything that can be checked is checked before any work and before any
     file in ``out_dir`` is touched (PDAL's stages check their inputs first):
@@ -120,6 +129,11 @@ def run_job(
     say = log or (lambda m: print(m, file=sys.stderr))
     t_job = time.perf_counter()
     out = Path(out_dir)
+    if manifest is not None and [Path(p) for p in inputs] != manifest.inputs:
+        raise ConfigError(
+            f"--manifest {manifest.path}: the job's inputs must be the manifest's scans, in order"
+        )
+    check_occlusion(config, manifest)
     sources = open_sources(inputs, config)  # every input checked before any work
     for w in input_warnings(sources):
         say(f"warning: {w}")
@@ -136,7 +150,9 @@ def run_job(
             else cluster.enter_context(dask_client(config, say, _known_points(sources)))
         )
         try:
-            return _run_locked(inputs, out, config, sources, c, cluster.close, say, t_job)
+            return _run_locked(
+                inputs, out, config, sources, c, cluster.close, say, t_job, manifest
+            )
         except OSError as exc:
             if exc.filename:  # the CLI names the path and the cause
                 raise
@@ -212,6 +228,7 @@ def _run_locked(
     close_cluster: Callable[[], None],
     say: Callable[[str], None],
     t_job: float,
+    manifest: Manifest | None = None,
 ) -> dict[str, Any]:
     """The job proper, with the output folder locked and the cluster connected.
 
@@ -232,12 +249,31 @@ def _run_locked(
         f"{store.grid.n_blocks} blocks ({timings['ingest']:.2f} s{', reused' if ing.reused else ''})"
     )
 
+    # the scans' occlusion removal (thesis 2.2): moving points flagged before the blocks
+    checkpoint("occlusion")
+    t = time.perf_counter()
+    occlusion = run_occlusion(store, config, manifest, c, log=say)
+    timings["occlusion"] = time.perf_counter() - t
+
     checkpoint("blocks")
     t = time.perf_counter()
     gres = run_graph(store, config, c, log=say)
     timings["graph"] = time.perf_counter() - t
 
     report = _report_base(config, sources, store, ing.reused, gres)
+    report["occlusion"] = occlusion
+    if occlusion.get("enabled"):
+        for rec, sc in zip(report["inputs"], occlusion["scans"], strict=True):
+            rec["station"] = sc["station"]
+            rec["moving"] = sc["moving"]
+        report["stages"]["occlusion"] = {
+            "points_in": store.n_points,
+            "points_out": store.n_points - occlusion["moving"],
+            "moving": occlusion["moving"],
+            "seconds_this_run": 0.0 if occlusion.get("reused") else occlusion["seconds"],
+        }
+    else:
+        report["stages"]["occlusion"] = {"skipped": occlusion["reason"]}
     if (ref := report["stages"].get("mcrf", {}).get("refine")) is not None:
         say(
             f"mcrf refine: {ref['points']} points ({100 * ref['share']:.1f} %) refined by the "
@@ -265,48 +301,19 @@ def _run_locked(
     tables = merge_tables(store, stages, blocks)
     timings["merge"] = time.perf_counter() - t
 
-    # the global planes: one Dask task over every block's patches (thesis ch. 6)
+    # the global planes: one Dask task over every block's patches (thesis ch. 6); the
+    # driver writes the outputs that do not need them (rasters, patches) meanwhile
     planes_info: dict[str, Any] | None = None
     old_planes = store.path / "planes"
     if old_planes.exists():  # planes of an earlier run must not look current
         shutil.rmtree(old_planes)
+    planes_fut = None
     if config.planes.enabled and "ransac" in gres.stages:
         checkpoint("planes")
-        t = time.perf_counter()
-        fut = c.submit(
+        t_planes = time.perf_counter()
+        planes_fut = c.submit(
             planes_task, str(store.path), config.planes.to_dict(), config.seed, pure=False
         )
-        planes_info = fut.result()
-        timings["planes"] = time.perf_counter() - t
-        say(
-            f"planes: {planes_info['patches']} patches -> {planes_info['planes']} planes "
-            f"({planes_info['clusters']} clusters, {config.planes.method}, "
-            f"{timings['planes']:.2f} s)"
-        )
-
-    close_cluster()
-    checkpoint("outputs")
-    t = time.perf_counter()
-    name = "points.laz" if config.output.laz else "points.las"
-    plane_lut = None
-    if planes_info is not None:
-        pl = read_planes(store)
-        if pl is not None:
-            plane_lut = (pl["patch_id"], pl["patch_plane"])
-    written = write_points(
-        out / name,
-        store,
-        sources,
-        stages,
-        blocks,
-        window=config.output.write_chunk,
-        laz=config.output.laz,
-        plane_of_patch=plane_lut,
-    )
-    timings["write_points"] = time.perf_counter() - t
-    points_in = int(sum(store.attrs["source_counts"]))
-    if written != points_in:
-        raise JobError(f"wrote {written} points but read {points_in}; the output is incomplete")
 
     o = config.output
     if o.raster_cell > 0 and ("mcrf" in gres.stages or "label" in store.fields):
@@ -331,6 +338,45 @@ def _run_locked(
             patch_outputs = write_patches(patches, out)
             report["patches"] = patches_summary(patches, None)
         timings["patches"] = time.perf_counter() - t
+
+    if planes_fut is not None:
+        planes_info = planes_fut.result()
+        timings["planes"] = time.perf_counter() - t_planes
+        say(
+            f"planes: {planes_info['patches']} patches -> {planes_info['planes']} planes "
+            f"({planes_info['clusters']} clusters, {config.planes.method}, "
+            f"{timings['planes']:.2f} s, the rasters and patches written meanwhile)"
+        )
+
+    # the Dask work is over: the workers shut down while the driver writes the points
+    closer = threading.Thread(target=close_cluster, name="urbanmodel-close-cluster")
+    closer.start()
+    try:
+        checkpoint("outputs")
+        t = time.perf_counter()
+        name = "points.laz" if config.output.laz else "points.las"
+        plane_lut = None
+        if planes_info is not None:
+            pl = read_planes(store)
+            if pl is not None:
+                plane_lut = (pl["patch_id"], pl["patch_plane"])
+        written = write_points(
+            out / name,
+            store,
+            sources,
+            stages,
+            blocks,
+            window=config.output.write_chunk,
+            laz=config.output.laz,
+            plane_of_patch=plane_lut,
+        )
+        timings["write_points"] = time.perf_counter() - t
+    finally:
+        closer.join()
+    points_in = int(sum(store.attrs["source_counts"]))
+    if written != points_in:
+        raise JobError(f"wrote {written} points but read {points_in}; the output is incomplete")
+
     if planes_info is not None:
         t = time.perf_counter()
         pl = read_planes(store)

@@ -56,6 +56,7 @@ HIDDEN_BY_DEFAULT = (
     "world/supervoxels",
     "world/patches",
     "world/planes",
+    "world/moving",
 )
 """Scene entities hidden when the recording opens (one click away); ``world/points``
 is visible when there is no ``world/predicted``."""
