@@ -49,7 +49,7 @@ from pipeline.engine.outdir import (
 from pipeline.engine.stages import check_chain, dry_run
 from pipeline.engine.store import TileStore
 from pipeline.engine.tiling import make_grid
-from pipeline.errors import ConfigError, InputError, JobError
+from pipeline.errors import ConfigError, InputError, JobError, StoreError
 from pipeline.io.atomic import write_bytes
 from pipeline.manifest import Manifest
 from pipeline.model.classifier import load_model
@@ -70,7 +70,7 @@ from pipeline.outputs import (
 from pipeline.planes import planes_summary, planes_task, read_planes, write_planes
 from pipeline.report.drawing import write_confusion_png
 from pipeline.report.evaluate import StreamingEvaluation
-from pipeline.report.observe import write_job_recording
+from pipeline.report.observe import write_job_recording, write_region_recordings
 
 # dask_client, worker_environ and WORKER_MALLOC live in .cluster; importable from here too
 __all__ = ["WORKER_MALLOC", "dask_client", "run_job", "worker_environ"]
@@ -331,6 +331,13 @@ def _run_locked(
         report["state"] = "failed"
         report["failed_blocks"] = {str(k): v for k, v in sorted(gres.failed.items())}
         report["timings"] = {k: round(v, 4) for k, v in timings.items()}
+        if config.recording.enabled:  # the done blocks and the failed ones, to inspect
+            try:
+                report["recording"] = write_job_recording(
+                    out / "recording.rrd", store, config, gres, report, failed=True
+                )
+            except (JobError, StoreError, InputError, OSError, ValueError) as exc:
+                say(f"recording of the failed job not written: {exc}")
         _write_json(out / "report.json", report)
         raise_for_failures(gres, store.path)
 
@@ -446,18 +453,6 @@ def _run_locked(
             report["planes"] = planes_summary(pl, planes_info)
         timings["planes_out"] = time.perf_counter() - t
 
-    if config.recording.enabled:
-        checkpoint("recording")
-        t = time.perf_counter()
-
-        report_rec = write_job_recording(out / "recording.rrd", store, config, gres)
-        timings["recording"] = time.perf_counter() - t
-    else:
-        report_rec = {}
-
-    checkpoint("report")
-    timings["total"] = time.perf_counter() - t_job
-    report["state"] = "done"
     report["points_out"] = written
     report["outputs"] = {
         "points": name,
@@ -466,7 +461,6 @@ def _run_locked(
         "recording": "recording.rrd" if config.recording.enabled else None,
         **patch_outputs,
     }
-    report["recording"] = report_rec
     if tiles_info is not None:
         report["tiles"] = tiles_info
     if tables.get("supervoxels") is not None:
@@ -476,6 +470,26 @@ def _run_locked(
         report["metrics"] = evaluate_job(store, config, out)
         report["outputs"]["confusion"] = "confusion.png"
         timings["evaluate"] = time.perf_counter() - t
+
+    # the recording last: its report document shows the scores, counts and times above
+    if config.recording.enabled:
+        checkpoint("recording")
+        t = time.perf_counter()
+        report["timings"] = {k: round(v, 4) for k, v in timings.items()}
+        report_rec = write_job_recording(out / "recording.rrd", store, config, gres, report)
+        report_rec["bytes"] = (out / "recording.rrd").stat().st_size
+        regions = write_region_recordings(out, store, config, gres, report)
+        if regions:
+            report_rec["regions"] = regions
+            report["outputs"]["recordings"] = [r["file"] for r in regions]
+        timings["recording"] = time.perf_counter() - t
+    else:
+        report_rec = {}
+
+    checkpoint("report")
+    timings["total"] = time.perf_counter() - t_job
+    report["state"] = "done"
+    report["recording"] = report_rec
     report["timings"] = {k: round(v, 4) for k, v in timings.items()}
     report["throughput_points_per_s"] = round(points_in / max(timings["total"], 1e-9), 1)
     worker_rss = max((r.max_rss_kb for r in gres.done), default=0)

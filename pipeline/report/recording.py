@@ -21,7 +21,7 @@ division grid (:meth:`Recording.log_grid`, static)
     ``LineStrips3D``, one strip per drawn grid line; block borders at
     ``<entity>/blocks`` in another colour.
 block timings (:meth:`Recording.log_block_timings`)
-    ``Scalars`` on the sequence timeline ``block`` (block id) and the duration
+    ``Scalars`` on the sequence timelines ``block`` and ``step`` (block id) and the duration
     timeline ``job_time`` (block start): ``<entity>/seconds``,
     ``<entity>/points_per_second``, ``<entity>/failed`` (seconds of failed
     blocks) and a ``TextLog`` error per failed block at ``<entity>/events``.
@@ -49,11 +49,12 @@ from typing import Any, Protocol, Self
 import numpy as np
 import rerun as rr
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, StoreError
 
 __all__ = [
     "FAILED_STATES",
     "ORIGIN_ENTITY",
+    "STEP_TIMELINE",
     "UNCLASSIFIED_CLASS_ID",
     "WORLD",
     "Recording",
@@ -73,11 +74,21 @@ Rerun class ids are uint16, so the project's ``-1`` (see
 thesis's class indices 0..4 and mirrors the 8-bit "no class" convention.
 """
 
+STEP_TIMELINE = "step"
+"""The sequence timeline every series is also logged on, beside its own (``block``,
+``sweep``): the block id for the block series, the step for the others. The viewer
+plots all time series views against the one timeline its time panel selects, so
+series on two timelines show together only on a shared one
+(:mod:`pipeline.report.blueprint`)."""
+
 FAILED_STATES = frozenset({"failed", "error"})
 """Block states (compared case-insensitively) that mark a block as failed."""
 
+_FLUSH_STEP_S = 1.0
+_FLUSH_STALL_S = 10.0
 _UNCLASSIFIED_COLOUR = (128, 128, 128)
 _GRID_COLOUR = (110, 110, 110)
+_NODATA_GREY = (75, 75, 75)
 _BLOCK_COLOUR = (255, 170, 0)
 _FAILED_COLOUR = (230, 30, 30)
 _AUTO_GRID_LINES = 100
@@ -157,6 +168,7 @@ class Recording:
         self._seed = int(seed)
         self._origin: np.ndarray | None = None
         self._translated: set[str] = set()
+        self._entities: set[str] = set()
         self._closed = False
         self._stream = rr.RecordingStream(
             application_id,
@@ -202,6 +214,11 @@ class Recording:
         return None if self._origin is None else self._origin.copy()
 
     @property
+    def entities(self) -> frozenset[str]:
+        """The entity paths logged so far (without the leading ``/``)."""
+        return frozenset(self._entities)
+
+    @property
     def closed(self) -> bool:
         """Whether :meth:`close` has run."""
         return self._closed
@@ -227,7 +244,7 @@ class Recording:
         keeps a long job's recording useful if the driver dies.
         """
         self._check_open()
-        self._stream.flush()
+        self._flush()
 
     def close(self) -> None:
         """Flush everything logged and finalise the file (footer written). Idempotent.
@@ -238,9 +255,32 @@ class Recording:
         if self._closed:
             return
         self._closed = True
-        self._stream.flush()
+        self._flush()
         # Dropping the file sink writes the RRD footer (the chunk manifest).
         self._stream.disconnect()
+
+    def _flush(self) -> None:
+        """Flush to the file, raising ``StoreError`` when the file sink cannot write.
+
+        rerun's file sink does not report a write error (a full disk): its writer
+        stops and a plain flush then waits forever (so would ``disconnect``). The
+        flush is therefore waited for in steps of :data:`_FLUSH_STEP_S`, and given
+        up once the file has not grown for :data:`_FLUSH_STALL_S` seconds.
+        """
+        last, stalled = -1, 0.0
+        while True:
+            try:
+                self._stream.flush(timeout_sec=_FLUSH_STEP_S)
+                return
+            except RuntimeError as exc:
+                size = self._path.stat().st_size if self._path.exists() else 0
+                stalled = stalled + _FLUSH_STEP_S if size == last else 0.0
+                last = size
+                if "timed out" not in str(exc) or stalled >= _FLUSH_STALL_S:
+                    raise StoreError(
+                        f"cannot write the recording {str(self._path)!r}: {exc} (the file "
+                        f"stopped at {size} bytes; is the disk full?)"
+                    ) from exc
 
     # --- world ---------------------------------------------------------------
 
@@ -706,6 +746,123 @@ class Recording:
         self._log(entity, rr.Image(a), static=True)
         return int(a.shape[0]), int(a.shape[1])
 
+    def log_shading(
+        self,
+        entity: str,
+        shade: np.ndarray,
+        *,
+        nodata: np.ndarray | None = None,
+        flat: int = 180,
+    ) -> tuple[int, int]:
+        """Log a hillshade (grey (H, W) uint8) as a shading layer over its parent's
+        image (static): slopes darker than ``flat`` (the shade of level ground, 255 sin
+        45 deg) are drawn in translucent black, brighter ones in translucent white,
+        level ground fully transparent, so the colours underneath keep their hue;
+        ``nodata`` cells (a (H, W) bool mask) are opaque grey."""
+        self._check_open()
+        _check_entity(entity)
+        a = np.asarray(shade)
+        if a.dtype != np.uint8 or a.ndim != 2 or min(a.shape) < 2:
+            raise ValueError(
+                f"{entity}: shade must be (H, W) uint8, H and W >= 2, got {a.shape} {a.dtype}"
+            )
+        s = a.astype(np.float64)
+        dark = np.clip((flat - s) / max(flat, 1), 0.0, 1.0)
+        light = np.clip((s - flat) / max(255 - flat, 1), 0.0, 1.0)
+        rgba = np.zeros((*a.shape, 4), np.uint8)
+        rgba[..., :3] = np.where((light > 0)[..., None], 255, 0).astype(np.uint8)
+        alpha = np.where(light > 0, 0.5 * light, 0.85 * dark)
+        rgba[..., 3] = np.rint(255 * alpha).astype(np.uint8)
+        if nodata is not None:
+            m = np.asarray(nodata, dtype=bool)
+            if m.shape != a.shape:
+                raise ValueError(f"{entity}: nodata {m.shape} must have the shade's shape")
+            rgba[m] = (_NODATA_GREY[0], _NODATA_GREY[1], _NODATA_GREY[2], 255)
+        self._log(entity, rr.Image(rgba, color_model="RGBA", draw_order=1.0), static=True)
+        return int(a.shape[0]), int(a.shape[1])
+
+    def log_elevation(
+        self,
+        entity: str,
+        z: np.ndarray,
+        *,
+        base: float,
+        z_range: tuple[float, float] | None = None,
+    ) -> tuple[float, float] | None:
+        """Log a raster of heights as a depth image in metres (static), coloured by height.
+
+        The viewer shows a depth image's values in metres on hover and colours them
+        with a colormap; depths must be positive, so the image holds ``z - base``
+        (``base`` <= every height, e.g. the world origin's z: then the hover value
+        is the height above the origin) and no-data cells (NaN) become 0, which the
+        viewer leaves out.
+
+        Parameters
+        ----------
+        entity : str
+        z : ndarray, shape (H, W)
+            Heights in metres (row 0 the image's top), NaN where there is no data.
+        base : float
+            The height subtracted (metres), <= every finite height.
+        z_range : (float, float), optional
+            Heights of the colormap's ends (default: the finite heights' range),
+            e.g. one range for the DTM and the DSM so that their colours compare.
+
+        Returns
+        -------
+        (float, float) or None
+            The range of the logged values (metres above ``base``), None when the
+            raster has no data (nothing logged).
+        """
+        self._check_open()
+        _check_entity(entity)
+        a = np.asarray(z, dtype=np.float64)
+        if a.ndim != 2 or min(a.shape) < 2:
+            raise ValueError(f"{entity}: z must be an (H, W) array, H and W >= 2, got {a.shape}")
+        if not math.isfinite(float(base)):
+            raise ValueError(f"{entity}: base = {base!r} must be finite")
+        ok = np.isfinite(a)
+        if not ok.any():
+            return None
+        if float(a[ok].min()) < float(base):
+            raise ValueError(f"{entity}: base = {base!r} is above the lowest height {a[ok].min()}")
+        lo, hi = (float(a[ok].min()), float(a[ok].max())) if z_range is None else z_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            raise ValueError(f"{entity}: z_range = {z_range!r} must be finite with lo <= hi")
+        # 0 is the viewer's "no depth": a height exactly at the base is lifted by 1 mm
+        depth = np.where(ok, np.maximum(a - base, 1e-3), 0.0).astype(np.float32)
+        rng = (lo - float(base), max(hi - float(base), lo - float(base) + 1e-3))
+        self._log(
+            entity,
+            rr.DepthImage(depth, meter=1.0, colormap="viridis", depth_range=rng),
+            static=True,
+        )
+        return rng
+
+    def log_encoded_image(self, entity: str, path: str | os.PathLike[str]) -> None:
+        """Log an image file (PNG, JPEG) as it is (static), e.g. ``confusion.png``."""
+        self._check_open()
+        _check_entity(entity)
+        p = Path(path)
+        if not p.is_file():
+            raise ValueError(f"{entity}: {str(p)!r} is not a file")
+        self._log(entity, rr.EncodedImage(path=p), static=True)
+
+    def log_values(self, entity: str, values: dict[str, Any]) -> None:
+        """Log named values (numbers, strings, or arrays of them) at an entity (static):
+        the viewer's selection panel shows them when the entity is selected."""
+        self._check_open()
+        _check_entity(entity)
+        clean = {str(k): v for k, v in values.items() if v is not None}
+        if clean:
+            self._log(entity, rr.AnyValues(**clean), static=True)
+
+    def send_blueprint(self, blueprint: Any) -> None:
+        """Send the viewer layout (a ``rerun.blueprint.Blueprint``) with the recording:
+        the default and active layout of this application when the file is opened."""
+        self._check_open()
+        self._stream.send_blueprint(blueprint, make_active=True, make_default=True)
+
     # --- reports -------------------------------------------------------------
 
     def log_block_timings(
@@ -719,8 +876,8 @@ class Recording:
     ) -> None:
         """Log per-block timings on the timelines ``block`` and ``job_time``.
 
-        Each block is one row on the sequence timeline ``block`` (its id) and
-        the duration timeline ``job_time`` (its start, seconds since the job
+        Each block is one row on the sequence timelines ``block`` and
+        :data:`STEP_TIMELINE` (its id) and the duration timeline ``job_time`` (its start, seconds since the job
         started), sent column-wise (one ``send_columns`` per series). Series:
 
         ``<entity>/seconds``
@@ -784,24 +941,25 @@ class Recording:
 
         self._log(
             f"{entity}/seconds",
-            rr.SeriesPoints(names=["seconds per block"], markers=["circle"], marker_sizes=[2.0]),
+            rr.SeriesPoints(names=["seconds per block"], markers=["circle"], marker_sizes=[4.0]),
             static=True,
         )
         self._log(
             f"{entity}/points_per_second",
-            rr.SeriesPoints(names=["points per second"], markers=["diamond"], marker_sizes=[2.0]),
+            rr.SeriesPoints(names=["points per second"], markers=["diamond"], marker_sizes=[4.0]),
             static=True,
         )
-        self._log(
-            f"{entity}/failed",
-            rr.SeriesPoints(
-                names=["failed block (seconds)"],
-                colors=[_FAILED_COLOUR],
-                markers=["cross"],
-                marker_sizes=[4.0],
-            ),
-            static=True,
-        )
+        if failed.any():
+            self._log(
+                f"{entity}/failed",
+                rr.SeriesPoints(
+                    names=["failed block (seconds)"],
+                    colors=[_FAILED_COLOUR],
+                    markers=["cross"],
+                    marker_sizes=[6.0],
+                ),
+                static=True,
+            )
         self._send_scalars(f"{entity}/seconds", ids[ok], start[ok], secs[ok])
         rate = ok & (secs > 0)
         self._send_scalars(
@@ -815,7 +973,7 @@ class Recording:
                 f"(started at {start[i]:.3f} s, {int(npts[i])} points)"
                 for i in fidx
             ]
-            self._stream.send_columns(
+            self._send(
                 f"{entity}/events",
                 indexes=_time_columns(ids[fidx], start[fidx]),
                 columns=rr.TextLog.columns(text=texts, level=["ERROR"] * len(texts)),
@@ -824,18 +982,20 @@ class Recording:
     def log_series(
         self, entity: str, values: np.ndarray, *, name: str, timeline: str = "sweep"
     ) -> int:
-        """Log one scalar per step on the sequence timeline ``timeline`` (0, 1, ...),
-        e.g. the IGMM's log-likelihood per Gibbs sweep; non-finite values are left
-        out. Returns the number of values logged."""
+        """Log one scalar per step on the sequence timeline ``timeline`` (0, 1, ...)
+        and on :data:`STEP_TIMELINE`, e.g. the IGMM's log-likelihood per Gibbs sweep;
+        non-finite values are left out. Returns the number of values logged."""
         self._check_open()
         _check_entity(entity)
         v = np.asarray(values, dtype=np.float64).reshape(-1)
         steps = np.flatnonzero(np.isfinite(v))
         self._log(entity, rr.SeriesLines(names=[name]), static=True)
         if steps.size:
-            self._stream.send_columns(
+            seq = steps.astype(np.int64)
+            names = dict.fromkeys([timeline, STEP_TIMELINE])
+            self._send(
                 entity,
-                indexes=[rr.TimeColumn(timeline, sequence=steps.astype(np.int64))],
+                indexes=[rr.TimeColumn(t, sequence=seq) for t in names],
                 columns=rr.Scalars.columns(scalars=v[steps]),
             )
         return int(steps.size)
@@ -868,6 +1028,11 @@ class Recording:
 
     def _log(self, entity: str, *archetypes: Any, static: bool = False) -> None:
         self._stream.log(entity, *archetypes, static=static, strict=True)
+        self._entities.add(entity.strip("/"))
+
+    def _send(self, entity: str, **kwargs: Any) -> None:
+        self._stream.send_columns(entity, **kwargs)
+        self._entities.add(entity.strip("/"))
 
     def _transform_for(
         self, entity: str, origin: np.ndarray | None, local_origin: np.ndarray
@@ -886,7 +1051,7 @@ class Recording:
     ) -> None:
         if ids.size == 0:
             return
-        self._stream.send_columns(
+        self._send(
             entity,
             indexes=_time_columns(ids, start),
             columns=rr.Scalars.columns(scalars=values),
@@ -975,5 +1140,6 @@ def _grid_strips(
 def _time_columns(ids: np.ndarray, start: np.ndarray) -> list[rr.TimeColumn]:
     return [
         rr.TimeColumn("block", sequence=ids),
+        rr.TimeColumn(STEP_TIMELINE, sequence=ids),
         rr.TimeColumn("job_time", duration=start),
     ]

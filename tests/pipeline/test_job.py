@@ -13,7 +13,7 @@ from pipeline.engine.graph import FAIL_ENV
 from pipeline.engine.store import TileStore
 from pipeline.errors import BlockFailedError, InputError
 from pipeline.job import run_job
-from pipeline.report.rrd_reader import read_points, read_recording
+from pipeline.report.rrd_reader import layout_problems, read_points, read_recording
 from workers.colour import normalised_rgb
 
 
@@ -136,6 +136,18 @@ def test_resume_after_failed_blocks_gives_the_uninterrupted_output(
     assert not (run_dir / "points.laz").exists()  # nothing half-written looks complete
     states = TileStore.open(run_dir / "tiles.zarr").block_states()
     assert states[7]["state"] == "failed" and "injected failure" in states[7]["error"]
+    # the failed job's recording: the done blocks' points, every block selectable, the
+    # failed ones with their error (issue 23)
+    rec = run_dir / "recording.rrd"
+    ents = read_recording(rec)
+    for b in (3, 7, 12):
+        e = ents[f"world/grid/blocks/{b:06d}"]
+        assert "failure" in e and "supervoxels" not in e
+    assert "failure" not in ents["world/grid/blocks/000000"]
+    assert ents["blocks/failed"]["Scalars:scalars"] == 3
+    n_done_points = sum(s["points"] for s in states.values() if s["state"] == "done")
+    assert rep["recording"]["points"] == rep["recording"]["points_total"] == n_done_points
+    assert layout_problems(rec) == []
     n_done = sum(1 for s in states.values() if s["state"] == "done")
 
     monkeypatch.delenv(FAIL_ENV)
@@ -191,8 +203,17 @@ def test_recording_holds_points_and_grid(tmp_path, dask_client, rng):
     assert ents["world/points"]["Points3D:positions"] == 1000 == rep["recording"]["points"]
     assert ents["world/truth"]["Points3D:class_ids"] == 1000
     assert ents["world/grid"]["LineStrips3D:strips"] > 0
-    assert ents["world/grid/blocks"]["LineStrips3D:strips"] > 0
     assert ents["blocks/seconds"]["Scalars:scalars"] == rep["blocks"]["run"]
+    # every block a selectable box with its timings and counts (issue 23)
+    states = TileStore.open(tmp_path / "o" / "tiles.zarr").block_states()
+    assert rep["recording"]["block_entities"] == len(states) > 1
+    for b in states:
+        e = ents[f"world/grid/blocks/{b:06d}"]
+        assert e["Boxes3D:half_sizes"] == 1
+        assert {"seconds", "points", "supervoxels", "patches", "state"} <= set(e)
+    assert rep["recording"]["points_share"] == round(1000 / 5000, 6)
+    assert rep["recording"]["bytes"] == (tmp_path / "o" / "recording.rrd").stat().st_size
+    assert layout_problems(tmp_path / "o" / "recording.rrd") == []
     assert "AnnotationContext:context" in ents["world"]
     pts = read_points(tmp_path / "o" / "recording.rrd", "world/points", absolute=True)
     # every logged point is an input point (float32 in the viewer, relative to the origin)
@@ -200,6 +221,41 @@ def test_recording_holds_points_and_grid(tmp_path, dask_client, rng):
 
     dist, _ = cKDTree(xyz).query(pts)
     assert dist.max() < 1e-2
+
+
+def test_one_recording_per_region(tmp_path, dask_client, rng):
+    """``[recording] region_blocks``: a file per square of blocks, each with its own
+    points (inside its area, the whole budget each), blocks and blueprint."""
+    n = 6000
+    xyz = np.round(rng.uniform(0, 30, (n, 3)) + [500_000, 4_000_000, 10], 3)
+    src = write_las(tmp_path / "scan.las", xyz, classification=rng.choice([2, 5, 6, 11, 64], n))
+    cfg = _cfg(**{"recording.point_budget": 800, "recording.region_blocks": 2})
+    out = tmp_path / "o"
+    rep = run_job([src], out, cfg, client=dask_client, log=lambda m: None)
+    regions = rep["recording"]["regions"]
+    assert len(regions) == 9  # 40 divisions in blocks of 8: 5 x 5 blocks, squares of 2 x 2
+    assert sorted(rep["outputs"]["recordings"]) == sorted(r["file"] for r in regions)
+    assert sum(r["points_total"] for r in regions) == n
+    seen_blocks = set()
+    for r in regions:
+        path = out / r["file"]
+        assert path.stat().st_size == r["bytes"]
+        assert r["points"] == min(800, r["points_total"])
+        x0, y0, x1, y1 = r["region"]["bounds"]
+        pts = read_points(path, "world/points", absolute=True)
+        assert len(pts) == r["points"]
+        assert (pts[:, 0] >= x0 - 1e-2).all() and (pts[:, 0] <= x1 + 1e-2).all()
+        assert (pts[:, 1] >= y0 - 1e-2).all() and (pts[:, 1] <= y1 + 1e-2).all()
+        ents = read_recording(path)
+        blocks = {e for e in ents if e.startswith("world/grid/blocks/")}
+        assert blocks and not blocks & seen_blocks
+        seen_blocks |= blocks
+        assert layout_problems(path) == []
+    # a run without the option leaves no stale region files
+    run_job(
+        [src], out, _cfg(**{"recording.point_budget": 800}), client=dask_client, log=lambda m: None
+    )
+    assert not list((out / "recordings").glob("*.rrd"))
 
 
 def test_two_stores_never_share_task_keys_and_stale_tables_go(tmp_path, dask_client, rng):
