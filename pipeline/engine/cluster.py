@@ -238,7 +238,8 @@ def dask_client(
             threads_per_worker=n_workers * g.threads_per_worker,
             processes=False,
             memory_limit=g.memory_limit,
-            dashboard_address=None,
+            dashboard_address=f"{LOOPBACK}:0",  # never the default :8787 (it may be taken)
+            worker_dashboard_address=f"{LOOPBACK}:0",  # the worker's HTTP server: loopback
             silence_logs=logging.ERROR,
         )
         try:
@@ -263,7 +264,6 @@ def dask_client(
             threads_per_worker=g.threads_per_worker,
             processes=True,
             memory_limit=g.memory_limit,
-            host=LOOPBACK,
             dashboard_address=f"{LOOPBACK}:0",
             silence_logs=logging.ERROR,
             **tls,

@@ -431,13 +431,24 @@ def test_make_certs_refuses_to_overwrite_and_signs_with_one_ca(certs):
 
 def test_a_small_local_job_gets_in_process_workers():
     cfg = load_config(None, {"graph.workers": 2})
-    children = {p.pid for p in psutil.Process().children(recursive=True)}
+    taken = socket.socket()  # the default dashboard port busy: the job must not care
+    try:
+        taken.bind(("127.0.0.1", 8787))
+    except OSError:
+        pass  # already taken by someone else: the same situation
     said: list[str] = []
-    with dask_client(cfg, log=said.append, n_points=10_000) as c:
-        assert c.submit(os.getpid).result() == os.getpid()  # the task ran in this process
-        info = c.scheduler_info(n_workers=-1)["workers"]
-        assert sum(w["nthreads"] for w in info.values()) == 2
-        assert {p.pid for p in psutil.Process().children(recursive=True)} <= children
+    children = {p.pid for p in psutil.Process().children(recursive=True)}
+    before = _listening()
+    try:
+        with dask_client(cfg, log=said.append, n_points=10_000) as c:
+            assert c.submit(os.getpid).result() == os.getpid()  # the task ran in this process
+            info = c.scheduler_info(n_workers=-1)["workers"]
+            assert sum(w["nthreads"] for w in info.values()) == 2
+            assert {p.pid for p in psutil.Process().children(recursive=True)} <= children
+            new = _listening() - before  # the dashboard: on loopback only, not on :8787
+            assert new and all(ip == "127.0.0.1" and port != 8787 for _, ip, port in new), new
+    finally:
+        taken.close()
     assert said and said[0].startswith("cluster: in-process, 2 thread(s) (10000 points <= ")
 
 
