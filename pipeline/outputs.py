@@ -24,7 +24,7 @@ import itertools
 import json
 import os
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -518,12 +518,42 @@ def _plan(
     return _PointPlan(store_dims, dims, cols, lut, moving, mapped, tmp_dir, window, with_block)
 
 
+class _RunFiles:
+    """Append-only files keyed by a run's key (a window, a block), at most
+    :attr:`MAX_OPEN` open at once: ``write(keys, rows)`` appends each run of equal
+    sorted ``keys`` of ``rows`` to its key's file (named by ``path_of``)."""
+
+    MAX_OPEN = 256
+
+    def __init__(self, path_of: Callable[[Any], Path]) -> None:
+        self.path_of = path_of
+        self.handles: dict[Any, Any] = {}
+        self.keys: set[Any] = set()
+
+    def write(self, keys: np.ndarray, rows: np.ndarray, key_of: Callable[[Any], Any]) -> None:
+        cuts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1], True])
+        for lo, hi in itertools.pairwise(cuts):
+            k = key_of(keys[lo])
+            fh = self.handles.get(k)
+            if fh is None:
+                fh = self.handles[k] = open(self.path_of(k), "ab")
+            self.keys.add(k)
+            rows[lo:hi].tofile(fh)
+            if len(self.handles) > self.MAX_OPEN:
+                self.close()
+
+    def close(self) -> None:
+        for h in self.handles.values():
+            h.close()
+        self.handles.clear()
+
+
 def _spill_blocks(store: TileStore, blocks: Sequence[int], plan: _PointPlan) -> None:
     """Step 1: the blocks' results, spilled into one file per (source, window)."""
     grid = store.grid
     off = store.offsets()
     dt, window = plan.dt, plan.window
-    handles: dict[tuple[int, int], Any] = {}
+    files = _RunFiles(lambda k: plan.tmp_dir / f"w_{k[0]:05d}_{k[1]:06d}.bin")
     try:
         for b in blocks:
             if not plan.cols:
@@ -552,21 +582,9 @@ def _spill_blocks(store: TileStore, blocks: Sequence[int], plan: _PointPlan) -> 
                 rec[BLOCK_COL] = b
             key = src * (1 << 40) + idx // window
             order = np.argsort(key, kind="stable")
-            key, rec = key[order], rec[order]
-            cuts = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
-            for lo, hi in itertools.pairwise(cuts):
-                k = (int(key[lo] >> 40), int(key[lo] & ((1 << 40) - 1)))
-                fh = handles.get(k)
-                if fh is None:
-                    fh = handles[k] = open(plan.tmp_dir / f"w_{k[0]:05d}_{k[1]:06d}.bin", "ab")
-                rec[lo:hi].tofile(fh)
-                if len(handles) > 256:
-                    for h in handles.values():
-                        h.close()
-                    handles.clear()
+            files.write(key[order], rec[order], lambda v: (int(v >> 40), int(v & ((1 << 40) - 1))))
     finally:
-        for h in handles.values():
-            h.close()
+        files.close()
 
 
 def _points_header(store: TileStore, sources: Sequence[Source], plan: _PointPlan) -> Any:
@@ -746,8 +764,7 @@ def write_tiles(
         header = staging / ".header.las"
         write_las(header, hdr, [], laz=False)
         written = [0]
-        handles: dict[int, Any] = {}
-        have: set[int] = set()
+        files = _RunFiles(lambda k: parts / f"{k}.rec")
         try:
             for rec, res in _point_records(store, sources, plan, hdr, written):
                 b = res[BLOCK_COL]
@@ -757,23 +774,10 @@ def write_tiles(
                         "done block; re-run the job"
                     )
                 order = np.argsort(b, kind="stable")  # input order kept within a block
-                arr, b = rec.array[order], b[order]
-                cuts = np.flatnonzero(np.r_[True, b[1:] != b[:-1], True])
-                for lo, hi in itertools.pairwise(cuts):
-                    k = int(b[lo])
-                    fh = handles.get(k)
-                    if fh is None:
-                        fh = handles[k] = open(parts / f"{k}.rec", "ab")
-                    have.add(k)
-                    arr[lo:hi].tofile(fh)
-                    if len(handles) > 256:
-                        for h in handles.values():
-                            h.close()
-                        handles.clear()
+                files.write(b[order], rec.array[order], int)
         finally:
-            for h in handles.values():
-                h.close()
-        ids = sorted(have)
+            files.close()
+        ids = sorted(files.keys)
         names = [tile_name(b, n_blocks) for b in ids]
         futs = client.map(
             write_tile_task,
