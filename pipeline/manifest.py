@@ -248,6 +248,38 @@ def load_camera(path: str | os.PathLike[str], where: str = "") -> Camera:
     return camera_from_table(at, doc)
 
 
+def _entry_file(
+    p: Path,
+    table: str,
+    i: int,
+    entry: Any,
+    keys: frozenset[str] | set[str],
+    what: str,
+    seen: dict[Path, int],
+) -> tuple[Path, str]:
+    """A ``[[table]]`` entry's checked file: a table of known keys whose ``path`` (a
+    string, relative to the manifest) is an existing file not listed before.
+    Returns the file and the entry's name for messages."""
+    where = f"--manifest {p} {table} {i + 1}"
+    if not isinstance(entry, dict):
+        raise ConfigError(f"{where}: must be a [[{table}]] table")
+    extra = sorted(set(entry) - set(keys))
+    if extra:
+        raise ConfigError(f"{where}: unknown key(s) {extra}; valid: {sorted(keys)}")
+    if "path" not in entry or not isinstance(entry["path"], str) or not entry["path"]:
+        raise _bad(where, "path", entry.get("path"), f"{what} (a string)")
+    fp = Path(entry["path"])
+    fp = fp if fp.is_absolute() else p.parent / fp
+    where = f"{where} ({entry['path']})"
+    if not fp.is_file():
+        raise InputError(f"{where}: no such file {fp}")
+    key = fp.resolve()
+    if key in seen:
+        raise ConfigError(f"{where}: the same file as {table} {seen[key] + 1}")
+    seen[key] = i
+    return fp, where
+
+
 def _photos(p: Path, doc: Any) -> tuple[ManifestPhoto, ...]:
     if doc is None:
         return ()
@@ -256,22 +288,7 @@ def _photos(p: Path, doc: Any) -> tuple[ManifestPhoto, ...]:
     out: list[ManifestPhoto] = []
     seen: dict[Path, int] = {}
     for i, ph in enumerate(doc):
-        where = f"--manifest {p} photo {i + 1}"
-        if not isinstance(ph, dict):
-            raise ConfigError(f"{where}: must be a [[photo]] table")
-        extra = sorted(set(ph) - _PHOTO_KEYS)
-        if extra:
-            raise ConfigError(f"{where}: unknown key(s) {extra}; valid: {sorted(_PHOTO_KEYS)}")
-        if "path" not in ph or not isinstance(ph["path"], str) or not ph["path"]:
-            raise _bad(where, "path", ph.get("path"), "the photo's image file (a string)")
-        fp = Path(ph["path"])
-        fp = fp if fp.is_absolute() else p.parent / fp
-        where = f"{where} ({ph['path']})"
-        if not fp.is_file():
-            raise InputError(f"{where}: no such file {fp}")
-        if fp.resolve() in seen:
-            raise ConfigError(f"{where}: the same file as photo {seen[fp.resolve()] + 1}")
-        seen[fp.resolve()] = i
+        fp, where = _entry_file(p, "photo", i, ph, _PHOTO_KEYS, "the photo's image file", seen)
         cam = ph.get("camera")
         if isinstance(cam, str) and cam:
             cf = Path(cam)
@@ -347,27 +364,10 @@ def load_manifest(path: str | os.PathLike[str]) -> Manifest:
         if not isinstance(tab, dict) or set(tab) - {"position"} or "position" not in tab:
             raise ConfigError(f"{where}: must hold position = [x, y, z] only")
         st_pos[str(sid)] = _position(where, tab["position"])
-    base = p.parent
     out: list[ManifestScan] = []
     seen_paths: dict[Path, int] = {}
     for i, s in enumerate(scans_doc):
-        where = f"--manifest {p} scan {i + 1}"
-        if not isinstance(s, dict):
-            raise ConfigError(f"{where}: must be a [[scan]] table")
-        extra = sorted(set(s) - _SCAN_KEYS)
-        if extra:
-            raise ConfigError(f"{where}: unknown key(s) {extra}; valid: {sorted(_SCAN_KEYS)}")
-        if "path" not in s or not isinstance(s["path"], str) or not s["path"]:
-            raise _bad(where, "path", s.get("path"), "the scan file's path (a string)")
-        fp = Path(s["path"])
-        fp = fp if fp.is_absolute() else base / fp
-        where = f"{where} ({s['path']})"
-        if not fp.is_file():
-            raise InputError(f"{where}: no such file {fp}")
-        key = fp.resolve()
-        if key in seen_paths:
-            raise ConfigError(f"{where}: the same file as scan {seen_paths[key] + 1}")
-        seen_paths[key] = i
+        fp, where = _entry_file(p, "scan", i, s, _SCAN_KEYS, "the scan file's path", seen_paths)
         station = _station(where, s["station"]) if "station" in s else file_station(fp)
         if "position" in s:
             pos = _position(where, s["position"])
