@@ -416,6 +416,8 @@ def map_colours(
         )
     ims = []
     for m, (im, cam) in enumerate(zip(photos, cameras, strict=True)):
+        if not isinstance(cam, Camera):
+            raise ShapeError(f"cameras[{m}] must be a Camera, got {type(cam).__name__}")
         im = np.asarray(im)
         if im.ndim == 2:
             im = im[:, :, None]
@@ -424,8 +426,6 @@ def map_colours(
                 f"photo {m} has shape {im.shape}; its camera says (height, width) = "
                 f"({cam.height}, {cam.width})"
             )
-        if not isinstance(cam, Camera):
-            raise ShapeError(f"cameras[{m}] must be a Camera, got {type(cam).__name__}")
         ims.append(im)
     n = len(a)
     ch = ims[0].shape[2] if ims else 3

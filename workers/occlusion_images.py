@@ -247,6 +247,11 @@ class CleanResult:
 # ---------------------------------------------------------------- inputs
 def _stack(images: Sequence[np.ndarray]) -> tuple[np.ndarray, float]:
     """(M, H, W, C) float32 in 8-bit grey levels, and the scale to them."""
+    if isinstance(images, np.ndarray) and images.ndim < 4 and images.dtype != object:
+        raise ShapeError(
+            f"images: one array of shape {images.shape}; give a sequence of 2 or more "
+            "images (or one (M, H, W, C) stack) of the same viewpoint"
+        )
     if len(images) < 2:
         raise ShapeError(
             f"images: got {len(images)} image(s); need at least 2 of the same viewpoint"

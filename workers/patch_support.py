@@ -56,7 +56,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .errors import ShapeError
+from .errors import ParameterError, ShapeError
 from .params import Params, integer, number, param
 
 __all__ = ["MIN_ROUGHNESS_POINTS", "PatchSupport", "SupportParams", "patch_support"]
@@ -251,7 +251,9 @@ def patch_support(
     if k.shape != (n,) or k.dtype.kind not in "iu":
         raise ShapeError(f"patch_support: cls must be an ({n},) integer array, got {k.shape}")
     if not (np.isfinite(sigma) and sigma > 0):
-        raise ShapeError(f"patch_support: sigma must be a number > 0 (metres), got {sigma}")
+        raise ParameterError(f"patch_support: sigma must be a number > 0 (metres), got {sigma}")
+    if not (np.isfinite(tau_factor) and tau_factor > 0):
+        raise ParameterError(f"patch_support: tau_factor must be a number > 0, got {tau_factor}")
     use = k >= 0
     if use.any() and (c[use] < 0).any():
         raise ShapeError("patch_support: cell indices must be >= 0 (from the block's corner)")

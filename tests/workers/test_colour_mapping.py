@@ -207,3 +207,8 @@ def test_the_passes_shard_by_shard_equal_map_colours() -> None:
     np.testing.assert_allclose(rgb, ref.rgb, atol=1e-4)
     far = np.linalg.norm(xyz - cams[0].centre, axis=1) > 9.5
     assert not (ref.photo[far] == 0).any()  # max_range
+
+
+def test_a_camera_that_is_not_a_camera_is_named():
+    with pytest.raises(ShapeError, match=r"cameras\[0\] must be a Camera, got object"):
+        map_colours(np.zeros((3, 3)), [np.zeros((4, 4, 3), np.uint8)], [object()])

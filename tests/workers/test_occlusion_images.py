@@ -229,3 +229,9 @@ def test_identical_images_come_back_unchanged(seed: int, n: int) -> None:
     r = remove_occlusions([im] * n, params=EXACT)
     assert np.array_equal(r.image, im)
     assert np.all(r.source == CONSENSUS) and not r.hole_list
+
+
+def test_one_colour_array_is_not_taken_for_a_stack_of_grey_images():
+    img = np.zeros((20, 30, 3), np.uint8)  # one colour photo, not 20 grey rows
+    with pytest.raises(ShapeError, match=r"one array of shape \(20, 30, 3\)"):
+        remove_occlusions(img)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from workers.errors import ShapeError
+from workers.errors import ParameterError, ShapeError
 from workers.patch_support import SupportParams, patch_support
 
 SIGMA = 0.0063
@@ -82,7 +82,7 @@ def test_errors_name_the_argument() -> None:
     p, cell = _ground(100, 3.0, 0.0, 4)
     with pytest.raises(ShapeError, match="cell"):
         patch_support(p, cell[:, :1], np.zeros(100, int), sigma=SIGMA)
-    with pytest.raises(ShapeError, match="sigma"):
+    with pytest.raises(ParameterError, match="sigma"):  # a parameter, not a shape
         patch_support(p, cell, np.zeros(100, int), sigma=0.0)
     with pytest.raises(ShapeError, match=">= 0"):
         patch_support(p, cell - 5, np.zeros(100, int), sigma=SIGMA)
@@ -120,3 +120,13 @@ def test_every_point_in_exactly_one_support_of_its_class(
     lv = s.level[s.group[use]]
     assert np.array_equal(cell[use] >> lv[:, None], s.anchor[s.group[use]] >> lv[:, None])
     assert np.all(s.tau >= 1.5 * SIGMA) and np.all(np.isfinite(s.tau))
+
+
+@pytest.mark.parametrize(
+    ("key", "value"), [("sigma", 0.0), ("sigma", float("nan")), ("tau_factor", 0.0)]
+)
+def test_bad_sigma_or_tau_factor_is_a_parameter_error(key, value):
+    p, cell = _ground(200, 2.0, 0.0, 0)
+    kw = {"sigma": SIGMA, key: value}
+    with pytest.raises(ParameterError, match=rf"{key} must be a number > 0"):
+        patch_support(p, cell, np.full(len(p), 2), **kw)
