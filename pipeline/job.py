@@ -388,7 +388,9 @@ def _run_locked(
 
     if planes_fut is not None:
         planes_info = planes_fut.result()
-        timings["planes"] = time.perf_counter() - t_planes
+        # the task's own seconds; the wait (the rasters and patches written meanwhile) apart
+        timings["planes"] = float(planes_info.get("seconds", 0.0))
+        timings["planes_wait"] = time.perf_counter() - t_planes
         say(
             f"planes: {planes_info['patches']} patches -> {planes_info['planes']} planes "
             f"({planes_info['clusters']} clusters, {config.planes.method}, "
@@ -417,7 +419,15 @@ def _run_locked(
             f"{VPC_NAME}; {timings['write_tiles']:.2f} s)"
         )
     # the Dask work is over: the workers shut down while the driver writes the points
-    closer = threading.Thread(target=close_cluster, name="urbanmodel-close-cluster")
+    close_error: list[BaseException] = []
+
+    def close_quietly() -> None:  # an error here is the job's, after the points are written
+        try:
+            close_cluster()
+        except BaseException as exc:  # re-raised in the driver below
+            close_error.append(exc)
+
+    closer = threading.Thread(target=close_quietly, name="urbanmodel-close-cluster")
     closer.start()
     try:
         if tiles_info is None:
@@ -437,6 +447,8 @@ def _run_locked(
             timings["write_points"] = time.perf_counter() - t
     finally:
         closer.join()
+    if close_error:
+        raise close_error[0]
     points_in = int(sum(store.attrs["source_counts"]))
     if written != points_in:
         raise JobError(f"wrote {written} points but read {points_in}; the output is incomplete")

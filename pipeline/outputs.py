@@ -36,7 +36,7 @@ from pipeline.classes import CLASSES, UNCLASSIFIED, code_colours
 from pipeline.engine.stages import Stage
 from pipeline.engine.store import TileStore
 from pipeline.errors import InputError, StoreError
-from pipeline.io.atomic import atomic_write, fsync_dir, part_path
+from pipeline.io.atomic import atomic_write, fsync_dir, part_path, write_bytes
 from pipeline.io.las import input_record, output_header, set_dim, write_las
 from pipeline.io.ply import rectangle_triangles, write_mesh_ply
 from pipeline.io.png import write_png
@@ -758,6 +758,7 @@ def write_tiles(
         store, stages, spill, window=window, plane_of_patch=plane_of_patch, with_block=True
     )
     n_blocks = store.grid.n_blocks
+    futs: list[Any] = []
     try:
         _spill_blocks(store, blocks, plan)
         hdr = _points_header(store, sources, plan)
@@ -796,7 +797,7 @@ def write_tiles(
         shutil.rmtree(spill)
         shutil.rmtree(parts)
         header.unlink()
-        (staging / TILES_JOB).write_text(json.dumps(owner or {}, indent=1) + "\n")
+        write_bytes(staging / TILES_JOB, (json.dumps(owner or {}, indent=1) + "\n").encode())
         tiles = [
             VpcTile(f"{n}", f"./{TILES_DIR}/{n}.laz", int(g["count"]), tuple(g["mins"]),
                     tuple(g["maxs"]))
@@ -825,6 +826,8 @@ def write_tiles(
             "blocks": {n: int(g["count"]) for n, g in zip(names, got, strict=True)},
         }
     except BaseException:
+        if futs:  # a failed tile: the others stop before their folder goes
+            client.cancel(futs)
         shutil.rmtree(staging, ignore_errors=True)
         raise
 
