@@ -63,6 +63,11 @@ TLS_KEYS = ("tls_ca_file", "tls_cert", "tls_key")
 WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": 1 << 28, "MALLOC_TRIM_THRESHOLD_": 1 << 30}
 
 
+#: processes that run block tasks as threads of a job ([graph] in_process_points): their
+#: peak RSS is the job's, never reset by a task (pipeline.engine.graph._reset_peak_rss)
+IN_PROCESS_PIDS: set[int] = set()
+
+
 def worker_environ() -> dict[str, Any]:
     """Dask config for the worker processes a job starts (their environment).
 
@@ -247,6 +252,7 @@ def dask_client(
         except BaseException:
             cluster.close()
             raise
+        IN_PROCESS_PIDS.add(os.getpid())
         log(
             f"cluster: in-process, {n_workers * g.threads_per_worker} thread(s) "
             f"({n_points} points <= [graph] in_process_points = {g.in_process_points})"

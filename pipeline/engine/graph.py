@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing
 import os
 import resource
 import sys
@@ -28,6 +27,7 @@ import numpy as np
 
 from pipeline.classes import UNCLASSIFIED
 from pipeline.config import JobConfig
+from pipeline.engine.cluster import IN_PROCESS_PIDS
 from pipeline.engine.stages import (
     CONTEXT_NAMES,
     BlockContext,
@@ -318,11 +318,11 @@ def read_block(
 def _reset_peak_rss() -> bool:
     """Reset this process's peak RSS (``VmHWM``) to its current RSS (Linux >= 4.0).
 
-    Only in a worker process (one started by a nanny or a LocalCluster): a task that
-    runs as a thread of the job's own process (``[graph] in_process_points``) keeps the
-    job's peak, and its block's figure is then the process's peak so far.
+    Not in a job's own process: a task that runs there as a thread (``[graph]
+    in_process_points``) keeps the job's peak, and its block's figure is then the
+    process's peak so far.
     """
-    if multiprocessing.parent_process() is None:
+    if os.getpid() in IN_PROCESS_PIDS:
         return False
     try:
         with open("/proc/self/clear_refs", "w") as f:
