@@ -280,6 +280,21 @@ class IngestConfig(Section):
         1_048_576, integer(4096, 16_777_216), unit="points", source="beyond the thesis",
         doc="Points per zarr shard of the flat point arrays.",
     )  # fmt: skip
+    on_cluster: str = param(
+        "auto", choice("auto", "always", "never"), source="beyond the thesis",
+        doc="Who ingests: the cluster's workers (count, scatter and shard tasks over pieces "
+        "of chunk_points records of LAS/LAZ files every worker can read) or the driver "
+        "(one read). auto: the workers on a [graph] scheduler of your own for a job of at "
+        "least cluster_points points, else the driver (on one machine the driver's "
+        "single read is faster); always: the workers whenever the inputs are LAS/LAZ; "
+        "never: the driver. ASCII inputs and in-process jobs always ingest on the "
+        "driver. The store is the same either way.",
+    )  # fmt: skip
+    cluster_points: int = param(
+        8_000_000, integer(0, 10**12), unit="points", source="beyond the thesis",
+        doc="The job size from which on_cluster = auto ingests on a [graph] scheduler's "
+        "workers.",
+    )  # fmt: skip
     ascii_columns: tuple[str, ...] | None = param(
         None, optional(list_of(choice(*sorted(ASCII_FIELDS)), min_len=3)), source="2.2",
         doc="Column names of ASCII exports (RiSCAN PRO, thesis 2.2): x y z r g b intensity "

@@ -271,7 +271,7 @@ def _run_locked(
 
     checkpoint("ingest")
     t = time.perf_counter()
-    ing = ingest(inputs, out / "tiles.zarr", config, sources=sources, log=say)
+    ing = ingest(inputs, out / "tiles.zarr", config, sources=sources, log=say, client=c)
     timings["ingest"] = time.perf_counter() - t
     store = ing.store
     say(

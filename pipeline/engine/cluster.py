@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import os
 import ssl
+import weakref
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -66,6 +67,12 @@ WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": 1 << 28, "MALLOC_TRIM_THRESHOLD_": 1 
 #: processes that run block tasks as threads of a job ([graph] in_process_points): their
 #: peak RSS is the job's, never reset by a task (pipeline.engine.graph._reset_peak_rss)
 IN_PROCESS_PIDS: set[int] = set()
+_IN_PROCESS_CLIENTS: weakref.WeakSet[Any] = weakref.WeakSet()
+
+
+def in_process(client: Any) -> bool:
+    """Whether ``client``'s workers are threads of this process (a small local job)."""
+    return client in _IN_PROCESS_CLIENTS
 
 
 def worker_environ() -> dict[str, Any]:
@@ -253,6 +260,7 @@ def dask_client(
             cluster.close()
             raise
         IN_PROCESS_PIDS.add(os.getpid())
+        _IN_PROCESS_CLIENTS.add(client)
         log(
             f"cluster: in-process, {n_workers * g.threads_per_worker} thread(s) "
             f"({n_points} points <= [graph] in_process_points = {g.in_process_points})"

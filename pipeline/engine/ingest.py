@@ -35,6 +35,13 @@ from typing import Any
 import numpy as np
 
 from pipeline.config import JobConfig
+from pipeline.engine.cluster import in_process
+from pipeline.engine.ingest_cluster import (
+    cluster_count,
+    cluster_scatter,
+    division_counts,
+    plan_pieces,
+)
 from pipeline.engine.store import POINT_FIELDS, TileStore
 from pipeline.engine.tiling import Grid, make_grid
 from pipeline.errors import InputError, StoreError
@@ -497,6 +504,26 @@ def balanced_block(grid: Grid, counts: np.ndarray, halo: float) -> int:
     return max(b for b, v in scores.items() if v == best)
 
 
+def _ingest_on_cluster(config: JobConfig, client: Any, all_las: bool, n_points: int) -> bool:
+    """Whether the cluster's workers ingest (``[ingest] on_cluster``)."""
+    mode = config.ingest.on_cluster
+    if client is None or not all_las or mode == "never" or in_process(client):
+        return False
+    if mode == "always":
+        return True
+    return config.graph.scheduler is not None and n_points >= config.ingest.cluster_points
+
+
+def _balanced(config: JobConfig, grid: Grid, counts: np.ndarray, n_points: int) -> Grid:
+    """``grid`` with the block side that balances the blocks' points
+    (:func:`balanced_block`) for an auto-sized job of at least
+    ``SMALL_JOB_BLOCKS x block_points`` points (a small one is split already)."""
+    if config.grid.block or n_points < SMALL_JOB_BLOCKS * config.grid.block_points:
+        return grid
+    b = balanced_block(grid, counts, config.grid.halo)
+    return grid if b == grid.bx else replace(grid, bx=b, by=b)
+
+
 def ingest(
     paths: Sequence[str | os.PathLike[str]],
     store_path: str | os.PathLike[str],
@@ -504,6 +531,7 @@ def ingest(
     *,
     sources: Sequence[Source] | None = None,
     log: Any = None,
+    client: Any = None,
 ) -> IngestResult:
     """Tile the inputs into ``store_path`` (reusing a complete store of the same job).
 
@@ -517,6 +545,13 @@ def ingest(
         Grid and ingest settings.
     sources : sequence of Source, optional
         Already opened sources (from :func:`open_sources`).
+    log : callable, optional
+        Receives progress lines.
+    client : distributed.Client, optional
+        The job's cluster: its workers ingest LAS/LAZ inputs
+        (:mod:`pipeline.engine.ingest_cluster`) as ``[ingest] on_cluster`` says,
+        never when they are threads of this process; the store is the same
+        either way.
     """
     t0 = time.perf_counter()
     say = log or (lambda *_: None)
@@ -555,6 +590,9 @@ def ingest(
         row_bytes = _spill_dtype(fields).itemsize - 8
         # one read of the inputs when they fit the budget (rows + ordinal + order + two fields)
         in_memory = n_hdr * (row_bytes + 44) <= config.ingest.memory_mb * 2**20
+        las = [s for s in staged if isinstance(s, LasSource)]
+        on_cluster = _ingest_on_cluster(config, client, len(las) == len(staged), n_hdr)
+        in_memory = in_memory and not on_cluster
         loaded: dict[str, np.ndarray] = {}
         if in_memory:
             grid = _grid_for(config, mins, maxs, n_hdr)
@@ -563,15 +601,26 @@ def ingest(
                 grid = _grid_for(config, amins, amaxs, n_hdr)  # the headers' bounds were wrong
                 ordinal = grid.division_ordinal(loaded["xyz"][:, 0], loaded["xyz"][:, 1])
             counts = np.bincount(ordinal, minlength=grid.n_divisions)
-            big = n_hdr >= SMALL_JOB_BLOCKS * config.grid.block_points  # small: split already
-            if not config.grid.block and big:  # auto: the side that balances the blocks' points
-                b = balanced_block(grid, counts, config.grid.halo)
-                if b != grid.bx:
-                    ix, iy = grid.ordinal_cells()
-                    new = replace(grid, bx=b, by=b)
-                    ordinal = new.ordinal(ix, iy)[ordinal]
-                    counts = np.bincount(ordinal, minlength=new.n_divisions)
-                    grid = new
+            new = _balanced(config, grid, counts, n_hdr)
+            if new is not grid:
+                ix, iy = grid.ordinal_cells()
+                ordinal = new.ordinal(ix, iy)[ordinal]
+                counts = np.bincount(ordinal, minlength=new.n_divisions)
+                grid = new
+        elif on_cluster:
+            # three rounds of tasks over pieces of the files (pipeline.engine.ingest_cluster)
+            pieces = plan_pieces(las, chunk)
+            say(f"ingest: {len(pieces)} pieces of the inputs on the cluster")
+            tc = time.perf_counter()
+            grid = _grid_for(config, mins, maxs, n_hdr)
+            per_piece, amins, amaxs = cluster_count(client, las, pieces, grid, chunk)
+            if _outside(grid, mins, maxs, amins, amaxs):
+                grid = _grid_for(config, amins, amaxs, n_hdr)  # wrong headers: count again
+                per_piece, amins, amaxs = cluster_count(client, las, pieces, grid, chunk)
+            rounds: dict[str, float] = {"pieces": len(pieces), "count": time.perf_counter() - tc}
+            counts, _ = division_counts(per_piece, grid)
+            grid = _balanced(config, grid, counts, n_hdr)
+            counts, ord_of_cell = division_counts(per_piece, grid)
         else:
             # one read of the inputs into division-range buckets on disk
             budget_rows = max(4096, config.ingest.memory_mb * 2**20 // (row_bytes + 44))
@@ -609,14 +658,21 @@ def ingest(
             del ordinal
             _sorted_write(store, loaded, order, shard)
             del order
+        elif on_cluster:
+            rounds |= cluster_scatter(
+                client, store, las, pieces, per_piece, ord_of_cell, offsets, chunk
+            )
         else:
             spill.write(store, offsets, shard)
-        stats = {
+        stats: dict[str, Any] = {
             "points": n_total,
             "seconds": round(time.perf_counter() - t0, 3),
             "nonempty_divisions": int(np.count_nonzero(counts)),
             "max_division_points": int(counts.max(initial=0)),
+            "on_cluster": bool(on_cluster),
         }
+        if on_cluster:
+            stats["rounds"] = {k: round(v, 3) for k, v in rounds.items()}
         store.mark_complete(stats)
         return IngestResult(store, False, time.perf_counter() - t0, n_total)
     except OSError as exc:

@@ -41,6 +41,7 @@ from typing import Any, NamedTuple, cast
 
 import numpy as np
 import zarr
+import zarr.api.asynchronous
 import zarr.codecs
 import zarr.errors
 from zarr.core.sync import sync as zarr_sync
@@ -655,6 +656,23 @@ class TileStore:
         a: Any = zarr.open_array(str(self.path / key), mode="r")
         return np.asarray(a[window])
 
+    def read_windows(self, requests: Sequence[tuple[str, slice]]) -> list[np.ndarray]:
+        """Rows ``window`` of several arrays ``key`` at once (opened and decoded
+        concurrently): ``[(key, window), ...]`` -> the arrays in that order."""
+        if not requests:
+            return []
+
+        async def gather() -> list[Any]:
+            keys = sorted({k for k, _ in requests})
+            opened = await asyncio.gather(
+                *[zarr.api.asynchronous.open_array(store=str(self.path / k), mode="r")
+                  for k in keys]
+            )  # fmt: skip
+            arrays = dict(zip(keys, opened, strict=True))
+            return await asyncio.gather(*[arrays[k].getitem((w,)) for k, w in requests])
+
+        return [np.asarray(r) for r in zarr_sync(gather())]
+
     def array_shape(self, key: str) -> tuple[int, ...] | None:
         """The shape of the array ``key`` (its metadata only), or None when there is none."""
         if not (self.path / key / "zarr.json").is_file():
@@ -663,12 +681,21 @@ class TileStore:
         return tuple(int(n) for n in a.shape)
 
     def create_array(
-        self, key: str, *, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...]
+        self,
+        key: str,
+        *,
+        shape: tuple[int, ...],
+        dtype: Any,
+        chunks: tuple[int, ...],
+        compressors: Any = "auto",
     ) -> zarr.Array:
         """A new array ``key`` (one of that key is replaced), to be filled by the
-        caller in parts (``arr[lo:hi] = rows``); its parent groups are created."""
+        caller in parts (``arr[lo:hi] = rows``); its parent groups are created.
+        ``compressors``: zarr's (``"auto"``: its default; None: raw chunks)."""
         g = zarr.open_group(str(self.path), mode="r+")
-        return g.create_array(key, shape=shape, dtype=dtype, chunks=chunks, overwrite=True)
+        return g.create_array(
+            key, shape=shape, dtype=dtype, chunks=chunks, overwrite=True, compressors=compressors
+        )
 
     def write_array(
         self,
@@ -678,11 +705,17 @@ class TileStore:
         chunks: tuple[int, ...],
         dtype: Any = None,
         attrs: Mapping[str, Any] | None = None,
+        compressors: Any = "auto",
     ) -> None:
         """Write ``data`` as the array ``key`` (replacing one of that key; of
-        ``dtype``, default the data's), then its attributes."""
+        ``dtype``, default the data's; ``compressors`` as :meth:`create_array`),
+        then its attributes."""
         a = self.create_array(
-            key, shape=data.shape, dtype=data.dtype if dtype is None else dtype, chunks=chunks
+            key,
+            shape=data.shape,
+            dtype=data.dtype if dtype is None else dtype,
+            chunks=chunks,
+            compressors=compressors,
         )
         a[...] = data
         if attrs is not None:

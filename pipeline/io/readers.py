@@ -505,13 +505,22 @@ class LasSource(Source):
             info.extra["ignored_points"] = int(extra)
             info.extra["ignored_points_exact"] = bool(exact)
 
-    def _records(self, selection: Any, chunk_points: int) -> Iterator[tuple[int, Any]]:
-        """(start, laspy records) in file order; read errors and short files named."""
+    def _records(
+        self, selection: Any, chunk_points: int, first: int = 0, stop: int | None = None
+    ) -> Iterator[tuple[int, Any]]:
+        """(start, laspy records) in file order, of records ``first:stop`` (default: all);
+        read errors and short files named."""
 
-        start = 0
+        whole = first == 0 and stop is None
+        end = int(self.info.count or 0) if stop is None else int(stop)
+        start = int(first)
         try:
             with laspy.open(self.info.path, decompression_selection=selection) as reader:
-                for pts in reader.chunk_iterator(chunk_points):
+                if start:
+                    reader.seek(start)
+                while start < end or whole:
+                    want = chunk_points if whole else min(chunk_points, end - start)
+                    pts = reader.read_points(want)
                     if len(pts) == 0:
                         break
                     yield start, pts
@@ -525,7 +534,7 @@ class LasSource(Source):
                 f"{self.info.path}: failed reading points after point {start} ({exc}); "
                 "the file is corrupt or truncated"
             ) from exc
-        if start != self.info.count:
+        if start != (self.info.count if whole else end):
             raise InputError(
                 f"{self.info.path}: read {start} points but the header says {self.info.count}; "
                 "the file is truncated or its header is wrong"
@@ -598,10 +607,17 @@ class LasSource(Source):
             return header
 
     def chunks(
-        self, chunk_points: int, fields: tuple[str, ...] | None = None
+        self,
+        chunk_points: int,
+        fields: tuple[str, ...] | None = None,
+        *,
+        first: int = 0,
+        stop: int | None = None,
     ) -> Iterator[PointChunk]:
+        """The points in chunks of ``chunk_points``; only records ``first:stop`` when
+        given (a LAZ file is entered at its compressed chunk: ``laspy`` seeks)."""
         want = set(fields) if fields is not None else {"rgb", "intensity", "label", "record"}
-        for start, pts in self._records(_selection(want), chunk_points):
+        for start, pts in self._records(_selection(want), chunk_points, first, stop):
             n = len(pts)
             xyz = np.empty((n, 3), dtype=np.float64)  # scaled integers: always finite
             xyz[:, 0] = pts.x
