@@ -33,7 +33,7 @@ import laspy
 import numpy as np
 
 from pipeline.classes import CLASSES, UNCLASSIFIED, code_colours
-from pipeline.engine.stages import Stage
+from pipeline.engine.stages import Stage, output_fill
 from pipeline.engine.store import TileStore
 from pipeline.errors import InputError, StoreError
 from pipeline.io.atomic import atomic_write, fsync_dir, part_path, write_bytes
@@ -62,11 +62,7 @@ def laz_dims(stages: Sequence[Stage]) -> list[LazDim]:
     dims: list[LazDim] = []
     for st in stages:
         for name, dtype in st.laz_dims:
-            kind = np.dtype(dtype).kind
-            fill: float | int = -1 if kind == "i" else (0 if kind == "u" else float("nan"))
-            if name == "classification":
-                fill = UNCLASSIFIED
-            dims.append(LazDim(name, dtype, fill))
+            dims.append(LazDim(name, dtype, output_fill(name, dtype)))
     return dims
 
 

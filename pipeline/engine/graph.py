@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.classes import UNCLASSIFIED
 from pipeline.config import JobConfig
 from pipeline.engine.cluster import IN_PROCESS_PIDS
 from pipeline.engine.stages import (
@@ -38,6 +37,7 @@ from pipeline.engine.stages import (
     StageParams,
     check_chain,
     dry_run,
+    output_fill,
     run_chain,
 )
 from pipeline.engine.store import TileStore
@@ -429,12 +429,8 @@ def run_block(
 
 def _expand(name: str, static: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """A per-point output of the static core points, for every core point: a moving
-    point gets the output's fill (-1 for ids and labels, NaN for real numbers, 0 for
-    unsigned, ``classification`` 1 = unclassified)."""
-    kind = static.dtype.kind
-    fill: Any = -1 if kind == "i" else (0 if kind in "ub" else np.nan)
-    if name == "classification":
-        fill = UNCLASSIFIED
+    point gets the output's fill (:func:`pipeline.engine.stages.output_fill`)."""
+    fill = output_fill(name, static.dtype)
     out = np.full((keep.shape[0], *static.shape[1:]), fill, dtype=static.dtype)
     out[keep] = static
     return out

@@ -60,6 +60,7 @@ __all__ = [
     "check_chain",
     "context_fields",
     "empty_context",
+    "output_fill",
     "run_chain",
 ]
 
@@ -200,6 +201,16 @@ def context_fields(store_fields: Sequence[str]) -> set[str]:
 
 
 StageFn = Callable[[BlockContext], dict[str, np.ndarray]]
+
+
+def output_fill(name: str, dtype: Any) -> float | int:
+    """The value a per-point output holds where a point has none (a moving or
+    withheld point, a block that failed): -1 for ids and labels, 0 for unsigned and
+    boolean arrays, NaN for real numbers, and ``classification`` 1 = unclassified."""
+    if name == "classification":
+        return UNCLASSIFIED
+    kind = np.dtype(dtype).kind
+    return -1 if kind == "i" else (0 if kind in "ub" else float("nan"))
 
 
 @dataclass(frozen=True)
