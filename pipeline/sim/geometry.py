@@ -114,13 +114,31 @@ class Shape(ABC):
 
 
 class Ground(Shape):
-    def __init__(self, slope: tuple[float, float], extent: float, surface: int) -> None:
+    """The sloped plane ``z = gx x + gy y`` over the square ``|x|, |y| <= extent``,
+    or over the rectangle ``bounds = (x0, y0, x1, y1)`` when given (a city)."""
+
+    def __init__(
+        self,
+        slope: tuple[float, float],
+        extent: float,
+        surface: int,
+        *,
+        bounds: tuple[float, float, float, float] | None = None,
+    ) -> None:
         self.g = slope
         self.extent = extent
         self.surface = surface
-        corners = [(sx * extent, sy * extent) for sx in (-1, 1) for sy in (-1, 1)]
-        zs = [slope[0] * x + slope[1] * y for x, y in corners]
-        self.bound = (0.0, 0.0, extent * math.sqrt(2.0), min(zs), max(zs))
+        self.rect = None if bounds is None else tuple(float(b) for b in bounds)
+        if self.rect is None:
+            corners = [(sx * extent, sy * extent) for sx in (-1, 1) for sy in (-1, 1)]
+            zs = [slope[0] * x + slope[1] * y for x, y in corners]
+            self.bound = (0.0, 0.0, extent * math.sqrt(2.0), min(zs), max(zs))
+        else:
+            x0, y0, x1, y1 = self.rect
+            corners = [(x, y) for x in (x0, x1) for y in (y0, y1)]
+            zs = [slope[0] * x + slope[1] * y for x, y in corners]
+            c = ((x0 + x1) / 2, (y0 + y1) / 2)
+            self.bound = (c[0], c[1], math.hypot(x1 - x0, y1 - y0) / 2, min(zs), max(zs))
 
     def intersect(
         self,
@@ -137,8 +155,12 @@ class Ground(Shape):
             t = -s / den
         x = o[0] + t * dx
         y = o[1] + t * dy
-        e = self.extent
-        ok = (den < 0) & (np.abs(x) <= e) & (np.abs(y) <= e)
+        if self.rect is None:
+            e = self.extent
+            ok = (den < 0) & (np.abs(x) <= e) & (np.abs(y) <= e)
+        else:
+            x0, y0, x1, y1 = self.rect
+            ok = (den < 0) & (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
         return np.where(ok, t, np.inf), self.surface
 
 

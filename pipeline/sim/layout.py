@@ -77,7 +77,22 @@ import numpy as np
 from pipeline.sim.config import STATION_SITES, SceneConfig
 from pipeline.sim.geometry import Windows
 
-__all__ = ["Plan", "PrismSpec", "SignSpec", "TreeSpec", "fixed_plan", "random_plan"]
+__all__ = [
+    "EXTENT",
+    "FACADES",
+    "PathSpec",
+    "Plan",
+    "PrismSpec",
+    "SignSpec",
+    "TreeSpec",
+    "box_verts",
+    "clear_of",
+    "disc",
+    "draw_windows",
+    "fixed_plan",
+    "polygon_verts",
+    "random_plan",
+]
 
 EXTENT = 60.0  # half side of the ground square, metres
 
@@ -176,14 +191,19 @@ class Plan:
     signs: tuple[SignSpec, ...]
     paths: tuple[PathSpec, ...]
     sites: np.ndarray  # (S, 2) station xy
+    # the ground's rectangle (x0, y0, x1, y1); None: the block's square |x|, |y| <= EXTENT
+    bounds: tuple[float, float, float, float] | None = None
 
 
-def _box_verts(c: tuple[float, float], hx: float, hy: float, ang: float) -> np.ndarray:
+def box_verts(c: tuple[float, float], hx: float, hy: float, ang: float) -> np.ndarray:
+    """The (4, 2) counter-clockwise corners of a rectangle: centre ``c``, half sides
+    ``hx``, ``hy`` (metres), rotated by ``ang`` degrees."""
     local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
     return local @ _rot(ang).T + np.asarray(c)
 
 
-def _polygon_verts(c: tuple[float, float], rad: float, k: int, ang: float) -> np.ndarray:
+def polygon_verts(c: tuple[float, float], rad: float, k: int, ang: float) -> np.ndarray:
+    """The (k, 2) counter-clockwise vertices of a regular k-gon of circumradius ``rad``."""
     a = np.radians(ang + 360.0 * np.arange(k) / k)
     return np.c_[np.cos(a), np.sin(a)] * rad + np.asarray(c)
 
@@ -191,11 +211,11 @@ def _polygon_verts(c: tuple[float, float], rad: float, k: int, ang: float) -> np
 def fixed_plan(cfg: SceneConfig) -> Plan:
     """The hand-made block (the module's tables and :data:`STATION_SITES`)."""
     prisms = [
-        PrismSpec(name, _box_verts(c, hx, hy, ang), h, mat, win)
+        PrismSpec(name, box_verts(c, hx, hy, ang), h, mat, win)
         for name, c, (hx, hy), h, ang, mat, win in _BOXES
     ]
     prisms += [
-        PrismSpec(name, _polygon_verts(c, rad, k, ang), h, mat, None)
+        PrismSpec(name, polygon_verts(c, rad, k, ang), h, mat, None)
         for name, c, rad, k, h, ang, mat in _POLYGONS
     ]
     trees = [TreeSpec(name, xy, r, ch, (ah, ah, av)) for name, xy, r, ch, ah, av in _TREES]
@@ -205,7 +225,7 @@ def fixed_plan(cfg: SceneConfig) -> Plan:
 
 
 # -------------------------------------------------------------------- the random block
-_FACADES = ("brick", "plaster", "concrete", "sandstone", "panel", "darkbrick")
+FACADES = ("brick", "plaster", "concrete", "sandstone", "panel", "darkbrick")
 _STREET_HALF_LENGTH = 90.0  # a street crosses the whole square, rotated or not
 
 
@@ -234,10 +254,10 @@ class _Street:
 
 
 def _rect(c: tuple[float, float], hl: float, hw: float, ang: float) -> np.ndarray:
-    return _box_verts(c, hl, hw, ang)
+    return box_verts(c, hl, hw, ang)
 
 
-def _disc(xy: np.ndarray, r: float) -> np.ndarray:
+def disc(xy: np.ndarray, r: float) -> np.ndarray:
     """A 12-gon circumscribing the circle of radius ``r`` (convex, conservative)."""
     a = np.radians(np.arange(12) * 30.0)
     return np.asarray(xy) + np.c_[np.cos(a), np.sin(a)] * (r / math.cos(math.pi / 12))
@@ -258,7 +278,9 @@ def _apart(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
     return False
 
 
-def _clear(poly: np.ndarray, others: list[np.ndarray], gap: float) -> bool:
+def clear_of(poly: np.ndarray, others: list[np.ndarray], gap: float) -> bool:
+    """True if convex polygon ``poly`` is at least ``gap`` metres from each of ``others``
+    (conservative: a pair may be refused that is in fact far enough apart)."""
     return all(_apart(poly, o, gap) for o in others)
 
 
@@ -286,7 +308,9 @@ def _streets(rng: np.random.Generator) -> list[_Street]:
     return out
 
 
-def _windows(rng: np.random.Generator) -> Windows | None:
+def draw_windows(rng: np.random.Generator) -> Windows | None:
+    """A window grid drawn from ``rng`` (none with probability 0.15; the ranges of the
+    module's notes)."""
     if rng.random() >= 0.85:
         return None
     sill = float(rng.uniform(0.8, 1.3))
@@ -333,7 +357,11 @@ def random_plan(cfg: SceneConfig) -> Plan:
         for _attempt in range(60):
             spec = make()
             v = spec.verts
-            if _inside(v, 57.0) and _clear(v, paved + foot, 1.0) and _clear(v, footprints, 2.0):
+            if (
+                _inside(v, 57.0)
+                and clear_of(v, paved + foot, 1.0)
+                and clear_of(v, footprints, 2.0)
+            ):
                 prisms.append(spec)
                 footprints.append(v)
                 return
@@ -343,8 +371,8 @@ def random_plan(cfg: SceneConfig) -> Plan:
         hx, hy = (float(a) for a in rng.uniform(3.5, 12.0, 2))
         h = float(rng.uniform(5.0, 24.0))
         ang = float(rng.uniform(-45.0, 45.0))
-        mat = _FACADES[int(rng.integers(len(_FACADES)))]
-        win = _windows(rng)
+        mat = FACADES[int(rng.integers(len(FACADES)))]
+        win = draw_windows(rng)
         if rng.random() < 0.7:  # fronting a street, set back from its sidewalk
             st = streets[int(rng.integers(len(streets)))]
             side = 1.0 if rng.random() < 0.5 else -1.0
@@ -353,7 +381,7 @@ def random_plan(cfg: SceneConfig) -> Plan:
             depth = abs(hx * math.sin(turn)) + abs(hy * math.cos(turn))
             back = st.road + st.walk + float(rng.uniform(1.0, 6.0)) + depth
             c = st.point(float(rng.uniform(-50.0, 50.0)), side * back)
-        verts = _box_verts((float(c[0]), float(c[1])), hx, hy, ang)
+        verts = box_verts((float(c[0]), float(c[1])), hx, hy, ang)
         return PrismSpec(f"building{len(prisms)}", verts, h, mat, win)
 
     for _ in range(int(rng.integers(3, 9))):
@@ -365,7 +393,7 @@ def random_plan(cfg: SceneConfig) -> Plan:
             k = int(rng.integers(6, 13))
             rad, h = float(rng.uniform(5.0, 10.0)), float(rng.uniform(8.0, 20.0))
             ang = float(rng.uniform(0.0, 360.0 / k))
-            verts = _polygon_verts((float(c[0]), float(c[1])), rad, k, ang)
+            verts = polygon_verts((float(c[0]), float(c[1])), rad, k, ang)
             return PrismSpec("polygon0", verts, h, "white", None)
 
         place(polygon)
@@ -381,12 +409,12 @@ def random_plan(cfg: SceneConfig) -> Plan:
             av = float(rng.uniform(2.5, 4.5))
             ch = av + float(rng.uniform(1.3, 3.0))
             big = max(ax, ay)
-            crown = _disc(xy, big)
+            crown = disc(xy, big)
             if not _inside(crown, 58.0):
                 continue
-            if not _clear(_disc(xy, r), paved + foot, 0.5):
+            if not clear_of(disc(xy, r), paved + foot, 0.5):
                 continue
-            if not (_clear(crown, roads, 0.0) and _clear(crown, footprints, 0.5)):
+            if not (clear_of(crown, roads, 0.0) and clear_of(crown, footprints, 0.5)):
                 continue
             if any(
                 math.hypot(xy[0] - t.xy[0], xy[1] - t.xy[1]) < 0.8 * (big + rt)
@@ -400,7 +428,7 @@ def random_plan(cfg: SceneConfig) -> Plan:
             break
 
     signs: list[SignSpec] = []
-    trunks = [_disc(np.asarray(t.xy), t.trunk_radius) for t in trees]
+    trunks = [disc(np.asarray(t.xy), t.trunk_radius) for t in trees]
     for _ in range(int(rng.integers(2, 7))):
         for _attempt in range(60):
             st = streets[int(rng.integers(len(streets)))]
@@ -413,10 +441,10 @@ def random_plan(cfg: SceneConfig) -> Plan:
             bottom = float(rng.uniform(1.9, 2.4))
             if np.max(np.abs(xy)) > 55.0:
                 continue
-            if not _clear(_disc(xy, 0.05), roads, 0.3):  # on a sidewalk, not another road
+            if not clear_of(disc(xy, 0.05), roads, 0.3):  # on a sidewalk, not another road
                 continue
             board = _rect((float(xy[0]), float(xy[1])), w / 2, 0.05, az + 90.0)
-            if not (_clear(board, footprints, 0.3) and _clear(board, trunks, 0.3)):
+            if not (clear_of(board, footprints, 0.3) and clear_of(board, trunks, 0.3)):
                 continue
             if any(math.hypot(xy[0] - s.xy[0], xy[1] - s.xy[1]) < 4.0 for s in signs):
                 continue

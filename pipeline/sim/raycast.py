@@ -30,16 +30,27 @@ import numpy as np
 from pipeline.errors import ConfigError
 from pipeline.sim.config import SceneConfig, resolve_config
 from pipeline.sim.geometry import RayBlock, Shape, salt_of
+from pipeline.sim.layout import PathSpec
 from pipeline.sim.scene import GRASS_FIELD_SHARE, TERRAIN, Scene
 from pipeline.sim.truth import PlaneTruth, SyntheticScan
 
-__all__ = ["simulate_city_block"]
+__all__ = [
+    "SCAN_FIELDS",
+    "AngularGrid",
+    "SurfaceTables",
+    "cast_scan",
+    "make_grid",
+    "scan_points",
+    "simulate_city_block",
+]
 
 _FULL16 = 65535.0
 
 
 @dataclass(frozen=True)
-class _Grid:
+class AngularGrid:
+    """The scanner's angular grid: row elevations and column azimuths (radians)."""
+
     el: np.ndarray  # (rows,) radians
     az: np.ndarray  # (cols,) radians
     el0: float
@@ -51,7 +62,9 @@ class _Grid:
         return int(self.el.size), int(self.az.size)
 
 
-def _make_grid(cfg: SceneConfig, step: float) -> _Grid:
+def make_grid(cfg: SceneConfig, step: float) -> AngularGrid:
+    """The grid of ``step`` radians (rounded to whole rows and columns) over the
+    configured elevation limits and the full circle of azimuths."""
     e0, e1 = math.radians(cfg.elevation_min), math.radians(cfg.elevation_max)
     n_el = max(2, round((e1 - e0) / step))
     n_az = max(8, round(2 * math.pi / step))
@@ -59,11 +72,11 @@ def _make_grid(cfg: SceneConfig, step: float) -> _Grid:
     d_az = 2 * math.pi / n_az
     el = e0 + (np.arange(n_el) + 0.5) * d_el
     az = np.arange(n_az) * d_az
-    return _Grid(el, az, e0, d_el, d_az)
+    return AngularGrid(el, az, e0, d_el, d_az)
 
 
 def _window(
-    bound: tuple[float, float, float, float, float], o: np.ndarray, grid: _Grid
+    bound: tuple[float, float, float, float, float], o: np.ndarray, grid: AngularGrid
 ) -> tuple[int, int, list[tuple[int, int]]]:
     """Rows [r0, r1) and column ranges [c0, c1) the object can occupy."""
     cx, cy, rad, z0, z1 = bound
@@ -89,10 +102,10 @@ def _window(
     return r0, r1, cols
 
 
-def _cast_scan(
+def cast_scan(
     objects: Sequence[Shape],
     o: np.ndarray,
-    grid: _Grid,
+    grid: AngularGrid,
     cfg: SceneConfig,
     salt: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -137,6 +150,120 @@ def _cast_scan(
     )
 
 
+#: the per-point arrays of one scan (:func:`scan_points`), in the order of
+#: :class:`~pipeline.sim.truth.SyntheticScan`'s fields
+SCAN_FIELDS = ("xyz", "rgb", "intensity", "cls", "pid", "station", "scan", "row", "col", "range")
+
+
+@dataclass(frozen=True)
+class SurfaceTables:
+    """Per-surface class, plane id and material, per-material colour, noise and
+    reflectance of a scene: the lookup tables of :func:`scan_points`."""
+
+    cls: np.ndarray  # (n_surfaces,) uint8
+    pid: np.ndarray  # (n_surfaces,) int32
+    mat: np.ndarray  # (n_surfaces,) int32, -1: the ground (material by region)
+    rgb: np.ndarray  # (n_materials, 3) float64, 16-bit scale
+    noise: np.ndarray  # (n_materials,)
+    refl: np.ndarray  # (n_materials,)
+
+    @classmethod
+    def of(cls, scene: Scene) -> SurfaceTables:
+        """The tables of ``scene``'s registry (its surfaces and materials as they are now)."""
+        reg = scene.reg
+        return cls(
+            np.array([s.classification for s in reg.surfaces], dtype=np.uint8),
+            np.array([s.plane_id for s in reg.surfaces], dtype=np.int32),
+            np.array([s.material for s in reg.surfaces], dtype=np.int32),
+            np.array([m[1] for m in reg.materials], dtype=np.float64) * 257.0,
+            np.array([m[2] for m in reg.materials], dtype=np.float64),
+            np.array([m[3] for m in reg.materials], dtype=np.float64),
+        )
+
+
+def scan_points(
+    scene: Scene,
+    grid: AngularGrid,
+    station: int,
+    time: int,
+    objects: Sequence[Shape],
+    *,
+    tables: SurfaceTables | None = None,
+    paths: Sequence[PathSpec] | None = None,
+) -> dict[str, np.ndarray]:
+    """The points of one scan: station ``station`` of ``scene`` at time ``time``.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene (its stations, registry, grass and configuration).
+    grid : AngularGrid
+        The scanner's grid.
+    station, time : int
+        The station's index in ``scene.stations`` and the scan's time index;
+        with the configuration's seed they seed the scan's random numbers
+        (counter-based crown scattering, then range, colour and intensity
+        noise in ray order), so a scan does not depend on the other scans.
+    objects : sequence of Shape
+        What the rays can hit; leaving out shapes farther than ``max_range``
+        from the station changes nothing.
+    tables : SurfaceTables, optional
+        ``SurfaceTables.of(scene)``, computed when absent.
+    paths : sequence of path regions, optional
+        The pathway regions that decide the ground's material (default the
+        scene's); leaving out regions farther than ``max_range`` changes nothing.
+
+    Returns
+    -------
+    dict of str -> ndarray
+        The arrays of :data:`SCAN_FIELDS`, in ray order (row-major over the
+        grid); ``xyz`` in the local frame (no origin), ``cls`` uint8, ``pid``
+        int32, ``station`` and ``scan`` int16 (``scan = station * n_times + time``).
+    """
+    cfg = scene.cfg
+    tb = tables if tables is not None else SurfaceTables.of(scene)
+    o = scene.stations[station]
+    rows, cols, tt, surf = cast_scan(objects, o, grid, cfg, salt_of(cfg.seed, 1, station, time))
+    rng = np.random.default_rng([cfg.seed, 2, station, time])
+    n = rows.size
+    ce = np.cos(grid.el[rows])
+    d = np.c_[ce * np.cos(grid.az[cols]), ce * np.sin(grid.az[cols]), np.sin(grid.el[rows])]
+    rng_m = tt + rng.normal(0.0, cfg.range_noise, n) if cfg.range_noise > 0 else tt
+    rng_m = np.maximum(rng_m, 1e-3)
+    exact = o + tt[:, None] * d
+    cls = tb.cls[surf]
+    mat = tb.mat[surf]
+    ground = mat < 0
+    if ground.any():
+        gm, gc = scene.ground_material(exact[ground, 0], exact[ground, 1], paths)
+        mat[ground] = gm
+        cls[ground] = gc
+    noise = rng.normal(0.0, 1.0, (n, 3)) * (cfg.colour_noise * _FULL16 * tb.noise[mat][:, None])
+    rgb = np.clip(np.rint(tb.rgb[mat] + noise), 0, _FULL16).astype(np.uint16)
+    inten = tb.refl[mat] * _FULL16 * (1.0 + 0.05 * rng.normal(0.0, 1.0, n))
+    xyz = o + rng_m[:, None] * d
+    if scene.grass is not None and ground.any():  # rough grass: vertical offsets
+        g_idx = np.flatnonzero(ground)[gc == TERRAIN]
+        dz = scene.grass.height(exact[g_idx, 0], exact[g_idx, 1])
+        blade = cfg.grass_roughness * np.sqrt(1.0 - GRASS_FIELD_SHARE)
+        dz += rng.normal(0.0, blade, g_idx.size)
+        xyz[g_idx, 2] += dz
+        rng_m = rng_m.copy()
+        rng_m[g_idx] = np.linalg.norm(xyz[g_idx] - o, axis=1)
+    return {
+        "xyz": xyz,
+        "rgb": rgb,
+        "intensity": np.clip(np.rint(inten), 0, _FULL16).astype(np.uint16),
+        "cls": cls,
+        "pid": tb.pid[surf],
+        "station": np.full(n, station, dtype=np.int16),
+        "scan": np.full(n, station * cfg.n_times + time, dtype=np.int16),
+        "row": rows,
+        "col": cols,
+        "range": rng_m.astype(np.float32),
+    }
+
+
 def _choose_step(scene: Scene, cfg: SceneConfig) -> float:
     """Angular step (radians) so that the scans return about ``n_points`` points."""
     span = math.radians(cfg.elevation_max - cfg.elevation_min)
@@ -144,12 +271,12 @@ def _choose_step(scene: Scene, cfg: SceneConfig) -> float:
     guess = math.sqrt(0.5 * 2 * math.pi * span * n_scans / cfg.n_points)
     pilot = max(2.5 * guess, math.sqrt(2 * math.pi * span * n_scans / 40_000.0))
     pilot = min(pilot, math.radians(3.0))
-    grid = _make_grid(cfg, pilot)
+    grid = make_grid(cfg, pilot)
     hits = 0
     for s in range(cfg.stations):
         for t in range(cfg.n_times):
             objs = scene.static + scene.ped_objects[t]
-            hits += _cast_scan(objs, scene.stations[s], grid, cfg, salt_of(cfg.seed, 99, s, t))[
+            hits += cast_scan(objs, scene.stations[s], grid, cfg, salt_of(cfg.seed, 99, s, t))[
                 0
             ].size
     rays = grid.shape[0] * grid.shape[1] * n_scans
@@ -185,78 +312,19 @@ def simulate_city_block(config: SceneConfig | None = None, **overrides: Any) -> 
     cfg = resolve_config(config, overrides)
     scene = Scene(cfg)
     step = _choose_step(scene, cfg)
-    grid = _make_grid(cfg, step)
+    grid = make_grid(cfg, step)
     reg = scene.reg
-    surf_cls = np.array([s.classification for s in reg.surfaces], dtype=np.uint8)
-    surf_pid = np.array([s.plane_id for s in reg.surfaces], dtype=np.int32)
-    surf_mat = np.array([s.material for s in reg.surfaces], dtype=np.int32)
-    mat_rgb = np.array([m[1] for m in reg.materials], dtype=np.float64) * 257.0
-    mat_noise = np.array([m[2] for m in reg.materials], dtype=np.float64)
-    mat_refl = np.array([m[3] for m in reg.materials], dtype=np.float64)
     T = cfg.n_times
     origin = np.asarray(cfg.origin, dtype=np.float64)
-    parts: dict[str, list[np.ndarray]] = {
-        k: []
-        for k in (
-            "xyz",
-            "rgb",
-            "intensity",
-            "cls",
-            "pid",
-            "station",
-            "scan",
-            "row",
-            "col",
-            "range",
-        )
-    }
+    tables = SurfaceTables.of(scene)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in SCAN_FIELDS}
     for s in range(cfg.stations):
-        o = scene.stations[s]
         for t in range(T):
-            scan_idx = s * T + t
-            rows, cols, tt, surf = _cast_scan(
-                scene.static + scene.ped_objects[t], o, grid, cfg, salt_of(cfg.seed, 1, s, t)
+            pts = scan_points(
+                scene, grid, s, t, scene.static + scene.ped_objects[t], tables=tables
             )
-            rng = np.random.default_rng([cfg.seed, 2, s, t])
-            n = rows.size
-            ce = np.cos(grid.el[rows])
-            d = np.c_[
-                ce * np.cos(grid.az[cols]), ce * np.sin(grid.az[cols]), np.sin(grid.el[rows])
-            ]
-            rng_m = tt + rng.normal(0.0, cfg.range_noise, n) if cfg.range_noise > 0 else tt
-            rng_m = np.maximum(rng_m, 1e-3)
-            exact = o + tt[:, None] * d
-            cls = surf_cls[surf]
-            mat = surf_mat[surf]
-            ground = mat < 0
-            if ground.any():
-                gm, gc = scene.ground_material(exact[ground, 0], exact[ground, 1])
-                mat[ground] = gm
-                cls[ground] = gc
-            noise = rng.normal(0.0, 1.0, (n, 3)) * (
-                cfg.colour_noise * _FULL16 * mat_noise[mat][:, None]
-            )
-            rgb = np.clip(np.rint(mat_rgb[mat] + noise), 0, _FULL16).astype(np.uint16)
-            inten = mat_refl[mat] * _FULL16 * (1.0 + 0.05 * rng.normal(0.0, 1.0, n))
-            xyz = o + rng_m[:, None] * d
-            if scene.grass is not None and ground.any():  # rough grass: vertical offsets
-                g_idx = np.flatnonzero(ground)[gc == TERRAIN]
-                dz = scene.grass.height(exact[g_idx, 0], exact[g_idx, 1])
-                blade = cfg.grass_roughness * np.sqrt(1.0 - GRASS_FIELD_SHARE)
-                dz += rng.normal(0.0, blade, g_idx.size)
-                xyz[g_idx, 2] += dz
-                rng_m = rng_m.copy()
-                rng_m[g_idx] = np.linalg.norm(xyz[g_idx] - o, axis=1)
-            parts["xyz"].append(xyz + origin)
-            parts["rgb"].append(rgb)
-            parts["intensity"].append(np.clip(np.rint(inten), 0, _FULL16).astype(np.uint16))
-            parts["cls"].append(cls)
-            parts["pid"].append(surf_pid[surf])
-            parts["station"].append(np.full(n, s, dtype=np.int16))
-            parts["scan"].append(np.full(n, scan_idx, dtype=np.int16))
-            parts["row"].append(rows)
-            parts["col"].append(cols)
-            parts["range"].append(rng_m.astype(np.float32))
+            for k in SCAN_FIELDS:
+                parts[k].append(pts[k])
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     counts = np.bincount(cat["pid"][cat["pid"] >= 0], minlength=len(reg.planes))
     planes = tuple(
@@ -271,7 +339,7 @@ def simulate_city_block(config: SceneConfig | None = None, **overrides: Any) -> 
         for i, (n, d, cls, name) in enumerate(reg.planes)
     )
     return SyntheticScan(
-        xyz=cat["xyz"],
+        xyz=cat["xyz"] + origin,
         rgb=cat["rgb"],
         intensity=cat["intensity"],
         classification=cat["cls"].astype(np.uint8),

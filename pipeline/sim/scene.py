@@ -52,6 +52,7 @@ gives the layout alone, without casting rays.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -72,6 +73,8 @@ from pipeline.sim.geometry import (
 )
 from pipeline.sim.layout import (
     EXTENT,
+    PathSpec,
+    Plan,
     PrismSpec,
     SignSpec,
     TreeSpec,
@@ -200,11 +203,16 @@ class GrassField:
 
 
 class Scene:
-    """Layout + registry + ray-castable objects of one configuration."""
+    """Layout + registry + ray-castable objects of one configuration.
 
-    def __init__(self, cfg: SceneConfig) -> None:
+    ``plan`` (default: the configuration's fixed or random block) is what the
+    scene holds; :mod:`pipeline.sim.city` passes a city's plan.
+    """
+
+    def __init__(self, cfg: SceneConfig, plan: Plan | None = None) -> None:
         self.cfg = cfg
-        plan = fixed_plan(cfg) if cfg.layout == "fixed" else random_plan(cfg)
+        if plan is None:
+            plan = fixed_plan(cfg) if cfg.layout == "fixed" else random_plan(cfg)
         self.slope = plan.slope
         self.paths = plan.paths
         g = plan.slope
@@ -214,7 +222,7 @@ class Scene:
         # ground: one plane; its surface's material is resolved by region later
         gid = reg.plane(np.array([-g[0], -g[1], 1.0]), 0.0, TERRAIN, "ground")
         self.ground_surface = reg.surface("ground", TERRAIN, gid, -1)
-        self.static.append(Ground(g, _EXTENT, self.ground_surface))
+        self.static.append(Ground(g, _EXTENT, self.ground_surface, bounds=plan.bounds))
         self.path_materials = {
             name: reg.material(name) for name in ("road", "sidewalk", "footpath", "grass")
         }
@@ -397,11 +405,14 @@ class Scene:
             self.cfg.origin,
         )
 
-    def ground_material(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Material index and class of ground points from the pathway regions."""
+    def ground_material(
+        self, x: np.ndarray, y: np.ndarray, paths: Sequence[PathSpec] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Material index and class of ground points from the pathway regions
+        (``paths``, default the scene's: later regions win; grass elsewhere)."""
         mat = np.full(x.shape, self.path_materials["grass"], dtype=np.int32)
         cls = np.full(x.shape, TERRAIN, dtype=np.uint8)
-        for (cx, cy), hl, hw, ang, name in self.paths:
+        for (cx, cy), hl, hw, ang, name in self.paths if paths is None else paths:
             a = math.radians(ang)
             u = (x - cx) * math.cos(a) + (y - cy) * math.sin(a)
             v = -(x - cx) * math.sin(a) + (y - cy) * math.cos(a)

@@ -9,6 +9,7 @@ the benchmarks) has the truth of thesis ch. 4-6 next to every point.
 from __future__ import annotations
 
 import pathlib
+from collections.abc import Sequence
 from typing import Any
 
 import laspy
@@ -19,7 +20,13 @@ from pipeline.sim.truth import SyntheticScan
 from workers.errors import ParameterError
 from workers.params import number
 
-__all__ = ["scan_las_header", "write_scans_las", "write_scans_manifest"]
+__all__ = [
+    "scan_las_header",
+    "write_manifest",
+    "write_scan_las",
+    "write_scans_las",
+    "write_scans_manifest",
+]
 
 _SCALE = number(0.0, 1.0, lo_open=True)  # metres
 
@@ -83,33 +90,72 @@ def write_scans_las(
     paths: list[pathlib.Path] = []
     for k in range(scan.n_scans):
         m = scan.scan == k
-        xyz = scan.xyz[m]
-        offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
-        header = scan_las_header(offsets, scale)
-        if len(xyz) and np.max((xyz.max(axis=0) - offsets) / scale) >= 2**31 - 1:
-            raise ConfigError(
-                f"write_scans_las scale={scale!r} is too fine for a {np.ptp(xyz, axis=0).max():.0f} m"
-                " scan: the coordinates overflow LAS int32; use a coarser scale"
-            )
-        points = laspy.ScaleAwarePointRecord.zeros(int(m.sum()), header=header)
-        points.x = xyz[:, 0]
-        points.y = xyz[:, 1]
-        points.z = xyz[:, 2]
-        points.red = scan.rgb[m, 0]
-        points.green = scan.rgb[m, 1]
-        points.blue = scan.rgb[m, 2]
-        points.intensity = scan.intensity[m]
-        points.classification = scan.classification[m]
-        points.point_source_id = scan.station[m].astype(np.uint16)
-        points.plane_id = scan.plane_id[m]
-        points.row = scan.row[m]
-        points.col = scan.col[m]
-        points.range = scan.range[m]
-        las = laspy.LasData(header=header, points=points)
         path = out / f"scan_{k:03d}.las"
-        las.write(path)
+        write_scan_las(
+            path,
+            {
+                "xyz": scan.xyz[m],
+                "rgb": scan.rgb[m],
+                "intensity": scan.intensity[m],
+                "cls": scan.classification[m],
+                "station": scan.station[m],
+                "pid": scan.plane_id[m],
+                "row": scan.row[m],
+                "col": scan.col[m],
+                "range": scan.range[m],
+            },
+            scale,
+        )
         paths.append(path)
     return paths
+
+
+def write_scan_las(
+    path: str | pathlib.Path, points: dict[str, np.ndarray], scale: float = 0.001
+) -> None:
+    """Write one scan's points as a LAS 1.4 file (the format of :func:`write_scans_las`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file; overwritten if it exists.
+    points : dict of str -> ndarray
+        ``xyz`` (N, 3) in the output frame, ``rgb`` (N, 3) uint16, ``intensity``,
+        ``cls`` (LAS class), ``station`` (written as ``point_source_id``),
+        ``pid``, ``row``, ``col`` and ``range`` (the arrays of
+        :func:`pipeline.sim.raycast.scan_points`).
+    scale : float
+        Coordinate resolution, metres; offsets are the floor of the minimum
+        coordinates.
+
+    Raises
+    ------
+    ConfigError
+        ``scale`` is too fine for the scan's extent (LAS int32 overflow).
+    """
+    xyz = points["xyz"]
+    offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
+    header = scan_las_header(offsets, scale)
+    if len(xyz) and np.max((xyz.max(axis=0) - offsets) / scale) >= 2**31 - 1:
+        raise ConfigError(
+            f"write_scans_las scale={scale!r} is too fine for a {np.ptp(xyz, axis=0).max():.0f} m"
+            " scan: the coordinates overflow LAS int32; use a coarser scale"
+        )
+    las_points = laspy.ScaleAwarePointRecord.zeros(len(xyz), header=header)
+    las_points.x = xyz[:, 0]
+    las_points.y = xyz[:, 1]
+    las_points.z = xyz[:, 2]
+    las_points.red = points["rgb"][:, 0]
+    las_points.green = points["rgb"][:, 1]
+    las_points.blue = points["rgb"][:, 2]
+    las_points.intensity = points["intensity"]
+    las_points.classification = points["cls"]
+    las_points.point_source_id = points["station"].astype(np.uint16)
+    las_points.plane_id = points["pid"]
+    las_points.row = points["row"]
+    las_points.col = points["col"]
+    las_points.range = points["range"]
+    laspy.LasData(header=header, points=las_points).write(path)
 
 
 def write_scans_manifest(
@@ -118,18 +164,33 @@ def write_scans_manifest(
     """Write ``manifest.toml`` for the files of :func:`write_scans_las`: each scan's
     file (relative to ``directory``), station id (its ``point_source_id``), station
     position and time index (``pipeline.manifest``)."""
+    entries = [
+        (p, int(scan.scan_station[k]), scan.station_positions[int(scan.scan_station[k])],
+         int(scan.scan_time[k]))
+        for k, p in enumerate(paths)
+    ]  # fmt: skip
+    return write_manifest(entries, directory, "a simulated city block")
+
+
+def write_manifest(
+    entries: Sequence[tuple[pathlib.Path, int, Sequence[float], int]],
+    directory: str | pathlib.Path,
+    what: str,
+) -> pathlib.Path:
+    """Write ``directory/manifest.toml``: one ``[[scan]]`` per entry ``(file, station,
+    position, time)``, the file relative to ``directory`` (``pipeline.manifest``);
+    ``what`` names the scans in the header comment."""
     out = pathlib.Path(directory)
-    lines = ["# urbanmodel job manifest of a simulated city block (pipeline.manifest)", ""]
-    for k, p in enumerate(paths):
-        st = int(scan.scan_station[k])
-        pos = ", ".join(f"{float(v)!r}" for v in scan.station_positions[st])
+    lines = [f"# urbanmodel job manifest of {what} (pipeline.manifest)", ""]
+    for p, st, position, time in entries:
+        pos = ", ".join(f"{float(v)!r}" for v in position)
         rel = pathlib.Path(p).resolve().relative_to(out.resolve())
         lines += [
             "[[scan]]",
             f'path = "{rel.as_posix()}"',
             f"station = {st}",
             f"position = [{pos}]",
-            f"time = {int(scan.scan_time[k])}",
+            f"time = {time}",
             "",
         ]
     path = out / "manifest.toml"
