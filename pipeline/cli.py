@@ -4,6 +4,7 @@
                    [--halo M] [--scheduler ADDR] [--workers K] [--seed S]
     urbanmodel demo --out DIR [--points N] [--layout fixed|random] [--layout-seed N]
                     [...the run options]
+    urbanmodel simulate --points N --out DIR [--seed S] [--stations K]
     urbanmodel info INPUT...
     urbanmodel config [--config FILE]
     urbanmodel calibrate LABELLED... --out CONFIG [--config FILE] [--plane-dim NAME]
@@ -113,14 +114,15 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--layout",
         choices=("fixed", "random"),
-        default="fixed",
         help="the block's layout: the fixed one (default) or one drawn at random from "
-        "--layout-seed (pipeline/sim/layout.py)",
+        "--layout-seed (pipeline/sim/layout.py); from 10 M points the demo is a city "
+        "drawn from --layout-seed (pipeline/sim/city.py)",
     )
     demo.add_argument(
         "--layout-seed", type=int, metavar="N", help="seed of a random layout (default: --seed)"
     )
     _add_job_options(demo)
+    _add_simulate(sub)
     cal = sub.add_parser(
         "calibrate",
         help="estimate the super-voxel constants sigma, d1, d2 (eqs 4-5, 4-6) from "
@@ -168,6 +170,32 @@ def _parser() -> argparse.ArgumentParser:
     info.add_argument("--json", action="store_true", help="print JSON")
     _add_clean_images(sub)
     return ap
+
+
+def _add_simulate(sub: Any) -> None:
+    sim = sub.add_parser(
+        "simulate",
+        help="write the scans of a synthetic city of many street blocks, station by station, "
+        "with their manifest (pipeline/sim/city.py)",
+    )
+    sim.add_argument("--points", required=True, type=int, help="points to simulate (about)")
+    sim.add_argument("--out", required=True, type=Path, help="a new or empty folder")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the layout and the scans")
+    sim.add_argument(
+        "--stations", type=int, metavar="K", help="scanner stations (default: 1 per 250 k points)"
+    )
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from pipeline.sim.city import CityConfig, simulate_city
+
+    city = CityConfig(n_points=args.points, seed=args.seed, stations=args.stations)
+    r = simulate_city(city, args.out, log=_say)
+    _say(
+        f"simulate: {r['points']} points in {r['stations']} scans in {r['seconds']:.1f} s "
+        f"({r['points'] / max(r['seconds'], 1e-9) / 1e6:.2f} M points/s); manifest {r['manifest']}"
+    )
+    return 0
 
 
 def _add_clean_images(sub: Any) -> None:
@@ -263,12 +291,28 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.job import run_job
     from pipeline.sim import SceneConfig, simulate_city_block, write_scans_las
+    from pipeline.sim.city import DEMO_CITY_POINTS, CityConfig, simulate_city
     from pipeline.sim.write import write_scans_manifest
 
     cfg = _config(args)
+    if args.points >= DEMO_CITY_POINTS:
+        if args.pedestrians or args.layout is not None:
+            raise ConfigError(
+                f"demo --points {args.points} (>= {DEMO_CITY_POINTS}) simulates a city, drawn "
+                "from --layout-seed (default --seed), without pedestrians: leave out "
+                "--pedestrians and --layout"
+            )
+        seed = cfg.seed if args.layout_seed is None else args.layout_seed
+        city = CityConfig(n_points=args.points, seed=seed)
+        _say(f"demo: simulating a city of ~{args.points} points (seed {seed})")
+        path = simulate_city(city, Path(args.out) / "input", log=_say, reuse=True)["manifest"]
+        manifest = load_manifest(path)
+        report = run_job(manifest.inputs, args.out, cfg, log=_say, manifest=manifest)
+        _summary(report, args.out)
+        return 0
     scene = SceneConfig(
         n_points=args.points, pedestrians=args.pedestrians, seed=cfg.seed,
-        layout=args.layout, layout_seed=args.layout_seed,
+        layout=args.layout or "fixed", layout_seed=args.layout_seed,
     )  # fmt: skip
     _say(f"demo: simulating a city block of ~{args.points} points (seed {cfg.seed})")
     scan = simulate_city_block(scene)
@@ -423,6 +467,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "calibrate": cmd_calibrate,
             "train": cmd_train,
             "clean-images": cmd_clean_images,
+            "simulate": cmd_simulate,
         }
         return cmds[args.command](args)
     except ConfigError as exc:

@@ -510,11 +510,27 @@ def _empty_out(out: pathlib.Path) -> None:
         raise InputError(f"cannot create output directory {str(out)!r}: {exc}") from exc
 
 
+def _complete_city(folder: pathlib.Path, config: CityConfig) -> dict[str, Any] | None:
+    """``city.json`` of ``folder`` if it is the complete city of ``config``, else None."""
+    try:
+        doc = json.loads((folder / "city.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict) or doc.get("config") != config.to_dict():
+        return None
+    names = [str(s.get("path", "")) for s in doc.get("scans", []) if isinstance(s, dict)]
+    files = [folder / "manifest.toml", *(folder / n for n in names)]
+    if len(names) != config.n_stations or not all(f.is_file() for f in files):
+        return None
+    return doc
+
+
 def simulate_city(
     config: CityConfig,
     out: str | pathlib.Path,
     *,
     log: Callable[[str], None] | None = None,
+    reuse: bool = False,
 ) -> dict[str, Any]:
     """Simulate a city station by station into ``out``: scans, manifest and truth.
 
@@ -534,6 +550,10 @@ def simulate_city(
         A new or empty folder.
     log : callable, optional
         Receives a progress line about every tenth of the stations.
+    reuse : bool
+        If ``out`` already holds the complete city of this configuration (its
+        ``city.json``, manifest and every scan file), return it without
+        simulating again (``urbanmodel demo`` re-run to resume its job).
 
     Returns
     -------
@@ -550,6 +570,12 @@ def simulate_city(
     """
     t0 = time.perf_counter()
     folder = pathlib.Path(out)
+    if reuse:
+        done = _complete_city(folder, config)
+        if done is not None:
+            if log is not None:
+                log(f"simulate: {folder} already holds this city ({done['points']} points)")
+            return {**done, "seconds": 0.0, "manifest": str(folder / "manifest.toml")}
     _empty_out(folder)
     city = City(config)
     k = city.n_stations
