@@ -39,6 +39,7 @@ from workers.errors import ParameterError
 from workers.features import PointFeatureParams
 from workers.hansen_planes import HansenParams
 from workers.igmm import IgmmParams
+from workers.igmm_regions import RegionParams
 from workers.mcrf import MODELS, MCRFParams
 from workers.occlusion_scans import ScanOcclusionParams
 from workers.params import (
@@ -504,8 +505,21 @@ class PlanesConfig(Section):
         3, integer(1, 1_000_000), unit="patches", source="beyond the thesis",
         doc="A cluster of fewer patches is no plane: its patches and points get plane -1.",
     )  # fmt: skip
+    single_task_patches: int = param(
+        50_000, integer(0, 10**12), unit="patches", source="beyond the thesis (issue 22)",
+        doc="The modified IGMM of a job with at most this many patches runs in one task "
+        "(the single-task sampler); above it, in regions of at most region_patches patches "
+        "clustered in parallel tasks and joined by a global pass (workers/igmm_regions.py; "
+        "benchmarks/README.md, issue 22 item 4: the threshold's measurement). 0 = always "
+        "regions. The plain model and pcm always run in one task.",
+    )  # fmt: skip
     igmm: IgmmParams = embed(IgmmParams, exclude=("model",))
+    regions: RegionParams = embed(RegionParams, prefix="region_")
     pcm: PcmParams = embed(PcmParams, prefix="pcm_")
+
+    def use_regions(self, n_patches: int) -> bool:
+        """Whether ``n_patches`` patches are clustered in regions."""
+        return self.method == "modified" and n_patches > self.single_task_patches
 
     def igmm_params(self) -> IgmmParams:
         """The IGMM's parameters (``method`` picks the model)."""

@@ -5,7 +5,13 @@ patches from the store (``patches/``, gathered from the blocks' shards by
 :func:`pipeline.outputs.merge_tables`), checks that every patch id is unique,
 clusters the patches with :func:`workers.igmm.igmm` (the modified IGMM of
 Algorithm 6-1, eqs 6-13 .. 6-16; or the plain IGMM) or :func:`workers.pcm.pcm`
-(the thesis's comparison, eqs 6-4 .. 6-6), and writes ``planes/`` to the store:
+(the thesis's comparison, eqs 6-4 .. 6-6), and writes ``planes/`` to the store.
+Above ``[planes] single_task_patches`` patches the modified IGMM runs in regions
+(:func:`workers.igmm_regions.igmm_regions`, issue 22): the planes task submits
+one task per region to its own cluster (:func:`dask_mapper`, through
+``distributed.worker_client``), then joins the regions' planes itself.
+
+``planes/`` holds:
 
 * ``patch_id``, ``patch_cluster`` (the sampler's cluster), ``patch_plane``
   (the plane, -1 when the cluster has fewer than ``min_patches`` patches);
@@ -24,6 +30,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -38,12 +45,14 @@ from pipeline.io.ply import fan_triangles, write_mesh_ply
 from pipeline.outputs import read_patches
 from pipeline.report.drawing import id_colours, write_convergence_png
 from workers.igmm import igmm
+from workers.igmm_regions import Mapper, igmm_regions
 from workers.pcm import pcm
 from workers.plane_geometry import tls_planes
 from workers.ransac_planes import plane_outlines
 
 __all__ = [
     "cluster_patches",
+    "dask_mapper",
     "patch_scatter",
     "planes_summary",
     "planes_task",
@@ -68,10 +77,19 @@ def patch_scatter(patches: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def cluster_patches(
-    patches: dict[str, np.ndarray], cfg: PlanesConfig, *, seed: int
+    patches: dict[str, np.ndarray],
+    cfg: PlanesConfig,
+    *,
+    seed: int,
+    mapper: Mapper | None = None,
 ) -> dict[str, np.ndarray | dict[str, Any]]:
     """Cluster the job's patches into planes; returns the ``planes/`` arrays and a
-    summary (``"summary"``)."""
+    summary (``"summary"``).
+
+    Above ``[planes] single_task_patches`` patches (the modified model) the IGMM
+    runs in regions (:func:`workers.igmm_regions.igmm_regions`); ``mapper`` runs
+    their tasks (:func:`dask_mapper` on a Dask worker; default: one after the
+    other in this process)."""
     ids = np.asarray(patches["id"], dtype=np.int64)
     P = int(ids.size)
     u, c = np.unique(ids, return_counts=True)
@@ -90,12 +108,32 @@ def cluster_patches(
         "alpha": np.zeros(0),
     }
     map_sweep = -1
+    regions: dict[str, Any] | None = None
     if P == 0:
         lab = np.zeros(0, np.int64)
     elif cfg.method == "pcm":
         pr = pcm(x, patches["normal"], cfg.pcm, rng=seed)
         lab = pr.labels.astype(np.int64)
         trace["costs"] = np.asarray(pr.costs, dtype=np.float64)
+    elif cfg.use_regions(P):
+        run = igmm_regions(
+            x, cfg.igmm_params(), cfg.regions, weights=count if cfg.weighted else None,
+            scatter=S, seed=seed, mapper=mapper,
+        )  # fmt: skip
+        res = run.result
+        lab = res.labels
+        trace = {"loglik": res.loglik, "clusters": res.n_clusters, "alpha": res.alpha}
+        map_sweep = res.map_sweep
+        regions = {
+            "regions": int(run.region_sizes.size),
+            "region_patches_max": int(run.region_sizes.max()),
+            "region_seconds_max": round(float(run.region_seconds.max()), 3),
+            "region_seconds_sum": round(float(run.region_seconds.sum()), 3),
+            "region_components": run.region_components,
+            "merged_components": run.merged_components,
+            "reassigned_patches": run.moved,
+            "global_seconds": round(run.global_seconds, 3),
+        }
     else:
         res = igmm(
             x, cfg.igmm_params(), weights=count if cfg.weighted else None, scatter=S, rng=seed
@@ -139,6 +177,8 @@ def cluster_patches(
         "sweeps": len(trace["loglik"]),
         "map_sweep": map_sweep,
     }
+    if regions is not None:
+        summary.update(regions)
     if len(trace["loglik"]):
         summary["seconds_per_sweep"] = round(seconds / len(trace["loglik"]), 5)
     out: dict[str, Any] = {
@@ -171,7 +211,7 @@ def planes_task(store_path: str, cfg_dict: dict[str, Any], seed: int) -> dict[st
     patches = read_patches(store)
     if patches is None:
         raise JobError(f"{store_path}: no patches/ to cluster; the chain needs the ransac stage")
-    res = cluster_patches(patches, PlanesConfig.from_dict(cfg_dict), seed=seed)
+    res = cluster_patches(patches, PlanesConfig.from_dict(cfg_dict), seed=seed, mapper=dask_mapper)
     summary = res.pop("summary")
     store.remove_group("planes")
     for name, a in res.items():
@@ -184,6 +224,26 @@ def planes_task(store_path: str, cfg_dict: dict[str, Any], seed: int) -> dict[st
     assert isinstance(summary, dict)
     store.update_group_attrs("planes", {"summary": json.loads(json.dumps(summary))})
     return summary
+
+
+def _call(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
+    return fn(*args)
+
+
+def dask_mapper(fn: Callable[..., Any], items: list[tuple[Any, ...]]) -> list[Any]:
+    """``[fn(*item) for item in items]`` as Dask tasks on the cluster of the calling
+    task (the planes task's regions, in parallel), in order; outside a Dask worker,
+    one after the other here. The items are scattered first (no large graph)."""
+    from distributed import get_worker, worker_client
+
+    try:
+        get_worker()
+    except ValueError:
+        return [fn(*a) for a in items]
+    with worker_client() as client:
+        data = client.scatter(items, hash=False)
+        futs = client.map(_call, [fn] * len(items), data, pure=False)
+        return list(client.gather(futs))
 
 
 def read_planes(store: TileStore) -> dict[str, np.ndarray] | None:

@@ -221,6 +221,14 @@ class IgmmResult:
         Concentration after each sweep.
     map_sweep : int
         The sweep (0-based) the labels come from.
+    beta, w : float
+        Modified model: the precision prior G(beta, 1/w) of eq 10-9 at the MAP
+        sweep (NaN for the plain model).
+    tau : (N,) float64 or None
+        Modified model: the Student-t scale-mixture weights at the MAP sweep (ones
+        for the Gaussian; None for the plain model). With ``beta``, ``w`` and the
+        last ``alpha`` they are what the MAP sweep's merges scored with; the
+        regions' global pass (:mod:`workers.igmm_regions`) merges with them.
     """
 
     labels: np.ndarray
@@ -234,6 +242,9 @@ class IgmmResult:
     n_clusters: np.ndarray
     alpha: np.ndarray
     map_sweep: int
+    beta: float = math.nan
+    w: float = math.nan
+    tau: np.ndarray | None = None
 
     @property
     def k(self) -> int:
@@ -380,6 +391,7 @@ def igmm(
     ktrace = np.empty(prm.sweeps, np.int64)
     atrace = np.empty(prm.sweeps)
     best: tuple[float, int, np.ndarray] | None = None
+    best_state: tuple[float, float, np.ndarray | None] = (math.nan, math.nan, None)
     # slot state for the compiled sweeps
     cnt = np.zeros(cap, np.int64)
     dim = 1 if modified else 3
@@ -461,6 +473,8 @@ def igmm(
             score = ll + crp_logprior(size.astype(np.float64), alpha, N)
             if best is None or score > best[0]:
                 best = (score, sweep, lab.copy())
+                if modified:  # the state the merges scored with (no draw: the stream is kept)
+                    best_state = (float(beta[0]), float(wv[0]), tau.copy())
         if sweep == prm.sweeps - 1:
             break
         # ---- step 2: indicators given the components (eq 6-14)
@@ -503,7 +517,7 @@ def igmm(
     _, map_sweep, lab = best
     if prm.split_gap > 0:
         lab = split_components(x, lab, float(prm.split_gap))
-    return _finish(x, lab, w, S, prm, loglik, ktrace, atrace, map_sweep, origin)
+    return _finish(x, lab, w, S, prm, loglik, ktrace, atrace, map_sweep, origin, state=best_state)
 
 
 def _finish(
@@ -517,9 +531,11 @@ def _finish(
     atrace: np.ndarray,
     map_sweep: int,
     origin: np.ndarray,
+    *,
+    state: tuple[float, float, np.ndarray | None] = (math.nan, math.nan, None),
 ) -> IgmmResult:
     """Relabel by total weight (largest first), fit the final planes, back to the
-    input frame."""
+    input frame. ``state``: (beta, w, tau) of the MAP sweep (modified model)."""
     k = int(lab.max()) + 1
     W = np.bincount(lab, weights=w, minlength=k)
     size = np.bincount(lab, minlength=k)
@@ -546,4 +562,7 @@ def _finish(
         n_clusters=ktrace[:n_sweeps],
         alpha=atrace[:n_sweeps],
         map_sweep=int(map_sweep),
+        beta=state[0],
+        w=state[1],
+        tau=state[2],
     )

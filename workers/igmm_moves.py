@@ -35,7 +35,15 @@ from scipy.special import gammaln
 from .igmm_sampling import LOG_2PI
 from .plane_geometry import coplanar, moment_planes, plane_moments
 
-__all__ = ["grown_start", "log_marginal", "merge_step", "split_components"]
+__all__ = [
+    "greedy_pairs",
+    "grown_start",
+    "log_marginal",
+    "merge_step",
+    "split_components",
+    "sum_moments",
+    "union_gain",
+]
 
 
 def grown_start(
@@ -215,40 +223,111 @@ def merge_step(
         ib = np.concatenate(ib_l)
         if ia.size == 0:
             return lab
-        um = [mom[q][ia] + mom[q][ib] for q in range(7)]
-        _, st2u, _ = moment_planes(*um)
-        na, nb = cnt[ia], cnt[ib]
-        score = (
-            log_marginal(na + nb, st2u, beta, wv)
-            - base[ia]
-            - base[ib]
-            + gammaln(na + nb)
-            - gammaln(na)
-            - gammaln(nb)
-            - math.log(alpha)
-        )
-        good = np.flatnonzero(score > 0)
-        if good.size == 0:
+        score = union_gain(mom, base, ia, ib, beta, wv, alpha)
+        comp = greedy_pairs(k, ia, ib, score)
+        if comp is None:
             return lab
-        good = good[np.argsort(-score[good], kind="stable")]
-        taken = np.zeros(k, dtype=bool)
-        target = np.arange(k)
-        for e in good.tolist():
-            ja, jb = int(ia[e]), int(ib[e])
-            if taken[ja] or taken[jb]:
-                continue
-            taken[ja] = taken[jb] = True
-            target[jb] = ja
-        _, comp = np.unique(target, return_inverse=True)
-        comp = comp.astype(np.int64)
         lab = comp[lab]
-        k_new = int(comp.max()) + 1
-        mom = [
-            np.stack(
-                [np.bincount(comp, weights=m[:, q], minlength=k_new) for q in range(m.shape[1])], 1
-            )
-            if m.ndim == 2
-            else np.bincount(comp, weights=m, minlength=k_new)
-            for m in mom
-        ]
+        mom = sum_moments(mom, comp)
     return lab
+
+
+def union_gain(
+    mom: list[np.ndarray],
+    base: np.ndarray,
+    ia: np.ndarray,
+    ib: np.ndarray,
+    beta: float,
+    wv: float,
+    alpha: float,
+) -> np.ndarray:
+    """Gain in the collapsed log posterior of joining components ``ia[e]`` and ``ib[e]``.
+
+    The union's plane is the fit of the sum of the two moment rows; the gain is
+    its :func:`log_marginal` less the two parts' (``base``), plus the change of
+    the Chinese restaurant prior (eq 10-14): log Gamma(n_a + n_b) - log Gamma(n_a)
+    - log Gamma(n_b) - log alpha.
+
+    Parameters
+    ----------
+    mom : list of the 7 moment arrays of :func:`workers.plane_geometry.plane_moments`
+    base : (k,) float
+        :func:`log_marginal` of each component.
+    ia, ib : (P,) int
+        The pairs, indices into the moment rows.
+    beta, wv : float
+        The precision prior G(beta, 1/w) (eq 10-9).
+    alpha : float
+        Concentration, > 0.
+
+    Returns
+    -------
+    (P,) float64, nats
+    """
+    um = [mom[q][ia] + mom[q][ib] for q in range(7)]
+    _, st2u, _ = moment_planes(*um)
+    na, nb = mom[0][ia], mom[0][ib]
+    return (
+        log_marginal(na + nb, st2u, beta, wv)
+        - base[ia]
+        - base[ib]
+        + gammaln(na + nb)
+        - gammaln(na)
+        - gammaln(nb)
+        - math.log(alpha)
+    )
+
+
+def greedy_pairs(k: int, ia: np.ndarray, ib: np.ndarray, score: np.ndarray) -> np.ndarray | None:
+    """Disjoint pairs of positive ``score``, best first: the components' new ids.
+
+    Parameters
+    ----------
+    k : int
+        Components.
+    ia, ib : (P,) int, 0..k-1
+    score : (P,) float
+
+    Returns
+    -------
+    (k,) int64 or None
+        New id 0..k'-1 of each component (a taken pair shares one), or None when
+        no pair gains.
+    """
+    good = np.flatnonzero(score > 0)
+    if good.size == 0:
+        return None
+    good = good[np.argsort(-score[good], kind="stable")]
+    taken = np.zeros(k, dtype=bool)
+    target = np.arange(k)
+    for e in good.tolist():
+        ja, jb = int(ia[e]), int(ib[e])
+        if taken[ja] or taken[jb]:
+            continue
+        taken[ja] = taken[jb] = True
+        target[jb] = ja
+    _, comp = np.unique(target, return_inverse=True)
+    return comp.astype(np.int64)
+
+
+def sum_moments(mom: list[np.ndarray], comp: np.ndarray) -> list[np.ndarray]:
+    """The moment rows of the unions: rows with the same ``comp`` id summed.
+
+    Parameters
+    ----------
+    mom : list of (k,) or (k, q) float arrays
+    comp : (k,) int64, 0..k'-1
+
+    Returns
+    -------
+    list of (k',) or (k', q) float64 arrays
+    """
+    k_new = int(comp.max()) + 1
+    return [
+        np.stack(
+            [np.bincount(comp, weights=m[:, q], minlength=k_new) for q in range(m.shape[1])], 1
+        )
+        if m.ndim == 2
+        else np.bincount(comp, weights=m, minlength=k_new)
+        for m in mom
+    ]

@@ -237,3 +237,94 @@ def test_same_seed_same_planes(run) -> None:
     b = cluster_patches(pt, PlanesConfig(), seed=3)
     for k in ("patch_plane", "normal", "offset", "count", "hull", "trace_loglik"):
         np.testing.assert_array_equal(a[k], b[k])
+
+
+def _plane_patches(n_ground: int = 600, n_wall: int = 300, seed: int = 0) -> dict:
+    """A patch table of a 120 m x 40 m ground and a 100 m wall along x at y = 20 m."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for n, o, e1, e2, cls in (
+        (n_ground, [0, 0, 0], [120, 0, 0], [0, 40, 0], 11),
+        (n_wall, [10, 20, 0], [100, 0, 0], [0, 0, 8], 6),
+    ):
+        e1, e2 = np.asarray(e1, float), np.asarray(e2, float)
+        nrm = np.cross(e1, e2) / np.linalg.norm(np.cross(e1, e2))
+        c = np.asarray(o, float) + rng.uniform(size=(n, 1)) * e1 + rng.uniform(size=(n, 1)) * e2
+        c += rng.normal(0, 0.002, (n, 1)) * nrm
+        u, v = e1 / np.linalg.norm(e1), e2 / np.linalg.norm(e2)
+        corners = np.array([-u - v, u - v, u + v, -u + v]) * 0.3
+        rect = c[:, None, :] + corners[None]
+        rows.append((c, np.tile(nrm, (n, 1)), rect, np.full(n, cls, np.uint8)))
+    c = np.vstack([r[0] for r in rows])
+    P = c.shape[0]
+    rect = np.concatenate([r[2] for r in rows])
+    return {
+        "id": np.arange(P, dtype=np.int64),
+        "centroid": c,
+        "normal": np.vstack([r[1] for r in rows]),
+        "count": np.full(P, 40),
+        "rms": np.full(P, 0.002),
+        "rectangle": rect,
+        "class": np.concatenate([r[3] for r in rows]),
+        "hull_count": np.full(P, 4),
+        "hull": rect.reshape(-1, 3),
+    }
+
+
+def test_config_regions_keys_and_threshold() -> None:
+    c = PlanesConfig.from_dict(
+        {"single_task_patches": 10, "region_patches": 500, "region_reach": 20.0,
+         "region_neighbours": 8, "region_reassign": 2}
+    )  # fmt: skip
+    assert c.regions.patches == 500 and c.regions.reach == 20.0 and c.regions.reassign == 2
+    assert PlanesConfig.from_dict(c.to_dict()) == c
+    assert c.use_regions(11) and not c.use_regions(10)
+    assert not PlanesConfig.from_dict({"single_task_patches": 10, "method": "pcm"}).use_regions(99)
+    d = PlanesConfig()
+    assert not d.use_regions(d.single_task_patches) and d.use_regions(d.single_task_patches + 1)
+    for bad, word in (
+        ({"region_patches": 10}, "region_patches"),
+        ({"region_reach": 0.0}, "region_reach"),
+        ({"single_task_patches": -1}, "single_task_patches"),
+    ):
+        with pytest.raises(ConfigError, match=rf"\[planes\] {word} = .* is out of range"):
+            PlanesConfig.from_dict(bad)
+
+
+def test_single_task_below_the_threshold_is_the_igmm_itself() -> None:
+    """Below single_task_patches the planes are the single-task sampler's, bit for bit."""
+    from workers.igmm import igmm
+
+    pt = _plane_patches(200, 100)
+    cfg = PlanesConfig.from_dict({"sweeps": 10, "burn_in": 2})
+    res = cluster_patches(pt, cfg, seed=4)
+    assert "regions" not in res["summary"]
+    ref = igmm(
+        pt["centroid"], cfg.igmm_params(), weights=pt["count"].astype(float),
+        scatter=patch_scatter(pt), rng=4,
+    )  # fmt: skip
+    np.testing.assert_array_equal(res["patch_cluster"], ref.labels)
+
+
+def test_regions_on_the_cluster_keep_a_long_wall_whole(dask_client) -> None:
+    """Above the threshold the planes task's regions run as tasks on its own cluster
+    (dask_mapper); the 100 m wall crossing the regions' borders is one plane."""
+    from pipeline.planes import dask_mapper
+
+    pt = _plane_patches()
+    cfg = PlanesConfig.from_dict(
+        {"single_task_patches": 0, "region_patches": 250, "sweeps": 12, "burn_in": 4}
+    )
+    fut = dask_client.submit(cluster_patches, pt, cfg, seed=1, mapper=dask_mapper, pure=False)
+    res = fut.result()
+    sm = res["summary"]
+    assert sm["regions"] == 4 and sm["region_patches_max"] <= 250
+    assert sm["merged_components"] < sm["region_components"]
+    truth = np.r_[np.zeros(600, np.int64), np.ones(300, np.int64)]
+    plane = np.asarray(res["patch_plane"])
+    for t in (0, 1):
+        u, c = np.unique(plane[truth == t], return_counts=True)
+        assert u[c.argmax()] >= 0 and c.max() >= 0.97 * c.sum(), (t, u, c)
+    # the same seed in this process, one region after the other: the same planes
+    here = cluster_patches(pt, cfg, seed=1)
+    np.testing.assert_array_equal(here["patch_plane"], plane)
