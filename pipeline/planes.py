@@ -131,6 +131,7 @@ def cluster_patches(
             "region_seconds_sum": round(float(run.region_seconds.sum()), 3),
             "region_components": run.region_components,
             "merged_components": run.merged_components,
+            "joined_components": run.joined_components,
             "reassigned_patches": run.moved,
             "global_seconds": round(run.global_seconds, 3),
         }

@@ -11,7 +11,7 @@ are clustered in parallel, and a global pass joins the regions' planes:
 2. **one sampler per region** (:func:`cluster_region`, a task each): the
    modified IGMM with the job's parameters on the region's patches, its seed
    derived from the job's seed and the region's id (:func:`region_seed`), the
-   split of locally delimited planes left to step 3d. It returns the labels and
+   split of locally delimited planes left to step 3e. It returns the labels and
    its components' *sufficient statistics*: the additive moments of
    :func:`workers.plane_geometry.plane_moments` (the members' count, sum w,
    sum w x, sum w (x x^T + S): the plane of eq 6-15; sum om tau, sum om tau x,
@@ -33,14 +33,21 @@ are clustered in parallel, and a global pass joins the regions' planes:
       until no pair gains; under the regions' pooled beta and w (medians
       weighted by patches) and the mode of alpha | K, N (Rasmussen's eq 15 with
       1/alpha ~ G(1, 1)). The union's plane is the fit of the summed moments;
-   c. ``reassign`` reassignment sweeps: each patch to the component, among its
+   c. the join: neighbouring components (a patch of one among the ``neighbours``
+      nearest of a patch of the other, any regions) whose planes coincide to
+      within ``join`` metres are joined (:func:`join_coincident`). The
+      single-task sampler starts from co-planar neighbours within
+      ``grow_offset`` and keeps such sheets (the demo's ground patches near a
+      scanner, 1.2 cm off its plane) in its plane; a region's smaller sampler
+      splits them off now and then, and the merge score (b) then refuses them;
+   d. ``reassign`` reassignment sweeps: each patch to the component, among its
       own and those of its ``neighbours`` nearest patches, of the largest weight
       N_{-n,j} p(x_n | theta_j) of eq 6-14 (the maximum instead of a draw; a
       singleton's own choice weighs alpha / D as a new component does), with
       the planes fixed through a sweep and each precision the mean of eq 10-8's
       conditional (truncated at 1 / max_rms^2) given the members. A sweep is
       vectorised and independent of the order of the patches;
-   d. the split of locally delimited planes at ``split_gap``
+   e. the split of locally delimited planes at ``split_gap``
       (:func:`workers.igmm_moves.split_components`) and the relabelling by
       weight, as the single-task sampler does after its MAP sample.
 
@@ -60,6 +67,8 @@ from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.special import gammaln
 
@@ -79,6 +88,7 @@ __all__ = [
     "cluster_region",
     "cross_pairs",
     "igmm_regions",
+    "join_coincident",
     "merge_components",
     "merge_regions",
     "reassign_sweep",
@@ -108,6 +118,15 @@ class RegionParams(Params):
         doc="Components of two regions are merge candidates when members of both lie "
         "within this distance (taken at least split_gap: parts of a plane closer than "
         "split_gap are one plane for the single-task sampler).",
+    )  # fmt: skip
+    join: float = param(
+        0.02, number(0, 1e6), unit="metres", source="beyond the thesis (issue 22)",
+        doc="After the merges, neighbouring components (of any regions) whose planes "
+        "coincide, normals within grow_angle and each centre within this distance of the "
+        "other's plane, are joined: the single-task sampler starts from the co-planar "
+        "neighbours within grow_offset and keeps such sheets (a ground's patches near a "
+        "scanner, 1 cm off its plane) in one plane, a region's smaller sampler may split "
+        "them off; 0 = off.",
     )  # fmt: skip
     neighbours: int = param(
         16, integer(1, 256), unit="patches", source="beyond the thesis (issue 22)",
@@ -175,7 +194,9 @@ class RegionsRun:
     region_components : int
         Components of all regions before the global pass.
     merged_components : int
-        After the global merges (before the reassignment and the split).
+        After the global merges.
+    joined_components : int
+        After the join of coincident planes (before the reassignment and the split).
     moved : int
         Patches the reassignment sweeps moved.
     global_seconds : float
@@ -188,6 +209,7 @@ class RegionsRun:
     region_seconds: np.ndarray
     region_components: int
     merged_components: int
+    joined_components: int
     moved: int
     global_seconds: float
 
@@ -464,6 +486,45 @@ def merge_components(
     return comp_map, mom
 
 
+def join_coincident(
+    mom: Sequence[np.ndarray],
+    pairs: np.ndarray,
+    angle: float,
+    offset: float,
+) -> np.ndarray:
+    """Connected components of neighbouring components whose planes coincide.
+
+    Parameters
+    ----------
+    mom : the 7 moment arrays of K components
+    pairs : (P, 2) int, 0..K-1
+        Neighbouring components.
+    angle : float, degrees
+        Largest angle between the normals.
+    offset : float, metres
+        Largest distance of each centre to the other's plane.
+
+    Returns
+    -------
+    (K,) int64
+        The joined component of each component, 0..K'-1, numbered in the order of
+        their first component.
+    """
+    K = int(mom[0].size)
+    nrm, _, planar = moment_planes(*mom)
+    c, d = _centres(mom, nrm)
+    ia, ib = pairs[:, 0], pairs[:, 1]
+    ok = planar[ia] & planar[ib]
+    ok &= coplanar(
+        nrm[ia], d[ia], c[ia], nrm[ib], d[ib], c[ib], math.cos(math.radians(angle)), offset
+    )
+    g = coo_matrix((np.ones(int(ok.sum())), (ia[ok], ib[ok])), shape=(K, K))
+    _, comp = connected_components(g, directed=False)
+    _, first, inv = np.unique(comp, return_index=True, return_inverse=True)
+    order = np.argsort(np.argsort(first, kind="stable"), kind="stable")
+    return order[inv.reshape(-1)].astype(np.int64)
+
+
 def reassign_sweep(
     x: np.ndarray,
     labels: np.ndarray,
@@ -478,7 +539,7 @@ def reassign_sweep(
     extent: float,
     chunk: int = 131_072,
 ) -> np.ndarray:
-    """One reassignment sweep (step 3c): each patch to its candidate of the largest
+    """One reassignment sweep (step 3d): each patch to its candidate of the largest
     weight of eq 6-14, the components fixed.
 
     The weight of component j for patch n is log N_{-n,j} + log p(t | s_j om_n)
@@ -555,7 +616,7 @@ def merge_regions(
     precision: np.ndarray,
     origin: np.ndarray,
 ) -> tuple[IgmmResult, dict[str, int]]:
-    """The global pass (steps 3a-3d) over the regions' results.
+    """The global pass (steps 3a-3e) over the regions' results.
 
     Parameters
     ----------
@@ -572,7 +633,8 @@ def merge_regions(
 
     Returns
     -------
-    IgmmResult, and counts: ``region_components``, ``merged_components``, ``moved``.
+    IgmmResult, and counts: ``region_components``, ``merged_components``,
+    ``joined_components``, ``moved``.
     """
     R = boxes.shape[0]
     if len(results) != R or any(r.region != i for i, r in enumerate(results)):
@@ -604,14 +666,28 @@ def merge_regions(
         )
         lab = comp[lab]
     merged = int(mom[0].size)
-    # c: reassignment sweeps against the merged planes
+    # c, d: the join of coincident neighbours, reassignment sweeps against the planes
     w = np.asarray(weights, np.float64)
     om = np.asarray(precision, np.float64)
     moved = 0
-    if rparams.reassign > 0 and N > 1:
+    nb = np.zeros((N, 0), np.int64)
+    if (rparams.reassign > 0 or rparams.join > 0) and N > 1:
         m = min(rparams.neighbours + 1, N)
         _, nb = cKDTree(xc).query(xc, k=m)
         nb = np.asarray(nb, np.int64).reshape(N, m)
+    if rparams.join > 0 and nb.shape[1] > 1:  # neighbouring coincident planes joined
+        kk = int(mom[0].size)
+        a = np.repeat(lab, nb.shape[1])
+        b = lab[nb].reshape(-1)
+        key = np.unique(np.minimum(a, b) * kk + np.maximum(a, b))
+        pr = np.c_[key // kk, key % kk]
+        pr = pr[pr[:, 0] != pr[:, 1]]
+        comp = join_coincident(mom, pr, params.grow_angle, rparams.join)
+        if comp.max() + 1 < kk:
+            lab = comp[lab]
+            mom = sum_moments(list(mom), comp)
+    joined = int(mom[0].size)
+    if rparams.reassign > 0 and N > 1:
         extent = float(np.linalg.norm(xc.max(axis=0) - xc.min(axis=0)))
         s_min = 1.0 / params.max_rms**2 if params.max_rms > 0 else 0.0
         for _ in range(rparams.reassign):
@@ -625,7 +701,7 @@ def merge_regions(
             mom = list(plane_moments(xc, lab, int(lab.max()) + 1, w, scatter, om * tau))
     _, lab = np.unique(lab, return_inverse=True)
     lab = lab.astype(np.int64).reshape(-1)
-    # d: the split of locally delimited planes, the final planes
+    # e: the split of locally delimited planes, the final planes
     if params.split_gap > 0:
         lab = split_components(xc, lab, float(params.split_gap))
     loglik = np.sum([r.loglik for r in results], axis=0)
@@ -636,7 +712,8 @@ def merge_regions(
         xc, lab, w, scatter, params, loglik, ktrace, atrace, map_sweep, origin,
         state=(beta, wv, tau),
     )  # fmt: skip
-    return res, {"region_components": K, "merged_components": merged, "moved": moved}
+    counts = {"region_components": K, "merged_components": merged, "joined_components": joined}
+    return res, {**counts, "moved": moved}
 
 
 def _serial_map(fn: Callable[..., Any], items: list[tuple[Any, ...]]) -> list[Any]:
@@ -709,6 +786,7 @@ def igmm_regions(
         region_seconds=np.array([r.seconds for r in results]),
         region_components=counts["region_components"],
         merged_components=counts["merged_components"],
+        joined_components=counts["joined_components"],
         moved=counts["moved"],
         global_seconds=time.perf_counter() - t0,
     )

@@ -22,6 +22,7 @@ from workers.igmm_regions import (
     alpha_mode,
     cross_pairs,
     igmm_regions,
+    join_coincident,
     merge_components,
     reassign_sweep,
     region_seed,
@@ -125,6 +126,22 @@ def test_merge_joins_two_halves_of_a_plane_and_keeps_a_parallel_one_apart() -> N
     # without the candidate pair nothing merges: the candidates are the only unions tried
     comp2, _ = merge_components(mom, np.array([[1, 2]]), 1.0, 4e-6, 1.0, 5.0, 0.05)
     assert comp2.tolist() == [0, 1, 2]
+
+
+def test_join_coincident_sheets_but_not_a_plane_5_cm_off() -> None:
+    rng = np.random.default_rng(5)
+    a = _patches(rng, [0, 0, 0], [20, 0, 0], [0, 20, 0], 60)
+    b = _patches(rng, [0, 0, 0.01], [20, 0, 0], [0, 20, 0], 30)  # a sheet 1 cm above a
+    c = _patches(rng, [0, 0, 0.05], [20, 0, 0], [0, 20, 0], 30)  # 5 cm above a
+    x = np.vstack([a[0], b[0], c[0]])
+    lab = np.repeat([0, 1, 2], [60, 30, 30])
+    w = np.r_[a[1], b[1], c[1]]
+    S = np.concatenate([a[2], b[2], c[2]])
+    mom = plane_moments(x, lab, 3, w, S, np.ones(lab.size))
+    pairs = np.array([[0, 1], [0, 2], [1, 2]])
+    assert join_coincident(mom, pairs, 5.0, 0.02).tolist() == [0, 0, 1]
+    assert join_coincident(mom, pairs, 5.0, 0.06).tolist() == [0, 0, 0]
+    assert join_coincident(mom, pairs[1:], 5.0, 0.02).tolist() == [0, 1, 2]  # 0-1 not paired
 
 
 def test_cross_pairs_only_across_a_border_and_within_reach() -> None:
