@@ -291,7 +291,9 @@ def main(argv: list[str] | None = None) -> int:
         print(ln)
     out["code"] = code
     if args.json:
-        args.json.write_text(json.dumps(out, indent=2, default=float))
+        args.json.write_text(
+            json.dumps(out, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+        )
     return 0
 
 
