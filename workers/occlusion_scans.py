@@ -629,6 +629,7 @@ def seen_through(
     images: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]],
     *,
     params: ScanOcclusionParams | None = None,
+    reach: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> np.ndarray:
     """Which points of one scan some other scan sees through (module notes).
 
@@ -651,6 +652,11 @@ def seen_through(
     images : dict station id -> {scan: (raw, eroded)}
         The range images of the non-empty scans of each station in ``grids``.
     params : ScanOcclusionParams, optional
+    reach : dict station id -> (lo (3,), hi (3,)), optional
+        A box per station outside which its rays cannot pass a point (the box of
+        its scans' points and its position, widened by its angular window): points
+        outside it are not judged by that station, which gives the same result
+        for less work. A station missing here judges every point.
 
     Returns
     -------
@@ -658,10 +664,10 @@ def seen_through(
         True where some other scan's rays passed the point.
     """
     p = params if params is not None else ScanOcclusionParams()
-    pts = _check_xyz(xyz)
+    pts_all = _check_xyz(xyz)
     stid = np.asarray(station_id_per_scan)
     own_g = int(stid[scan])
-    hit = np.zeros(len(pts), dtype=bool)
+    hit = np.zeros(len(pts_all), dtype=bool)
     for g, grid in grids.items():
         same = own_g == g
         if not (same or p.other_stations):
@@ -669,6 +675,15 @@ def seen_through(
         others = [s for s in images.get(g, {}) if s != scan]
         if not others:
             continue
+        box = None if reach is None else reach.get(g)
+        if box is None:
+            idx = np.flatnonzero(~hit)
+        else:
+            inside = np.all((pts_all >= box[0]) & (pts_all <= box[1]), axis=1)
+            idx = np.flatnonzero(inside & ~hit)
+        if idx.size == 0:
+            continue
+        pts = pts_all[idx]
         w, prox = (p.window, p.proximity) if same else (p.other_window, p.other_proximity)
         cell, r, valid = grid.cells(pts)
         if not same and p.other_resolution is not None:
@@ -680,11 +695,13 @@ def seen_through(
                 p.other_resolution * r_own * max(own.d_el, own.d_az)
             )
         lim = r + np.float32(p.tolerance) + np.float32(p.tolerance_per_metre) * r
+        local = np.zeros(idx.size, dtype=bool)
         for s in others:
             raw, eroded = images[g][s]
-            cand = np.flatnonzero(valid & ~hit & (eroded[cell] > lim))
+            cand = np.flatnonzero(valid & ~local & (eroded[cell] > lim))
             if cand.size and prox > 0:
                 near = _near_a_return(pts[cand], cell[cand], r[cand], raw, grid, p, w, prox)
                 cand = cand[~near]
-            hit[cand] = True
+            local[cand] = True
+        hit[idx[local]] = True
     return hit
