@@ -319,8 +319,13 @@ def estimate_angular_step(
         raise ParameterError(f"chunk_points = {chunk_points!r} is out of range; valid: >= 1000")
     if len(a) < 10:
         raise ShapeError(f"xyz holds {len(a)} points; the step estimate needs at least 10")
-    band = _step_band(a, o, int(sample), int(chunk_points))
-    el, az, r = _directions(a[band], o)
+    return _steps_of_band(a[_step_band(a, o, int(sample), int(chunk_points))], o)
+
+
+def _steps_of_band(band_xyz: np.ndarray, o: np.ndarray) -> tuple[float, float]:
+    """(d_el, d_az) in degrees from the points of the step band (see
+    :func:`estimate_angular_step`)."""
+    el, az, r = _directions(band_xyz, o)
     keep = r > 0
     el, az = el[keep].astype(np.float64), az[keep].astype(np.float64)
     if el.size < 10:
@@ -384,22 +389,17 @@ def scan_grid(
     first = next((x for x in scans if len(x) >= 10), None)
     if first is None:
         raise ShapeError("scan_grid: no scan of the station holds 10 points")
+    band_xyz = first[_step_band(first, o, p.step_sample, p.chunk_points)]  # once: step, phase
     if p.angular_step is not None:
         d_el, d_az = (math.radians(s) for s in p.angular_step)
     else:
-        d_el, d_az = (
-            math.radians(s)
-            for s in estimate_angular_step(
-                first, o, sample=p.step_sample, chunk_points=p.chunk_points
-            )
-        )
+        d_el, d_az = (math.radians(s) for s in _steps_of_band(band_xyz, o))
     turn = 2 * math.pi / d_az
     divides = abs(turn - round(turn)) < _CYCLIC_SLACK
     if divides:
         d_az = 2 * math.pi / round(turn)
     n_turn = round(turn) if divides else math.ceil(turn)
-    band = _step_band(first, o, p.step_sample, p.chunk_points)
-    el, az, _ = _directions(first[band], o)
+    el, az, _ = _directions(band_xyz, o)
     el_phase, az_phase = _phase(el, d_el), _phase(az, d_az)
     probe = ScanGrid(o, d_el, d_az, el_phase, az_phase, 0, 1, 1, 1, 0, False)
     lo, hi = np.iinfo(np.int64).max, np.iinfo(np.int64).min
