@@ -248,17 +248,26 @@ def _log_planes(
     return out
 
 
-def _moving_points(store: TileStore, budget: int, rng: np.random.Generator) -> np.ndarray | None:
-    """The xyz of the moving points (``points/moving``), at most ``budget`` of them
-    (a uniform sample), read shard by shard; None without the occlusion stage."""
+def _moving_points(
+    store: TileStore,
+    budget: int,
+    rng: np.random.Generator,
+    blocks: Collection[int] | None = None,
+) -> np.ndarray | None:
+    """The xyz of the moving points (``points/moving``) of the job, or of ``blocks``
+    alone (a region's recording), at most ``budget`` of them (a uniform sample),
+    read a shard at a time; None without the occlusion stage."""
     if not (store.attrs.get("occlusion") or {}).get("complete"):
         return None
     if not store.has_point_field("moving"):
         return None
     shard = int(store.attrs["shard_points"])
+    if blocks is None:
+        spans = [(0, store.n_points)]
+    else:
+        spans = [(lo, hi) for b, lo, hi in store.point_blocks() if b in blocks and hi > lo]
     parts = []
-    for lo in range(0, store.n_points, shard):
-        hi = min(store.n_points, lo + shard)
+    for lo, hi in [(lo, min(b, lo + shard)) for a, b in spans for lo in range(a, b, shard)]:
         m = store.read_range("moving", lo, hi) == 1
         if m.any():
             parts.append(store.read_range("xyz", lo, hi)[m])
@@ -338,9 +347,10 @@ def write_job_recording(
         rgb = sample.get("rgb")
         colours = rgb if rgb is not None and len(rgb) == len(xyz) else height_colours(xyz[:, 2])
         logged["points"] = rec.log_points("world/points", xyz, rgb=colours)
-        mv = _moving_points(store, rc.point_budget, np.random.default_rng([config.seed, 8]))
-        if mv is not None and region is not None:
-            mv = mv[region.contains(mv)]
+        mv = _moving_points(
+            store, rc.point_budget, np.random.default_rng([config.seed, 8]),
+            None if region is None else region.blocks,
+        )  # fmt: skip
         if mv is not None:  # the scans' occlusion removal: its own entity, in red
             col = np.tile(np.array([[230, 30, 200]], dtype=np.uint8), (len(mv), 1))
             logged["moving"] = rec.log_points("world/moving", mv, rgb=col)

@@ -188,3 +188,27 @@ def test_enabled_true_without_stations_is_refused_before_any_work(scene, tmp_pat
         match=r'\[occlusion\] enabled = \'on\' is out of range; valid: "auto", true or false',
     ):
         JobConfig().replace(**{"occlusion.enabled": "on"})
+
+
+def test_region_recordings_log_their_own_moving_points(scene, tmp_path) -> None:
+    """Each region's recording logs the moving points of its own blocks, read from
+    those blocks alone: over the regions they are every moving point once."""
+    from pipeline.engine.graph import GraphResult
+    from pipeline.engine.store import TileStore
+    from pipeline.report.observe import recording_regions, write_job_recording
+
+    _s, inputs, man = scene
+    cfg = CFG.replace(**{"graph.stages": ["division_stats"], "planes.enabled": False,
+                         "grid.block": 40})  # fmt: skip
+    rep = run_job(inputs, tmp_path / "out", cfg, manifest=load_manifest(man), log=print)
+    store = TileStore.open(tmp_path / "out" / "tiles.zarr")
+    regions = recording_regions(store, 1)
+    assert len(regions) > 1
+    budget = cfg.replace(**{"recording.point_budget": 10**6})
+    logged = [
+        write_job_recording(tmp_path / f"{r.name}.rrd", store, budget, GraphResult(stages=[]),
+                            region=r).get("moving", 0)
+        for r in regions
+    ]  # fmt: skip
+    assert sum(logged) == rep["occlusion"]["moving"] > 0
+    assert sum(v > 0 for v in logged) >= 2
