@@ -1,6 +1,6 @@
 """The ``urbanmodel`` command line.
 
-    urbanmodel run INPUT... --out DIR [--config FILE] [--grid N | --division-size M]
+    urbanmodel run INPUT... --out DIR [--store URL] [--config FILE] [--grid N | --division-size M]
                    [--halo M] [--scheduler ADDR] [--workers K] [--seed S]
     urbanmodel demo --out DIR [--points N] [--layout fixed|random] [--layout-seed N]
                     [...the run options]
@@ -37,6 +37,13 @@ __all__ = ["main"]
 
 def _add_job_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument(
+        "--store",
+        metavar="URL",
+        help="where tiles.zarr goes: a local path or a URL every worker can reach "
+        "(s3://bucket/prefix; credentials and endpoint from AWS_ACCESS_KEY_ID, "
+        "AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL); default: OUT/tiles.zarr",
+    )
     p.add_argument("--config", type=Path, help="TOML config file (see configs/default.toml)")
     p.add_argument("--grid", type=int, metavar="N", help="N x N divisions (thesis: 100..400)")
     p.add_argument(
@@ -283,7 +290,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = _config(args)
     manifest = load_manifest(args.manifest) if args.manifest is not None else None
     inputs = manifest.inputs if manifest is not None else args.inputs
-    report = run_job(inputs, args.out, cfg, log=_say, manifest=manifest)
+    report = run_job(inputs, args.out, cfg, log=_say, manifest=manifest, store=args.store)
     _summary(report, args.out)
     return 0
 
@@ -318,7 +325,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     scan = simulate_city_block(scene)
     inputs = write_scans_las(scan, Path(args.out) / "input")
     manifest = load_manifest(write_scans_manifest(scan, inputs, Path(args.out) / "input"))
-    report = run_job(inputs, args.out, cfg, log=_say, manifest=manifest)
+    report = run_job(inputs, args.out, cfg, log=_say, manifest=manifest, store=args.store)
     _summary(report, args.out)
     return 0
 

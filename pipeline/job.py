@@ -40,14 +40,17 @@ from pipeline.engine.ingest import ingest, open_sources, store_fields
 from pipeline.engine.occlusion import check_occlusion, run_occlusion
 from pipeline.engine.outdir import (
     OUTPUT_NAMES,
+    STORE_RECORD,
     TILE_NAMES,
     OutputLock,
     check_out_dir,
     check_tiles_dir,
+    new_store_record,
+    read_store_record,
     tiles_owner,
 )
 from pipeline.engine.stages import check_chain, dry_run
-from pipeline.engine.store import TileStore
+from pipeline.engine.store import StoreURL, TileStore, probe_store
 from pipeline.engine.tiling import make_grid
 from pipeline.errors import ConfigError, InputError, JobError, StoreError
 from pipeline.io.atomic import write_bytes
@@ -122,8 +125,14 @@ def run_job(
     log: Callable[[str], None] | None = None,
     client: Any = None,
     manifest: Manifest | None = None,
+    store: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Run the whole job and return its report (also written to ``report.json``).
+
+    ``store`` (``--store``) is where ``tiles.zarr`` goes: a local path or a URL
+    every worker can reach (``s3://bucket/prefix``; :func:`job_store`); default:
+    the one ``out_dir/store.json`` records from an earlier run, else
+    ``out_dir/tiles.zarr``.
 
     ``manifest`` (:func:`pipeline.manifest.load_manifest`) gives each input's
     station; its scans must be ``inputs``, in order. With it (and ``[occlusion]
@@ -133,7 +142,9 @@ def run_job(
     Everything that can be checked is checked before any work and before any
     file in ``out_dir`` is touched (PDAL's stages check their inputs first):
     the inputs, the stage chain with its class map and model file, the output
-    folder (it must not hold an input where the job writes) and the cluster.
+    folder (it must not hold an input where the job writes), the store (a URL is
+    reachable and writable with the credentials; it holds nothing or this
+    folder's store) and the cluster.
     The job then holds the output folder's lock (:class:`~pipeline.engine.outdir.OutputLock`)
     until it returns or fails.
     """
@@ -156,10 +167,15 @@ def run_job(
     owner = tiles_owner([s.info.path for s in sources])
     if config.output.layout == "tiles":
         check_tiles_dir(out, owner)  # another job's tiles: an error before anything is written
+    store_loc, store_rec = job_store(out, store, [s.info.path for s in sources], say)
     with contextlib.ExitStack() as stack:
         lock = stack.enter_context(OutputLock(out))
         if (stale := lock.stale_message()) is not None:
             say(stale)
+        if store_rec is not None:  # a rerun finds the store here (store.json)
+            _write_json(out / STORE_RECORD, store_rec)
+        else:
+            (out / STORE_RECORD).unlink(missing_ok=True)
         cluster = stack.enter_context(contextlib.ExitStack())  # closed after the planes
         c = (
             client
@@ -168,8 +184,9 @@ def run_job(
         )
         try:
             return _run_locked(
-                inputs, out, config, sources, c, cluster.close, say, t_job, manifest, owner
-            )
+                inputs, out, config, sources, c, cluster.close, say, t_job, manifest, owner,
+                (store_loc, store_rec),
+            )  # fmt: skip
         except OSError as exc:
             if exc.filename:  # the CLI names the path and the cause
                 raise
@@ -179,6 +196,77 @@ def run_job(
                 "is probably full); free some space and re-run the same command: the done "
                 "blocks are kept and resumed"
             ) from exc
+
+
+def job_store(
+    out: Path,
+    store: str | os.PathLike[str] | None,
+    inputs: Sequence[Path],
+    say: Callable[[str], None],
+) -> tuple[Path | StoreURL, dict[str, Any] | None]:
+    """The job's store and its record for ``out/store.json`` (None: ``out/tiles.zarr``).
+
+    The store is ``store`` (``--store``: a local path, ``file://``, or a URL such as
+    ``s3://bucket/prefix``), else the one ``out/store.json`` records from an
+    earlier run on the folder (resume), else ``out/tiles.zarr``. Anything other
+    than the default is checked here, before anything is written: a URL is probed
+    (:func:`~pipeline.engine.store.probe_store`: reachable, credentials, writable),
+    no input may lie inside a local store path, and the location must hold
+    nothing, or a store this folder owns (its ``owner`` token, kept in
+    ``store.json``); such a store of other inputs or another config is rebuilt,
+    as ``out/tiles.zarr`` is.
+
+    Raises
+    ------
+    StoreError
+        The URL is unusable (one line naming it and the cause), or the location
+        holds other data or another job's store (nothing was written).
+    JobError
+        An input is inside the store path; ``store.json`` is damaged.
+    """
+    default = out / "tiles.zarr"
+    old = read_store_record(out)
+    if store is None and old is not None:
+        store = old["store"]
+        say(
+            f"store: {store}, recorded in {out / STORE_RECORD} by an earlier run on this "
+            "folder (give --store to choose another)"
+        )
+    if store is None:
+        return default, None
+    loc = probe_store(store)  # a URL: reachable, credentials, writable
+    if isinstance(loc, Path):
+        if loc.resolve() == default.resolve():
+            return default, None
+        for p in inputs:
+            if Path(p).resolve().is_relative_to(loc.resolve()):
+                raise JobError(
+                    f"--store {loc}: holds the input {p}, which the job would remove there; "
+                    "choose another --store"
+                )
+    rec = new_store_record(out, str(loc), old)
+    kind, attrs = TileStore.inspect(loc)
+    if kind == "other":
+        raise StoreError(
+            f"--store {loc}: holds {attrs['entries']} entries that are not a urbanmodel store; "
+            "the job would replace them: choose an empty location or remove them (nothing "
+            "was written)"
+        )
+    theirs = attrs.get("owner") if kind == "store" else None
+    if kind == "store" and (
+        not isinstance(theirs, dict) or theirs.get("token") != rec["owner"]["token"]
+    ):
+        who = (
+            f"the output folder {theirs.get('out', '?')} on {theirs.get('host', '?')}"
+            if isinstance(theirs, dict)
+            else "a store without an owner record"
+        )
+        raise StoreError(
+            f"--store {loc}: holds the store of another job ({who}); a job takes over only "
+            f"the store of its own --out (recorded in {out / STORE_RECORD}). Choose another "
+            "--store, or remove that store if its job is gone (nothing was written)"
+        )
+    return loc, rec
 
 
 def _known_points(sources: Sequence[Any]) -> int | None:
@@ -256,8 +344,12 @@ def _run_locked(
     t_job: float,
     manifest: Manifest | None = None,
     owner: dict[str, Any] | None = None,
+    store_at: tuple[Path | StoreURL, dict[str, Any] | None] | None = None,
 ) -> dict[str, Any]:
     """The job proper, with the output folder locked and the cluster connected.
+
+    ``store_at``: the store and its record, from :func:`job_store` (default:
+    ``out/tiles.zarr``).
 
     ``close_cluster`` is called once the Dask work is over (after the planes, or
     after the tiles with ``[output] layout = "tiles"``), so a local cluster's
@@ -271,7 +363,11 @@ def _run_locked(
 
     checkpoint("ingest")
     t = time.perf_counter()
-    ing = ingest(inputs, out / "tiles.zarr", config, sources=sources, log=say, client=c)
+    store_loc, store_rec = store_at or (out / "tiles.zarr", None)
+    ing = ingest(
+        inputs, store_loc, config, sources=sources, log=say, staging=out / "tiles.zarr.staging",
+        attrs=None if store_rec is None else {"owner": store_rec["owner"]}, client=c,
+    )  # fmt: skip
     timings["ingest"] = time.perf_counter() - t
     store = ing.store
     say(
@@ -297,6 +393,7 @@ def _run_locked(
     timings["graph"] = time.perf_counter() - t
 
     report = _report_base(config, sources, store, ing.reused, gres)
+    report["store"] = store.url  # a URL never holds credentials (parse_store)
     report["occlusion"] = occlusion
     if occlusion.get("enabled"):
         for rec, sc in zip(report["inputs"], occlusion["scans"], strict=True):
@@ -351,9 +448,7 @@ def _run_locked(
     # the global planes: one Dask task over every block's patches (thesis ch. 6); the
     # driver writes the outputs that do not need them (rasters, patches) meanwhile
     planes_info: dict[str, Any] | None = None
-    old_planes = store.path / "planes"
-    if old_planes.exists():  # planes of an earlier run must not look current
-        shutil.rmtree(old_planes)
+    store.remove_group("planes")  # planes of an earlier run must not look current
     planes_fut = None
     if config.planes.enabled and "ransac" in gres.stages:
         checkpoint("planes")
@@ -469,7 +564,7 @@ def _run_locked(
     report["outputs"] = {
         "points": name,
         **({"tiles": f"{TILES_DIR}/"} if tiles_info is not None else {}),
-        "store": "tiles.zarr",
+        "store": "tiles.zarr" if store_rec is None else store.url,
         "recording": "recording.rrd" if config.recording.enabled else None,
         **patch_outputs,
     }

@@ -42,7 +42,7 @@ from pipeline.engine.ingest_cluster import (
     division_counts,
     plan_pieces,
 )
-from pipeline.engine.store import POINT_FIELDS, TileStore
+from pipeline.engine.store import POINT_FIELDS, StoreURL, TileStore, parse_store
 from pipeline.engine.tiling import Grid, make_grid
 from pipeline.errors import InputError, StoreError
 from pipeline.io.readers import AsciiSource, AsciiStats, LasSource, PointChunk, Source, open_source
@@ -526,12 +526,14 @@ def _balanced(config: JobConfig, grid: Grid, counts: np.ndarray, n_points: int) 
 
 def ingest(
     paths: Sequence[str | os.PathLike[str]],
-    store_path: str | os.PathLike[str],
+    store_path: str | os.PathLike[str] | StoreURL,
     config: JobConfig,
     *,
     sources: Sequence[Source] | None = None,
     log: Any = None,
     client: Any = None,
+    staging: str | os.PathLike[str] | None = None,
+    attrs: dict[str, Any] | None = None,
 ) -> IngestResult:
     """Tile the inputs into ``store_path`` (reusing a complete store of the same job).
 
@@ -539,8 +541,9 @@ def ingest(
     ----------
     paths : sequence of path
         Registered scans forming one job, in output order.
-    store_path : path
-        Where ``tiles.zarr`` goes.
+    store_path : path or URL
+        Where ``tiles.zarr`` goes: a local path or a store URL
+        (:func:`pipeline.engine.store.parse_store`).
     config : JobConfig
         Grid and ingest settings.
     sources : sequence of Source, optional
@@ -552,13 +555,18 @@ def ingest(
         (:mod:`pipeline.engine.ingest_cluster`) as ``[ingest] on_cluster`` says,
         never when they are threads of this process; the store is the same
         either way.
+    staging : path, optional
+        The local scratch folder of the two passes (default: ``tiles.zarr.staging``
+        beside a local store; a store URL needs one).
+    attrs : dict, optional
+        More attributes of a new store (the job's ``owner`` record).
     """
     t0 = time.perf_counter()
     say = log or (lambda *_: None)
     srcs = list(sources) if sources is not None else open_sources(paths, config)
     fp = _fingerprint(srcs, config)
-    store_path = Path(store_path)
-    if (store_path / "zarr.json").is_file():
+    store_path = parse_store(store_path)
+    if TileStore.exists(store_path):
         try:
             old = TileStore.open(store_path, mode="r+")
             if old.complete and old.attrs.get("fingerprint") == fp:
@@ -570,7 +578,12 @@ def ingest(
         except Exception:
             pass  # an unreadable or foreign store is rebuilt below
     chunk = config.ingest.chunk_points
-    tmp = store_path.parent / (store_path.name + ".staging")
+    if staging is not None:
+        tmp = Path(staging)
+    elif isinstance(store_path, Path):
+        tmp = store_path.parent / (store_path.name + ".staging")
+    else:
+        raise ValueError(f"ingest into {store_path}: a store URL needs a local staging folder")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
@@ -641,6 +654,7 @@ def ingest(
             "config": config.to_dict(),
             "bounds": {"mins": amins.tolist(), "maxs": amaxs.tolist()},
             "crs_wkt": next((s.info.crs_wkt for s in staged if s.info.crs_wkt), None),
+            **(attrs or {}),
         }
         store = TileStore.create(
             store_path,
@@ -677,8 +691,9 @@ def ingest(
         return IngestResult(store, False, time.perf_counter() - t0, n_total)
     except OSError as exc:
         where = Path(exc.filename) if exc.filename else None
+        mine = [tmp, store_path] if isinstance(store_path, Path) else [tmp]
         if where is not None and not any(
-            where.resolve().is_relative_to(d.resolve()) for d in (store_path, tmp)
+            where.resolve().is_relative_to(d.resolve()) for d in mine
         ):
             raise  # an input or another path: the CLI names it
         raise StoreError(

@@ -14,6 +14,13 @@ the store ``tiles.zarr`` and its ``.staging`` folder, and the temporary
   kernel drops the lock when the process dies, however it dies, so a lock file
   left by a killed job is *stale*: it is detected (the file is there but nobody
   holds it), reported and taken over.
+
+A job whose store is elsewhere (``--store URL``: an object store every worker can
+reach, or another local path) records it in ``--out/store.json``
+(:data:`STORE_RECORD`: the URL, never credentials, and the folder's owner token,
+which the store keeps in its ``owner`` attribute). A rerun on the same folder
+finds the store there without ``--store``, and a store whose owner is another
+folder's is never taken over: the lock covers one folder, not a bucket.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import json
 import os
 import socket
 import time
+import uuid
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -31,8 +39,8 @@ from typing import Any
 from pipeline.errors import JobError
 
 __all__ = [
-    "LOCK_NAME", "OUTPUT_NAMES", "STORE_NAMES", "TILE_NAMES", "OutputLock", "check_out_dir",
-    "check_tiles_dir", "tiles_owner",
+    "LOCK_NAME", "OUTPUT_NAMES", "STORE_NAMES", "STORE_RECORD", "TILE_NAMES", "OutputLock",
+    "check_out_dir", "check_tiles_dir", "new_store_record", "read_store_record", "tiles_owner",
 ]  # fmt: skip
 
 # files a job writes (or removes as stale) at the top of --out
@@ -48,10 +56,15 @@ STORE_NAMES = ("tiles.zarr", "tiles.zarr.staging")
 TILE_NAMES = ("tiles", "tiles.staging", "tiles.old")
 TILES_OWNER = "job.json"  # tiles/job.json: the inputs of the job that wrote the tiles
 LOCK_NAME = ".urbanmodel.lock"
+# --out/store.json: where the job's store is when it is not --out/tiles.zarr
+STORE_RECORD = "store.json"
 
 
 def _owned(out: Path) -> list[Path]:
-    names = [*OUTPUT_NAMES, *(n + ".part" for n in OUTPUT_NAMES), LOCK_NAME]
+    names = [
+        *OUTPUT_NAMES, *(n + ".part" for n in OUTPUT_NAMES), LOCK_NAME, STORE_RECORD,
+        STORE_RECORD + ".part",
+    ]  # fmt: skip
     return [out / n for n in names]
 
 
@@ -104,6 +117,51 @@ def check_out_dir(out: str | os.PathLike[str], inputs: Iterable[str | os.PathLik
                 "choose another --out or move the input out of the way"
             )
     return res
+
+
+def read_store_record(out: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """``--out/store.json``: ``{"urbanmodel": "store/1", "store": URL, "owner": {...}}``,
+    or None when the folder has none.
+
+    Raises
+    ------
+    JobError
+        The file is there but is not such a record (damaged or not a job's).
+    """
+    p = Path(out) / STORE_RECORD
+    if not p.is_file():
+        return None
+    try:
+        rec = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise JobError(
+            f"--out {out}: {p} cannot be read ({exc}); it records where the job's store "
+            "is: remove it and give --store again"
+        ) from exc
+    ok = (
+        isinstance(rec, dict)
+        and rec.get("urbanmodel") == "store/1"
+        and isinstance(rec.get("store"), str)
+        and isinstance(rec.get("owner"), dict)
+        and isinstance(rec["owner"].get("token"), str)
+    )
+    if not ok:
+        raise JobError(
+            f"--out {out}: {p} is not the store record a job writes; remove it and give "
+            "--store again"
+        )
+    return dict(rec)
+
+
+def new_store_record(
+    out: str | os.PathLike[str], store: str, old: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The store record of a job in ``out`` whose store is ``store`` (a URL without
+    credentials, or a local path): the folder's owner token is kept from ``old``
+    (a new one for a folder without a record), the folder and host updated."""
+    token = old["owner"]["token"] if old is not None else uuid.uuid4().hex
+    owner = {"token": token, "out": str(Path(out).resolve()), "host": socket.gethostname()}
+    return {"urbanmodel": "store/1", "store": store, "owner": owner}
 
 
 def tiles_owner(inputs: Iterable[str | os.PathLike[str]]) -> dict[str, Any]:

@@ -26,18 +26,32 @@
 Point arrays are sharded so that a block read decodes only the inner chunks it
 needs; they are written once, by the ingest, in whole shards. A block's results
 live in the block's own group, so no two tasks ever write into one shard.
+
+Where the store lives (``architecture.md``, "The store is a URL"): a local path
+(``LocalStore``; every write flushed with ``fsync`` before the marker that makes
+it count), or an fsspec URL that every worker can reach (``s3://bucket/prefix``,
+``memory://name`` for tests; ``file://`` is a local path) through zarr's
+``FsspecStore``. An object store's put is durable when it returns, so the
+``fsync`` steps have no remote counterpart; the order stays (a block's data,
+then its ``done`` state; the ingest's arrays, then its ``complete`` flag). S3
+credentials and the endpoint come from the environment of each process
+(``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_ENDPOINT_URL``); a URL
+never carries them, so the URL a task gets, a report or a log holds none.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import shutil
-from collections.abc import Container, Iterable, Iterator, Mapping, Sequence
+import uuid
+from collections.abc import Container, Coroutine, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, NamedTuple, cast
+from typing import Any, NamedTuple, TypeVar, cast
+from urllib.parse import urlsplit
 
 import numpy as np
 import zarr
@@ -50,7 +64,7 @@ from pipeline.engine.tiling import Grid
 from pipeline.errors import StoreError
 from pipeline.io.atomic import fsync_dir, fsync_file
 
-__all__ = ["FORMAT", "PointBlock", "TileStore"]
+__all__ = ["FORMAT", "PointBlock", "StoreURL", "TileStore", "parse_store", "probe_store"]
 
 FORMAT = "urbanmodel.tiles/1"
 POINT_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
@@ -138,6 +152,284 @@ def _write_error(path: Path, what: str, exc: OSError) -> StoreError:
     )
 
 
+# ------------------------------------------------------------ the store's location
+_T = TypeVar("_T")
+S3_SCHEMES = ("s3", "s3a")
+PROBE_PREFIX = ".urbanmodel-probe-"  # the object probe_store writes and deletes
+
+
+def _run(coro: Coroutine[Any, Any, _T]) -> _T:
+    """Run a coroutine of the store's async file system on zarr's event loop (the loop
+    its ``FsspecStore`` uses: an async fsspec instance is bound to one loop)."""
+    return cast(_T, zarr_sync(coro))
+
+
+def _redact(url: str) -> str:
+    """``url`` with any ``user:password@`` replaced by ``***@``: safe to print."""
+    parts = urlsplit(url)
+    if parts.username is None and parts.password is None:
+        return url
+    host = parts.hostname or ""
+    if parts.port is not None:
+        host += f":{parts.port}"
+    return parts._replace(netloc=f"***@{host}").geturl()
+
+
+def s3_endpoint() -> str | None:
+    """The S3 endpoint from the environment (``AWS_ENDPOINT_URL_S3``, else
+    ``AWS_ENDPOINT_URL``: an S3-compatible service such as MinIO or moto); None for
+    AWS itself."""
+    return os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or None
+
+
+def storage_options(scheme: str) -> dict[str, Any]:
+    """The fsspec options of a store URL's file system.
+
+    For S3: the endpoint from :func:`s3_endpoint`; the credentials are left to
+    botocore's chain (``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, a profile,
+    an instance role), so they are never in the options, which zarr serialises;
+    no listings cache (other processes write the blocks, a cached listing would
+    hide them); a connect timeout and a bounded retry, so an unreachable endpoint
+    is an error within seconds.
+    """
+    if scheme not in S3_SCHEMES:
+        return {}
+    opts: dict[str, Any] = {
+        "use_listings_cache": False,
+        "config_kwargs": {
+            "connect_timeout": 10,
+            "retries": {"max_attempts": 3, "mode": "standard"},
+        },
+    }
+    if (ep := s3_endpoint()) is not None:
+        opts["endpoint_url"] = ep
+    return opts
+
+
+class StoreURL:
+    """The address of a store behind an fsspec URL: what :attr:`TileStore.path` is
+    for a remote store.
+
+    ``str()`` is the URL (without credentials: a URL never holds them), which is
+    what a task gets to open the store; ``/``, :attr:`name`, :meth:`exists`,
+    :meth:`is_file`, :meth:`is_dir` and :meth:`resolve` work as on the
+    :class:`~pathlib.Path` of a local store, for the callers that test a
+    store's member by its path.
+    """
+
+    def __init__(self, url: str, fs: Any, root: str) -> None:
+        self.url = url
+        self.fs = fs  # an async fsspec file system (zarr's FsspecStore's)
+        self.root = root  # the path inside fs, without the scheme
+
+    def __str__(self) -> str:
+        return self.url
+
+    def __repr__(self) -> str:
+        return f"StoreURL({self.url!r})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, StoreURL) and other.url == self.url
+
+    def __hash__(self) -> int:
+        return hash(self.url)
+
+    def __truediv__(self, key: str) -> StoreURL:
+        key = str(key).strip("/")
+        return StoreURL(f"{self.url}/{key}", self.fs, f"{self.root}/{key}")
+
+    @property
+    def name(self) -> str:
+        return self.root.rstrip("/").rsplit("/", 1)[-1]
+
+    def resolve(self) -> StoreURL:
+        return self
+
+    def exists(self) -> bool:
+        """Whether an object or a prefix (a "folder") of this name exists."""
+        return bool(_run(self.fs._exists(self.root)))
+
+    def is_file(self) -> bool:
+        return bool(_run(self.fs._isfile(self.root)))
+
+    def is_dir(self) -> bool:
+        return bool(_run(self.fs._isdir(self.root)))
+
+
+def parse_store(location: str | os.PathLike[str] | StoreURL) -> Path | StoreURL:
+    """Where a store lives: a local :class:`~pathlib.Path` or a :class:`StoreURL`.
+
+    Parameters
+    ----------
+    location : str, path or StoreURL
+        A local path, a ``file://`` URL (a local path too), or an fsspec URL:
+        ``s3://bucket/prefix`` (S3 or an S3-compatible service, with s3fs),
+        ``memory://name`` (one process's memory, for tests), or another
+        protocol fsspec knows.
+
+    Raises
+    ------
+    StoreError
+        The URL holds credentials, a query or a fragment, its protocol is
+        unknown, or its file system's package is not installed.
+    """
+    if isinstance(location, StoreURL):
+        return location
+    if not isinstance(location, str) or "://" not in location:
+        return Path(location)
+    parts = urlsplit(location)
+    scheme = parts.scheme.lower()
+    shown = _redact(location)
+    if parts.username is not None or parts.password is not None:
+        raise StoreError(
+            f"--store {shown}: the URL holds credentials; give them in the environment "
+            "instead (AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY for S3), never in the URL"
+        )
+    if parts.query or parts.fragment:
+        raise StoreError(
+            f"--store {shown}: a store URL has no query or fragment (?... #...); give "
+            "scheme://bucket/prefix, and the endpoint in AWS_ENDPOINT_URL"
+        )
+    if scheme == "file":
+        if parts.netloc not in ("", "localhost"):
+            raise StoreError(
+                f"--store {shown}: a file:// URL names a local path (file:///path); for "
+                "another machine's disk use a URL every worker can reach (s3://...)"
+            )
+        return Path(parts.path)
+    import fsspec
+
+    try:
+        fsspec.get_filesystem_class(scheme)
+    except ImportError as exc:
+        need = "s3fs (pip install 'urbanmodel[s3]')" if scheme in S3_SCHEMES else str(exc)
+        raise StoreError(f"--store {shown}: the {scheme}:// protocol needs {need}") from exc
+    except ValueError as exc:
+        raise StoreError(
+            f"--store {shown}: unknown protocol {scheme!r}; give a local path, file://, "
+            "s3://bucket/prefix or memory://name"
+        ) from exc
+    if scheme in S3_SCHEMES and not parts.netloc:
+        raise StoreError(f"--store {shown}: no bucket; give s3://bucket/prefix")
+    url = f"{scheme}://{parts.netloc}{parts.path}".rstrip("/")
+    fss = zarr.storage.FsspecStore.from_url(url, storage_options=storage_options(scheme))
+    return StoreURL(url, fss.fs, fss.path.rstrip("/"))
+
+
+def _names_at(loc: StoreURL) -> list[str]:
+    """The names directly under a remote location ([] when there is nothing)."""
+    try:
+        found = _run(loc.fs._ls(loc.root, detail=False))
+    except FileNotFoundError:
+        return []
+    return [str(f).rstrip("/").rsplit("/", 1)[-1] for f in found]
+
+
+def _remote_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions a remote store's file system raises for a failed request: OSError
+    (s3fs maps S3's error codes to its subclasses), botocore's (no credentials, an
+    unreachable endpoint) and aiohttp's."""
+    errs: list[type[BaseException]] = [OSError]
+    try:
+        import botocore.exceptions
+
+        errs.append(botocore.exceptions.BotoCoreError)
+        errs.append(botocore.exceptions.ClientError)
+    except ImportError:
+        pass
+    try:
+        import aiohttp
+
+        errs.append(aiohttp.ClientError)
+    except ImportError:
+        pass
+    return tuple(errs)
+
+
+def remote_error(url: StoreURL | str, what: str, exc: BaseException) -> StoreError:
+    """A :class:`StoreError` for a failed request to a remote store: what failed, why
+    (no credentials, unreachable, access denied, no such bucket) and what to do."""
+    name = type(exc).__name__
+    why = str(exc) or name
+    scheme = str(url).split("://", 1)[0]
+    if scheme in S3_SCHEMES:
+        ep = s3_endpoint()
+        where = f"the endpoint {_redact(ep)} (AWS_ENDPOINT_URL)" if ep else "AWS's endpoint"
+        if name in ("NoCredentialsError", "PartialCredentialsError"):
+            return StoreError(
+                f"--store {url}: cannot {what}: no S3 credentials ({why}); set "
+                "AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY in the environment of the job "
+                "and of every worker"
+            )
+        if name in ("EndpointConnectionError", "ConnectTimeoutError", "ConnectionClosedError"):
+            return StoreError(
+                f"--store {url}: cannot {what}: {where} cannot be reached ({why}); check "
+                "AWS_ENDPOINT_URL and that the service is up"
+            )
+        if isinstance(exc, PermissionError):
+            return StoreError(
+                f"--store {url}: cannot {what}: access denied ({why}); the store must be "
+                "writable: give credentials allowed to list, get, put and delete objects "
+                "under it, or choose another --store"
+            )
+        if isinstance(exc, FileNotFoundError):
+            bucket = urlsplit(str(url)).netloc
+            return StoreError(
+                f"--store {url}: cannot {what}: no bucket {bucket!r} at {where} ({why}); "
+                "create the bucket first (a job does not create buckets)"
+            )
+    return StoreError(f"--store {url}: cannot {what} ({name}: {why})")
+
+
+def probe_store(location: str | os.PathLike[str] | StoreURL) -> Path | StoreURL:
+    """Check a store URL before any work: its file system is reachable, the
+    credentials are there and may write (one small object written, read back and
+    deleted). A local path is returned as it is (the job's checks of local folders
+    apply to it).
+
+    Returns
+    -------
+    Path or StoreURL
+        The location, parsed (:func:`parse_store`).
+
+    Raises
+    ------
+    StoreError
+        One line naming the URL and the cause: no credentials, the endpoint
+        cannot be reached, access denied (a read-only store), no such bucket.
+        Nothing is left behind: the probe object is deleted, or was never
+        written.
+    """
+    loc = parse_store(location)
+    if isinstance(loc, Path):
+        return loc
+    key = f"{loc.root}/{PROBE_PREFIX}{uuid.uuid4().hex}"
+    data = b"urbanmodel store probe\n"
+    errors = _remote_errors()
+    written = False
+    try:
+        _run(loc.fs._pipe_file(key, data))
+        written = True
+        back = _run(loc.fs._cat_file(key))
+        _run(loc.fs._rm_file(key))
+        written = False
+    except errors as exc:
+        step = "read back a probe object" if written else "write a probe object"
+        err = remote_error(loc, step, exc)
+        if written:
+            try:
+                _run(loc.fs._rm_file(key))
+            except errors:
+                pass
+        raise err from exc
+    if back != data:
+        raise StoreError(
+            f"--store {loc}: an object written there read back as {len(back)} other bytes; "
+            "the store is not usable"
+        )
+    return loc
+
+
 class PointBlock(NamedTuple):
     """One non-empty block's per-point data, as yielded by
     :meth:`TileStore.iter_point_blocks`.
@@ -162,18 +454,118 @@ class PointBlock(NamedTuple):
 
 
 class TileStore:
-    """Typed access to ``tiles.zarr``: create, read ranges, per-block results."""
+    """Typed access to ``tiles.zarr``: create, read ranges, per-block results.
 
-    def __init__(self, path: str | os.PathLike[str], group: zarr.Group) -> None:
-        self.path = Path(path)
+    ``path`` is the store's location: a :class:`~pathlib.Path` for a local store,
+    a :class:`StoreURL` for a remote one; ``str(path)`` is what a task gets to
+    open it (:attr:`url`).
+    """
+
+    def __init__(self, path: str | os.PathLike[str] | StoreURL, group: zarr.Group) -> None:
+        loc = parse_store(path)
+        self.path: Path | StoreURL = loc
+        self._remote: StoreURL | None = loc if isinstance(loc, StoreURL) else None
         self.group = group
         self._arrays: dict[str, zarr.Array] = {}
+
+    @property
+    def url(self) -> str:
+        """The store's address as a string: a local path or an fsspec URL (no
+        credentials); :meth:`open` takes it on any worker."""
+        return str(self.path)
+
+    @property
+    def remote(self) -> bool:
+        """Whether the store is behind an fsspec URL (no ``fsync``, no local files)."""
+        return self._remote is not None
+
+    # ------------------------------------------------------ location helpers
+    # Each has a local form (the ``Path`` calls the store has always made) and a
+    # remote one (the same request to the URL's file system).
+    def _zarr(self, sub: str = "") -> Any:
+        """What ``zarr.open_group`` / ``open_array`` take for the member ``sub``."""
+        if isinstance(self.path, Path):
+            return str(self.path / sub) if sub else str(self.path)
+        r = self.path
+        return zarr.storage.FsspecStore(r.fs, path=f"{r.root}/{sub}" if sub else r.root)
+
+    def _is_file(self, key: str) -> bool:
+        return (self.path / key).is_file()
+
+    def _read_text(self, key: str) -> str:
+        if isinstance(self.path, Path):
+            return (self.path / key).read_text()
+        return bytes(_run(self.path.fs._cat_file(f"{self.path.root}/{key}"))).decode()
+
+    def _list_dir(self, sub: str) -> list[str]:
+        """The names directly under ``sub`` ([] when there is nothing)."""
+        if isinstance(self.path, Path):
+            d = self.path / sub
+            return [c.name for c in d.iterdir()] if d.is_dir() else []
+        return _names_at(self.path / sub)
+
+    def _remove(self, sub: str) -> None:
+        """Delete the member ``sub`` and everything under it (nothing when absent)."""
+        if isinstance(self.path, Path):
+            root = self.path / sub
+            if root.exists():
+                shutil.rmtree(root)
+            return
+        r = self.path
+        try:
+            _run(r.fs._rm(f"{r.root}/{sub}", recursive=True))
+        except FileNotFoundError:
+            pass
+
+    @staticmethod
+    def exists(location: str | os.PathLike[str] | StoreURL) -> bool:
+        """Whether ``location`` holds a zarr group (its root ``zarr.json``)."""
+        loc = parse_store(location)
+        return (loc / "zarr.json").is_file()
+
+    @staticmethod
+    def inspect(location: str | os.PathLike[str] | StoreURL) -> tuple[str, dict[str, Any]]:
+        """What is at ``location`` before a job writes there.
+
+        Returns
+        -------
+        kind : str
+            ``"empty"`` (nothing there, or an empty folder), ``"store"`` (a
+            store of this format, complete or not) or ``"other"`` (anything else:
+            a job must not remove it).
+        attrs : dict
+            The store's attributes (``owner``, ``fingerprint``, ...) for a
+            ``"store"``; otherwise ``{"entries": n}``, what is there.
+        """
+        loc = parse_store(location)
+        if isinstance(loc, Path):
+            if not loc.exists():
+                return "empty", {"entries": 0}
+            names = [c.name for c in loc.iterdir()] if loc.is_dir() else [loc.name]
+        else:
+            names = _names_at(loc)
+        names = [n for n in names if not n.startswith(PROBE_PREFIX)]
+        if not names:
+            return "empty", {"entries": 0}
+        if "zarr.json" in names:
+            try:
+                meta = json.loads(
+                    bytes((loc / "zarr.json").read_bytes())
+                    if isinstance(loc, Path)
+                    else _run(loc.fs._cat_file(f"{loc.root}/zarr.json"))
+                )
+            except (OSError, ValueError):
+                meta = {}
+            attrs = meta.get("attributes", {}) if isinstance(meta, dict) else {}
+            if isinstance(attrs, dict) and attrs.get("format") == FORMAT:
+                return "store", attrs
+        return "other", {"entries": len(names)}
 
     # ------------------------------------------------------------- lifecycle
     @classmethod
     def create(
         cls,
-        path: str | os.PathLike[str],
+        path: str | os.PathLike[str] | StoreURL,
         *,
         grid: Grid,
         n_points: int,
@@ -181,8 +573,11 @@ class TileStore:
         shard_points: int,
         attrs: dict[str, Any],
     ) -> TileStore:
-        """A new, empty store (an existing one at ``path`` is removed)."""
-        p = Path(path)
+        """A new, empty store (an existing one at ``path`` is removed).
+
+        ``path`` is a local path or a store URL (:func:`parse_store`).
+        """
+        loc = parse_store(path)
         fields = list(fields)
         inner = min(INNER_CHUNK, shard_points)
         shard = max(inner, (shard_points // inner) * inner)
@@ -195,6 +590,10 @@ class TileStore:
             "ingest": {"complete": False},
         }
         base.update(attrs)
+        if isinstance(loc, StoreURL):
+            return cls._create_remote(loc, base, grid=grid, n_points=n_points, fields=fields,
+                                      inner=inner, shard=shard)  # fmt: skip
+        p = loc
         try:
             if p.exists():
                 shutil.rmtree(p)
@@ -225,12 +624,70 @@ class TileStore:
         return cls(p, g)
 
     @classmethod
-    def open(cls, path: str | os.PathLike[str], *, mode: str = "r") -> TileStore:
-        p = Path(path)
-        if not (p / "zarr.json").is_file():
+    def _create_remote(
+        cls,
+        loc: StoreURL,
+        base: dict[str, Any],
+        *,
+        grid: Grid,
+        n_points: int,
+        fields: list[str],
+        inner: int,
+        shard: int,
+    ) -> TileStore:
+        """:meth:`create` at a URL. The root ``zarr.json`` (its attributes: the
+        format, the owner, ``complete`` false) is written first, then what an
+        earlier store left is deleted and the arrays are made: a job killed at any
+        point leaves a prefix that is recognisably an incomplete store of its own,
+        rebuilt on the next run (never "another job's data")."""
+        try:
+            g = zarr.open_group(
+                store=zarr.storage.FsspecStore(loc.fs, path=loc.root), mode="a", zarr_format=3
+            )
+            g.attrs.put(cast(dict[str, Any], base))
+            for name in [n for n in _names_at(loc) if n != "zarr.json"]:
+                try:
+                    _run(loc.fs._rm(f"{loc.root}/{name}", recursive=True))
+                except FileNotFoundError:
+                    pass
+            for name in fields:
+                dtype, tail = POINT_FIELDS[name]
+                g.create_array(
+                    f"points/{name}", shape=(max(n_points, 0), *tail), dtype=dtype,
+                    chunks=(inner, *tail), shards=(shard, *tail), compressors=_compressor(),
+                    fill_value=-1 if name == "label" else 0, overwrite=True,
+                )  # fmt: skip
+            g.create_array(
+                "offsets", shape=(grid.n_divisions + 1,), dtype="int64",
+                chunks=(min(grid.n_divisions + 1, 1 << 20),), compressors=_compressor(),
+                overwrite=True,
+            )  # fmt: skip
+            g.create_group("blocks", overwrite=True)
+        except _remote_errors() as exc:
+            raise remote_error(loc, "write a new tiles.zarr store", exc) from exc
+        return cls(loc, g)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str] | StoreURL, *, mode: str = "r") -> TileStore:
+        """Open an existing store (a local path or a store URL) in ``mode`` (``r``,
+        ``r+``, ``a``)."""
+        p = parse_store(path)
+        try:
+            found = (p / "zarr.json").is_file()
+        except _remote_errors() as exc:
+            if isinstance(p, Path):
+                raise
+            raise remote_error(p, "read the store", exc) from exc
+        if not found:
             raise StoreError(f"{p}: not a tiles.zarr store (no zarr.json)")
         try:
-            g = zarr.open_group(str(p), mode=mode)  # type: ignore[arg-type]
+            if isinstance(p, StoreURL):
+                g = zarr.open_group(
+                    store=zarr.storage.FsspecStore(p.fs, path=p.root, read_only=mode == "r"),
+                    mode=mode,  # type: ignore[arg-type]
+                )
+            else:
+                g = zarr.open_group(str(p), mode=mode)  # type: ignore[arg-type]
         except Exception as exc:
             raise StoreError(f"{p}: cannot open the zarr store ({exc})") from exc
         fmt = g.attrs.get("format")
@@ -278,6 +735,13 @@ class TileStore:
         the store's directory and its parent: a power cut leaves either an
         incomplete store (ingested again) or a complete one with all its points.
         """
+        if self._remote is not None:  # each put is durable: the flag is simply written last
+            try:
+                self.group.attrs["ingest"] = {"complete": True, **stats}
+            except _remote_errors() as exc:
+                raise remote_error(self._remote, "write the ingest's complete flag", exc) from exc
+            return
+        assert isinstance(self.path, Path)
         root = self.path / "zarr.json"
         try:
             fsync_tree(self.path, skip={root})
@@ -297,11 +761,24 @@ class TileStore:
         return np.asarray(self._arr("offsets")[start:stop], dtype=np.int64)
 
     def write_offsets(self, offsets: np.ndarray) -> None:
-        self._arr("offsets")[:] = offsets
+        with self._remote_guard("write the offsets"):
+            self._arr("offsets")[:] = offsets
+
+    @contextlib.contextmanager
+    def _remote_guard(self, what: str) -> Iterator[None]:
+        """On a remote store, a failed request becomes a :class:`StoreError` naming
+        the URL and the cause (:func:`remote_error`); a local store's errors pass."""
+        if self._remote is None:
+            yield
+            return
+        try:
+            yield
+        except _remote_errors() as exc:
+            raise remote_error(self._remote, what, exc) from exc
 
     def has_point_field(self, name: str) -> bool:
         """Whether ``points/<name>`` exists (``moving`` is added after the ingest)."""
-        return (self.path / "points" / name / "zarr.json").is_file()
+        return self._is_file(f"points/{name}/zarr.json")
 
     def create_point_field(self, name: str) -> None:
         """A new point array ``points/<name>`` of ``POINT_FIELDS[name]``, zero-filled,
@@ -311,27 +788,39 @@ class TileStore:
         inner = min(INNER_CHUNK, shard)
         self._arrays.pop(f"points/{name}", None)
         try:
-            g = zarr.open_group(str(self.path), mode="r+")
+            g = zarr.open_group(self._zarr(), mode="r+")
             g.create_array(
                 f"points/{name}", shape=(self.n_points, *tail), dtype=dtype,
                 chunks=(inner, *tail), shards=(shard, *tail), compressors=_compressor(),
                 fill_value=0, overwrite=True,
             )  # fmt: skip
-        except OSError as exc:
+        except _remote_errors() as exc:
+            if self._remote is not None:
+                raise remote_error(self._remote, f"write points/{name}", exc) from exc
+            assert isinstance(self.path, Path) and isinstance(exc, OSError)
             raise _write_error(self.path, f"points/{name}", exc) from exc
 
     def remove_point_field(self, name: str) -> None:
         """Delete ``points/<name>`` (nothing when it is absent)."""
         self._arrays.pop(f"points/{name}", None)
-        root = self.path / "points" / name
-        if root.exists():
-            shutil.rmtree(root)
+        self._remove(f"points/{name}")
 
     def rename_point_field(self, old: str, new: str) -> None:
         """Rename ``points/<old>`` to ``points/<new>`` (one of that name is replaced);
-        a directory rename, atomic on a local store."""
+        a directory rename, atomic on a local store.
+
+        An object store has no rename: the objects are copied (server side), the
+        metadata ``zarr.json`` last, so ``points/<new>`` exists only once complete
+        (:meth:`has_point_field`); then ``points/<old>`` is deleted, its
+        ``zarr.json`` first. A job killed in between leaves both or only the new
+        one, never a partial array under either name.
+        """
         self._arrays.pop(f"points/{old}", None)
         self._arrays.pop(f"points/{new}", None)
+        if self._remote is not None:
+            self._rename_remote(f"points/{old}", f"points/{new}")
+            return
+        assert isinstance(self.path, Path)
         src, dst = self.path / "points" / old, self.path / "points" / new
         try:
             if dst.exists():
@@ -340,9 +829,26 @@ class TileStore:
         except OSError as exc:
             raise _write_error(self.path, f"points/{new}", exc) from exc
 
+    def _rename_remote(self, old: str, new: str) -> None:
+        r = self._remote
+        assert r is not None
+        src, dst = f"{r.root}/{old}", f"{r.root}/{new}"
+        try:
+            self._remove(new)
+            keys = [str(k) for k in _run(r.fs._find(src))]
+            meta = f"{src}/zarr.json"
+            for k in sorted(keys, key=lambda k: k == meta):  # the metadata last
+                _run(r.fs._cp_file(k, dst + k[len(src) :]))
+            if meta in keys:
+                _run(r.fs._rm_file(meta))
+            self._remove(old)
+        except _remote_errors() as exc:
+            raise remote_error(r, f"rename {old} to {new}", exc) from exc
+
     def set_attrs(self, attrs: Mapping[str, Any]) -> None:
         """Add ``attrs`` to the store's attributes."""
-        self.group.attrs.update(dict(attrs))
+        with self._remote_guard("write the store's attributes"):
+            self.group.attrs.update(dict(attrs))
 
     def points_array(self, name: str) -> zarr.Array:
         return self._arr(f"points/{name}")
@@ -383,7 +889,8 @@ class TileStore:
                 ]
             )
 
-        zarr_sync(gather())
+        with self._remote_guard(f"write points/{name}"):
+            zarr_sync(gather())
 
     def write_ranges(self, start: int, data: dict[str, np.ndarray]) -> None:
         """Write several fields' rows ``start:start+n`` at once, encoded concurrently."""
@@ -394,20 +901,24 @@ class TileStore:
                 *[a.setitem((slice(start, start + v.shape[0]),), v) for a, v in items]
             )
 
-        zarr_sync(gather())
+        with self._remote_guard(f"write the points' rows from {start}"):
+            zarr_sync(gather())
 
     # ------------------------------------------------------------- per block
     def block_state(self, block: int) -> dict[str, Any] | None:
         """The block's state dict, or None when it never ran."""
-        p = self.path / block_key(block) / "zarr.json"
-        if not p.is_file():
+        key = f"{block_key(block)}/zarr.json"
+        if not self._is_file(key):
             return None
-        meta = json.loads(p.read_text())
+        meta = json.loads(self._read_text(key))
         attrs = meta.get("attributes", {})
         return attrs if "state" in attrs else None
 
     def block_states(self) -> dict[int, dict[str, Any]]:
         out: dict[int, dict[str, Any]] = {}
+        if self._remote is not None:
+            return self._block_states_remote()
+        assert isinstance(self.path, Path)
         root = self.path / "blocks"
         if not root.is_dir():
             return out
@@ -416,6 +927,32 @@ class TileStore:
                 st = self.block_state(int(d.name))
                 if st is not None:
                     out[int(d.name)] = st
+        return out
+
+    def _block_states_remote(self) -> dict[int, dict[str, Any]]:
+        """:meth:`block_states` with one listing and the states' reads at once."""
+        r = self._remote
+        assert r is not None
+        ids = sorted(int(n) for n in self._list_dir("blocks") if n.isdigit())
+        if not ids:
+            return {}
+
+        async def get(b: int) -> bytes | None:
+            try:
+                return bytes(await r.fs._cat_file(f"{r.root}/{block_key(b)}/zarr.json"))
+            except FileNotFoundError:
+                return None
+
+        async def gather() -> list[bytes | None]:
+            return list(await asyncio.gather(*[get(b) for b in ids]))
+
+        out: dict[int, dict[str, Any]] = {}
+        for b, raw in zip(ids, _run(gather()), strict=True):
+            if raw is None:
+                continue
+            attrs = json.loads(raw).get("attributes", {})
+            if "state" in attrs:
+                out[b] = attrs
         return out
 
     def write_block(
@@ -438,6 +975,10 @@ class TileStore:
             When a file cannot be written (a full or read-only disk), naming it.
         """
         key = block_key(block)
+        if self._remote is not None:
+            self._write_block_remote(block, arrays, state)
+            return
+        assert isinstance(self.path, Path)
         bdir = self.path / key
         try:
             g = zarr.open_group(str(bdir), mode="w", zarr_format=3)
@@ -460,6 +1001,34 @@ class TileStore:
             shutil.rmtree(bdir, ignore_errors=True)  # no half-written block: free its space
             raise _write_error(bdir, f"block {block}'s results", exc) from exc
 
+    def _write_block_remote(
+        self, block: int, arrays: dict[str, np.ndarray], state: dict[str, Any]
+    ) -> None:
+        """:meth:`write_block` on a remote store: the group, its arrays, then its
+        ``zarr.json`` with the state (a put is durable when it returns)."""
+        key = block_key(block)
+        r = self._remote
+        assert r is not None
+        try:
+            g = zarr.open_group(self._zarr(key), mode="w", zarr_format=3)
+            for name, a in arrays.items():
+                a = np.ascontiguousarray(a)
+                chunk = (max(1, min(a.shape[0], 1 << 18)), *a.shape[1:]) if a.ndim else ()
+                g.create_array(
+                    name,
+                    shape=a.shape,
+                    dtype=a.dtype,
+                    chunks=chunk if a.shape[0] else (1, *a.shape[1:]),
+                    compressors=_compressor(),
+                )[...] = a
+            g.attrs.update(state)
+        except _remote_errors() as exc:
+            try:  # no half-written block
+                self._remove(key)
+            except _remote_errors():
+                pass
+            raise remote_error(r / key, f"write block {block}'s results", exc) from exc
+
     def mark_block_failed(self, block: int, error: str) -> None:
         """Record that a block failed (its ``state`` and ``error``), flushed to the disk.
 
@@ -470,6 +1039,22 @@ class TileStore:
             group); the caller keeps the failure in memory, and the block, having
             no state, runs again next time.
         """
+        if self._remote is not None:
+            key = block_key(block)
+            try:
+                g = zarr.open_group(self._zarr(key), mode="a", zarr_format=3)
+                g.attrs.update({"state": "failed", "error": error})
+            except _remote_errors() as exc:
+                raise remote_error(
+                    self._remote / key, f"record block {block}'s failed state", exc
+                ) from exc
+            except (ValueError, zarr.errors.BaseZarrError) as exc:  # a damaged group
+                raise StoreError(
+                    f"{self._remote / key}: cannot record block {block}'s failed state ({exc}); "
+                    "the block runs again on the next run"
+                ) from exc
+            return
+        assert isinstance(self.path, Path)
         bdir = self.path / block_key(block)
         try:
             g = zarr.open_group(str(bdir), mode="a", zarr_format=3)
@@ -545,7 +1130,7 @@ class TileStore:
 
     def _has_block_array(self, block: int, name: str) -> bool:
         # the array's metadata file: a stat, not a zarr group open (10 ms a block)
-        return (self.path / block_key(block) / name / "zarr.json").is_file()
+        return self._is_file(f"{block_key(block)}/{name}/zarr.json")
 
     def iter_point_blocks(
         self, results: Sequence[str] = (), fields: Sequence[str] = ()
@@ -605,9 +1190,7 @@ class TileStore:
         return sorted(g.array_keys())  # type: ignore[union-attr]
 
     def clear_blocks(self) -> None:
-        root = self.path / "blocks"
-        if root.exists():
-            shutil.rmtree(root)
+        self._remove("blocks")
         self.group.create_group("blocks", overwrite=True)
 
     # ------------------------------------------------------- job-wide arrays
@@ -616,13 +1199,13 @@ class TileStore:
     # codecs, each replaced whole.
     def has_group(self, name: str) -> bool:
         """Whether the store holds the group ``name`` (e.g. ``supervoxels``)."""
-        return (self.path / name / "zarr.json").is_file()
+        return self._is_file(f"{name}/zarr.json")
 
     def group_arrays(self, name: str) -> list[str] | None:
         """The array names of the group ``name``, or None when there is no such group."""
         if not self.has_group(name):
             return None
-        g = zarr.open_group(str(self.path / name), mode="r")
+        g = zarr.open_group(self._zarr(name), mode="r")
         return list(g.array_keys())
 
     def read_group(
@@ -638,22 +1221,22 @@ class TileStore:
         """
         if not self.has_group(name):
             return None
-        g = zarr.open_group(str(self.path / name), mode="r")
+        g = zarr.open_group(self._zarr(name), mode="r")
         keys = list(g.array_keys()) if names is None else list(names)
         return {k: np.asarray(g[k][...]) for k in keys}  # type: ignore[index]
 
     def read_array(self, key: str) -> tuple[np.ndarray, dict[str, Any]] | None:
         """The array ``key`` (e.g. ``rasters/dtm``) and its attributes, or None when
         the store has none."""
-        if not (self.path / key / "zarr.json").is_file():
+        if not self._is_file(f"{key}/zarr.json"):
             return None
-        a: Any = zarr.open_array(str(self.path / key), mode="r")
+        a: Any = zarr.open_array(self._zarr(key), mode="r")
         attrs: dict[str, Any] = dict(a.attrs)
         return np.asarray(a[...]), attrs
 
     def read_array_window(self, key: str, window: tuple[slice, ...]) -> np.ndarray:
         """A window ``array[window]`` of the array ``key`` (only its chunks decoded)."""
-        a: Any = zarr.open_array(str(self.path / key), mode="r")
+        a: Any = zarr.open_array(self._zarr(key), mode="r")
         return np.asarray(a[window])
 
     def read_windows(self, requests: Sequence[tuple[str, slice]]) -> list[np.ndarray]:
@@ -665,7 +1248,7 @@ class TileStore:
         async def gather() -> list[Any]:
             keys = sorted({k for k, _ in requests})
             opened = await asyncio.gather(
-                *[zarr.api.asynchronous.open_array(store=str(self.path / k), mode="r")
+                *[zarr.api.asynchronous.open_array(store=self._zarr(k), mode="r")
                   for k in keys]
             )  # fmt: skip
             arrays = dict(zip(keys, opened, strict=True))
@@ -675,9 +1258,9 @@ class TileStore:
 
     def array_shape(self, key: str) -> tuple[int, ...] | None:
         """The shape of the array ``key`` (its metadata only), or None when there is none."""
-        if not (self.path / key / "zarr.json").is_file():
+        if not self._is_file(f"{key}/zarr.json"):
             return None
-        a: Any = zarr.open_array(str(self.path / key), mode="r")
+        a: Any = zarr.open_array(self._zarr(key), mode="r")
         return tuple(int(n) for n in a.shape)
 
     def create_array(
@@ -692,7 +1275,7 @@ class TileStore:
         """A new array ``key`` (one of that key is replaced), to be filled by the
         caller in parts (``arr[lo:hi] = rows``); its parent groups are created.
         ``compressors``: zarr's (``"auto"``: its default; None: raw chunks)."""
-        g = zarr.open_group(str(self.path), mode="r+")
+        g = zarr.open_group(self._zarr(), mode="r+", zarr_format=3)
         return g.create_array(
             key, shape=shape, dtype=dtype, chunks=chunks, overwrite=True, compressors=compressors
         )
@@ -723,10 +1306,8 @@ class TileStore:
 
     def update_group_attrs(self, name: str, attrs: Mapping[str, Any]) -> None:
         """Add ``attrs`` to the attributes of the group ``name``."""
-        zarr.open_group(str(self.path / name), mode="r+").attrs.update(dict(attrs))
+        zarr.open_group(self._zarr(name), mode="r+").attrs.update(dict(attrs))
 
     def remove_group(self, name: str) -> None:
         """Delete the group ``name`` and everything in it (nothing when it is absent)."""
-        root = self.path / name
-        if root.exists():
-            shutil.rmtree(root)
+        self._remove(name)
