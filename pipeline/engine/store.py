@@ -685,6 +685,7 @@ class TileStore:
                 g = zarr.open_group(
                     store=zarr.storage.FsspecStore(p.fs, path=p.root, read_only=mode == "r"),
                     mode=mode,  # type: ignore[arg-type]
+                    zarr_format=3,  # no probes for zarr v2's metadata objects
                 )
             else:
                 g = zarr.open_group(str(p), mode=mode)  # type: ignore[arg-type]
@@ -788,7 +789,7 @@ class TileStore:
         inner = min(INNER_CHUNK, shard)
         self._arrays.pop(f"points/{name}", None)
         try:
-            g = zarr.open_group(self._zarr(), mode="r+")
+            g = zarr.open_group(self._zarr(), mode="r+", zarr_format=3)
             g.create_array(
                 f"points/{name}", shape=(self.n_points, *tail), dtype=dtype,
                 chunks=(inner, *tail), shards=(shard, *tail), compressors=_compressor(),
@@ -1186,6 +1187,9 @@ class TileStore:
         return tuple(a.shape), a.dtype
 
     def block_arrays(self, block: int) -> list[str]:
+        if self._remote is not None:  # one listing (a block's group holds arrays only), not
+            # a metadata read of each member (42 requests a block)
+            return sorted(n for n in self._list_dir(block_key(block)) if n != "zarr.json")
         g = self.group[block_key(block)]
         return sorted(g.array_keys())  # type: ignore[union-attr]
 
@@ -1205,7 +1209,7 @@ class TileStore:
         """The array names of the group ``name``, or None when there is no such group."""
         if not self.has_group(name):
             return None
-        g = zarr.open_group(self._zarr(name), mode="r")
+        g = zarr.open_group(self._zarr(name), mode="r", zarr_format=3)
         return list(g.array_keys())
 
     def read_group(
@@ -1221,7 +1225,7 @@ class TileStore:
         """
         if not self.has_group(name):
             return None
-        g = zarr.open_group(self._zarr(name), mode="r")
+        g = zarr.open_group(self._zarr(name), mode="r", zarr_format=3)
         keys = list(g.array_keys()) if names is None else list(names)
         return {k: np.asarray(g[k][...]) for k in keys}  # type: ignore[index]
 
@@ -1230,13 +1234,13 @@ class TileStore:
         the store has none."""
         if not self._is_file(f"{key}/zarr.json"):
             return None
-        a: Any = zarr.open_array(self._zarr(key), mode="r")
+        a: Any = zarr.open_array(self._zarr(key), mode="r", zarr_format=3)
         attrs: dict[str, Any] = dict(a.attrs)
         return np.asarray(a[...]), attrs
 
     def read_array_window(self, key: str, window: tuple[slice, ...]) -> np.ndarray:
         """A window ``array[window]`` of the array ``key`` (only its chunks decoded)."""
-        a: Any = zarr.open_array(self._zarr(key), mode="r")
+        a: Any = zarr.open_array(self._zarr(key), mode="r", zarr_format=3)
         return np.asarray(a[window])
 
     def read_windows(self, requests: Sequence[tuple[str, slice]]) -> list[np.ndarray]:
@@ -1260,7 +1264,7 @@ class TileStore:
         """The shape of the array ``key`` (its metadata only), or None when there is none."""
         if not self._is_file(f"{key}/zarr.json"):
             return None
-        a: Any = zarr.open_array(self._zarr(key), mode="r")
+        a: Any = zarr.open_array(self._zarr(key), mode="r", zarr_format=3)
         return tuple(int(n) for n in a.shape)
 
     def create_array(
@@ -1306,7 +1310,7 @@ class TileStore:
 
     def update_group_attrs(self, name: str, attrs: Mapping[str, Any]) -> None:
         """Add ``attrs`` to the attributes of the group ``name``."""
-        zarr.open_group(self._zarr(name), mode="r+").attrs.update(dict(attrs))
+        zarr.open_group(self._zarr(name), mode="r+", zarr_format=3).attrs.update(dict(attrs))
 
     def remove_group(self, name: str) -> None:
         """Delete the group ``name`` and everything in it (nothing when it is absent)."""
