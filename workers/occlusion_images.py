@@ -50,16 +50,34 @@ passers-by are seldom in the same place twice.
    sub-hole. Minor holes, holes without a cut and Herley's method: unresolved
    when the chosen image's mean d exceeds ``unresolved``. Unresolved pixels are
    filled with the image of the smallest ``L_mp`` as a best guess, and flagged.
-   With more than two images, a pixel unresolved at one stage stays so unless a
-   later image fills it.
+10. **Never-seen parts inside a cut hole** (beyond the thesis's boundary runs).
+   Where two occluders overlap, the lens they share is occluded in both images
+   but meets the hole's contour at two points only, so no run shows it and the
+   cut passes through it. Each image's occluder is grown into the hole from the
+   contour pixels where that image is discontinuous (its d, median-filtered over
+   ``smooth`` pixels, above ``unresolved`` or above another image's), by OpenCV's
+   watershed of that image, against the contour pixels where it is continuous;
+   where every image's occluder covers a part (after a 3 x 3 opening, and
+   spanning at least ``min_run`` pixels), it is a candidate. The thesis's
+   boundary matching decides: the candidate is unresolved only where every
+   image is discontinuous along the candidate's own boundary against the
+   surroundings the cut filled (``L_mp / k``, eq 2-6, at least ``brightness``
+   grey levels); an image that continues its surroundings there saw it. Such a
+   part keeps the cut's fill (each side from its sub-hole's image) and is
+   flagged.
+   With more than two images, a pixel unresolved at one stage stays so while the
+   later stages fill it from the result so far (not where a later image fills it,
+   nor where a later image agrees with the guess: an occluder seen alike twice is
+   static).
 
 Static occluders (parked cars) agree across the images and stay, as in the
-thesis. A region occluded in every image whose occluders meet the hole's
-boundary only at points (a lens between two overlapping passers-by, seen in
-two images) cannot be told from the boundary and is not reported.
+thesis. A lens whose occluders look like the background along part of their
+edge (so that the watershed of one image runs past it) can still be missed:
+on the synthetic scenes of ``benchmarks/bench_occlusion.py`` with two photos,
+92 % of the never-seen regions are reported and nothing that was seen.
 
-The image work (connected components, contours, polygons, the small-hole
-opening) is OpenCV's on arrays; this module reads and writes no files.
+The image work (connected components, contours, polygons, watershed, the
+small-hole opening) is OpenCV's on arrays; this module reads and writes no files.
 """
 
 from __future__ import annotations
@@ -419,14 +437,95 @@ def _contour_labels(dc: np.ndarray, order: np.ndarray, p: OcclusionParams) -> np
 
 
 # ---------------------------------------------------------------- one major hole
+def _occluded(win: np.ndarray, sub: np.ndarray, cnt: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Where one image shows an occluder inside the hole ``sub``: OpenCV's
+    watershed of its pixels (``win``, (h, w, C) grey levels) from the contour
+    ``cnt``, seeded per contour pixel by ``seed`` (:func:`_seeds`: 2 occluder,
+    1 background, 0 none); the watershed's own lines count as occluder."""
+    img = np.clip(np.rint(win), 0, 255).astype(np.uint8)
+    if img.shape[2] == 1:
+        img = np.repeat(img, 3, axis=2)
+    markers = np.where(sub, 0, 3).astype(np.int32)  # 3: outside the hole
+    markers[cnt[:, 1], cnt[:, 0]] = seed
+    cv2.watershed(np.ascontiguousarray(img), markers)
+    return sub & ((markers == 2) | (markers == -1))  # -1: the watershed's lines
+
+
+def _seeds(dc: np.ndarray, p: OcclusionParams) -> np.ndarray:
+    """The watershed seeds of each image along a contour (``dc``: (K, M) d): 2
+    (occluder) where its d, median-filtered over ``smooth`` pixels, exceeds
+    ``unresolved`` or another image's, 1 (background) elsewhere (runs shorter than
+    ``min_run`` merged into their neighbours), 0 where d is unknown."""
+    known = np.isfinite(dc).all(axis=1)
+    dk = dc[known]
+    if p.smooth > 1 and dk.shape[0] > p.smooth:
+        dk = ndimage.median_filter(dk, size=(p.smooth, 1), mode="wrap")
+    seeds = np.zeros(dc.shape, np.int64)
+    occ = (dk > p.unresolved) | (dk > dk.min(axis=1, keepdims=True))
+    for k in range(dc.shape[1]):
+        occ[:, k] = _merge_short(occ[:, k], p.min_run)
+    seeds[known] = np.where(occ, 2, 1)
+    return seeds
+
+
+def _never_seen(
+    f_box: np.ndarray,
+    fill: np.ndarray,
+    sub: np.ndarray,
+    cnt: np.ndarray,
+    dc: np.ndarray,
+    p: OcclusionParams,
+) -> np.ndarray:
+    """The parts of a cut hole that every image shows occluded (module notes, 10).
+
+    ``fill`` (h, w, C): the box as the cut fills it (U outside the hole). Each
+    image's occluder is grown from the contour pixels where that image is
+    discontinuous (:func:`_occluded`); where all of them meet (the lens between
+    two overlapping passers-by, which the contour touches at two points only) no
+    image may have seen the background. Strips where two occluders' edges meet
+    are dropped (a 3 x 3 opening, then parts spanning fewer than ``min_run``
+    pixels), and a part is kept only where every image is discontinuous along its
+    own boundary (``L_mp / k`` against the filled surroundings, eq 2-6, at least
+    ``brightness``): an image that continues its surroundings there saw it.
+    """
+    both = sub.copy()
+    seeds = _seeds(dc, p)
+    for k in range(f_box.shape[0]):
+        both &= _occluded(f_box[k], sub, cnt, seeds[:, k])
+        if not both.any():
+            return both
+    opened = cv2.morphologyEx(both.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
+    size = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT])
+    keep = size >= p.min_run
+    keep[0] = False
+    cand = keep[lab]
+    if not cand.any():
+        return cand
+    ys, xs, d = _boundary(f_box, fill, cand)
+    lb = lab[ys, xs]
+    nb = np.maximum(np.bincount(lb, minlength=n), 1)
+    mean_d = np.stack([np.bincount(lb, d[:, k], minlength=n) / nb for k in range(d.shape[1])])
+    keep &= mean_d.min(axis=0) >= p.brightness
+    return np.asarray(keep[lab])
+
+
 def _separate(
-    sub: np.ndarray, dmap: np.ndarray, origin: tuple[int, int], p: OcclusionParams
-) -> tuple[np.ndarray, dict[int, float]] | None:
-    """Cut one hole (``sub``: its mask in its box) into sub-holes.
+    sub: np.ndarray,
+    dmap: np.ndarray,
+    f_box: np.ndarray,
+    u_box: np.ndarray,
+    origin: tuple[int, int],
+    p: OcclusionParams,
+) -> tuple[np.ndarray, dict[int, float], np.ndarray] | None:
+    """Cut one hole (``sub``: its mask in its box; ``f_box``, ``u_box``: the images
+    and the consensus image U in the box) into sub-holes.
 
     Returns the image of each pixel of the box (-1 unresolved, -2 outside the
-    hole) and the mean d of each label along its runs, or None when the contour
-    says one image (no cut).
+    hole), the mean d of each label along its runs and the image an unresolved
+    pixel is filled from (-2: Herley's, the hole's smallest ``L_mp``; the cut's
+    image for a never-seen part of a cut sub-hole), or None when the contour says
+    one image (no cut).
     """
     x0, y0 = origin
     contours, _ = cv2.findContours(sub.astype(np.uint8), cv2.RETR_EXTERNAL,
@@ -448,8 +547,11 @@ def _separate(
         sel = (lab == v) & ok
         col = order[0] if v == UNRESOLVED else v
         means[v] = float(dc[sel, col].mean()) if sel.any() else float("nan")
+    guess = np.full(sub.shape, -2, np.int64)
     if len(runs) == 1:
-        return None if runs[0][2] != UNRESOLVED else (np.where(sub, UNRESOLVED, -2), means)
+        if runs[0][2] != UNRESOLVED:
+            return None
+        return np.where(sub, UNRESOLVED, -2), means, guess
     k = cnt.shape[0]
     assign = np.full(sub.shape, -2, np.int64)
     poly = np.zeros(sub.shape, np.uint8)
@@ -476,7 +578,12 @@ def _separate(
         if left.any():
             _, (iy, ix) = ndimage.distance_transform_edt(assign == -2, return_indices=True)
             assign[left] = assign[iy[left], ix[left]]
-    return assign, means
+    fill = np.where(sub[..., None], f_box[np.where(assign >= 0, assign, order[0]),
+                                        *np.indices(sub.shape)], u_box)  # fmt: skip
+    lens = _never_seen(f_box, fill, sub, cnt, dc, p) & (assign >= 0)
+    guess[lens] = assign[lens]  # filled as the cut says, but reported
+    assign[lens] = UNRESOLVED
+    return assign, means, guess
 
 
 # ---------------------------------------------------------------- regions
@@ -557,21 +664,26 @@ def _clean(f: np.ndarray, p: OcclusionParams, stage: int, names: np.ndarray) -> 
         sub = hole_lab[y0 : y0 + bh, x0 : x0 + bw] == hid
         major = ar > p.keep / 100.0 * largest
         best = int(np.argmin(mean_d[hid]))
-        sep = _separate(sub, dmap, (x0, y0), p) if (major and p.separation) else None
+        f_box = f[:, y0 : y0 + bh, x0 : x0 + bw]
+        u_box = u[y0 : y0 + bh, x0 : x0 + bw]
+        sep = _separate(sub, dmap, f_box, u_box, (x0, y0), p) if (major and p.separation) else None
         if sep is None:
             bad = bool(mean_d[hid, best] > p.unresolved)
             assign = np.where(sub, UNRESOLVED if bad else best, -2)
             means = {UNRESOLVED if bad else best: float(mean_d[hid, best])}
+            guess = np.full(sub.shape, -2, np.int64)
         else:
-            assign, means = sep
+            assign, means, guess = sep
+        fill = np.where(assign >= 0, assign, np.where(guess >= 0, guess, best))
         parts: list[Region] = []
         win = out[y0 : y0 + bh, x0 : x0 + bw]
         src = source[y0 : y0 + bh, x0 : x0 + bw]
         for v in sorted(set(np.unique(assign[sub]).tolist())):
             sel = assign == v
-            k = best if v == UNRESOLVED else v
-            win[sel] = f[k, y0 : y0 + bh, x0 : x0 + bw][sel]
-            src[sel] = k
+            for k in np.unique(fill[sel]):
+                at = sel & (fill == k)
+                win[at] = f_box[k][at]
+                src[at] = k
             if v == UNRESOLVED:
                 unresolved[y0 : y0 + bh, x0 : x0 + bw] |= sel
             shown = UNRESOLVED if v == UNRESOLVED else int(names[v])
@@ -630,8 +742,10 @@ def remove_occlusions(
             source = np.where(new, k, np.where(kept, source, st.source)).astype(np.int16)
             if k == 1:
                 source[kept] = 0
-            # a region still unresolved stays so unless image k filled it
-            unresolved = (unresolved & ~new) | st.unresolved
+            # a region still unresolved stays so where it is still filled from the
+            # result so far (in a hole of this stage); where image k agrees with that
+            # guess, the occluder is seen alike twice: static, and it stays unreported
+            unresolved = (unresolved & kept) | st.unresolved
             off = len(hole_list)
             holes = np.where(st.holes > 0, st.holes + off, holes).astype(np.int32)
             hole_list += [_renumber(hl, hl.id + off) for hl in st.hole_list]

@@ -156,6 +156,45 @@ def test_a_region_occluded_in_every_image_is_reported() -> None:
     assert reg.box == (20, 10, 15, 20) and reg.area == 300 and reg.image == UNRESOLVED
 
 
+def _overlapping(h: int = 48, w: int = 56) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Two occluders, one in each image, overlapping diagonally: their common part
+    (rows 18..29, columns 20..27) was never seen and meets the hole's contour at
+    two corners only. Returns the images, the background and that lens."""
+    bg = _background(h, w, 6)
+    rng = np.random.default_rng(7)
+    a, b = bg.copy(), bg.copy()
+    a[8:30, 8:28] = np.clip(rng.normal((210, 50, 40), 6, (22, 20, 3)), 0, 255)
+    b[18:40, 20:40] = np.clip(rng.normal((40, 60, 200), 6, (22, 20, 3)), 0, 255)
+    lens = np.zeros((h, w), bool)
+    lens[18:30, 20:28] = True
+    return [a, b], bg, lens
+
+
+@pytest.mark.parametrize("params", [OcclusionParams(), EXACT])
+def test_the_lens_of_two_overlapping_occluders_is_reported(params: OcclusionParams) -> None:
+    ims, _bg, lens = _overlapping()
+    r = remove_occlusions(ims, params=params)
+    assert r.unresolved[lens].mean() >= 0.9
+    assert not r.unresolved[~lens].any()  # what one image saw is not reported
+    (reg,) = r.unresolved_regions
+    x, y, w, h = reg.box
+    assert abs(x - 20) <= 1 and abs(y - 18) <= 1 and abs(w - 8) <= 1 and abs(h - 12) <= 1
+    # reported, not refilled: each side keeps the image of its sub-hole
+    assert set(np.unique(r.source[lens]).tolist()) <= {0, 1}
+    (hole,) = r.hole_list
+    assert sorted(s.image for s in hole.sub_holes) == [UNRESOLVED, 0, 1]
+    # the parts seen once come from the image that saw them
+    assert np.all(r.source[10:16, 10:26] == 1) and np.all(r.source[32:38, 22:38] == 0)
+
+
+def test_a_lens_seen_by_a_third_image_is_filled_from_it_and_not_reported() -> None:
+    ims, bg, lens = _overlapping()
+    r = remove_occlusions([*ims, bg.copy()], params=EXACT)
+    assert not r.unresolved.any() and not r.unresolved_regions
+    assert np.abs(r.image[lens].astype(int) - bg[lens]).max() <= 3
+    assert np.all(r.source[lens] == 2)
+
+
 def test_two_at_a_time_removes_a_passer_by_seen_twice_at_one_place() -> None:
     """A man standing still in images 0 and 2 (the same pixels): the pairs (0, 1) and
     then (result, 2) remove him; one consensus of all keeps him (0 and 2 agree)."""
@@ -190,6 +229,24 @@ def test_planted_scene_separation_beats_herley_and_reports_every_never_seen_regi
     for reg in sep.unresolved_regions:  # precision: nothing reported that was seen
         x, y, w, h = reg.box
         assert s.never_seen[y : y + h, x : x + w].any()
+
+
+def test_planted_scenes_with_two_photos_report_the_lenses_and_nothing_seen() -> None:
+    """Two photos: the lens of each overlapping pair and the occluder in both photos
+    are never seen; at least 90 % of them (half their pixels) are reported, and no
+    reported region holds only pixels that were seen."""
+    found, regions, false = [], 0, 0
+    for seed in range(6):
+        s = planted_photos(n_photos=2, single=3, overlap=2, touch=2, everywhere=1, seed=seed)
+        r = remove_occlusions(list(s.photos))
+        n, lab = cv2.connectedComponents(s.never_seen.astype(np.uint8))
+        found += [r.unresolved[lab == k].mean() >= 0.5 for k in range(1, n)]
+        for reg in r.unresolved_regions:
+            x, y, w, h = reg.box
+            regions += 1
+            false += not s.never_seen[y : y + h, x : x + w].any()
+    assert len(found) == 18 and np.mean(found) >= 0.9
+    assert regions >= 16 and false == 0
 
 
 # ---------------------------------------------------------------- properties
