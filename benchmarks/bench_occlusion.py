@@ -6,9 +6,10 @@ cleaned and compared with the per-pixel temporal median of *all* frames of the
 video (795 for vtest; no ground truth ships, the median is our reference):
 
 * the share of pixels within 10 grey levels (per channel) of the median, and the
-  PSNR against it, for boundary separation (ours), plain Herley (no separation),
-  the per-pixel median of the same three frames and OpenCV's MOG2 background
-  after those frames (default parameters);
+  PSNR against it, for boundary separation (ours, defaults), the same without the
+  majority vote (``vote = false``: the thesis's two at a time alone), plain
+  Herley (no separation), the per-pixel median of the same three frames and
+  OpenCV's MOG2 background after those frames (default parameters);
 * the time of ours and of MOG2 over the same frames (768x576 x 3 frames; goal
   < 1 s).
 
@@ -103,6 +104,7 @@ def real(name: str) -> dict:
     t = time.perf_counter()
     ours = remove_occlusions(ims)
     t_ours = time.perf_counter() - t
+    thesis = remove_occlusions(ims, params=OcclusionParams(vote=False))
     herley = remove_occlusions(ims, params=OcclusionParams(separation=False))
     t = time.perf_counter()
     mog = cv2.createBackgroundSubtractorMOG2()
@@ -114,9 +116,11 @@ def real(name: str) -> dict:
     return {
         "video": rel, "frames": list(idx), "reference_frames": len(frames),
         "size": list(ims[0].shape), "grey": grey,
-        "separation": _score(ours.image, med), "herley": _score(herley.image, med),
+        "separation": _score(ours.image, med), "no_vote": _score(thesis.image, med),
+        "herley": _score(herley.image, med),
         "median3": _score(med3, med), "mog2": _score(mog_bg, med),
         "holes": len(ours.hole_list), "unresolved_pixels": int(ours.unresolved.sum()),
+        "majority_pixels": int(ours.majority.sum()),
         "time_s": {"separation": round(t_ours, 3), "mog2": round(t_mog, 4)},
     }  # fmt: skip
 

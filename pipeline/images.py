@@ -11,9 +11,10 @@ colour) or frames of one video, checks that they are one size and kind, runs
   silently filled: those pixels hold the best guess, Herley's image);
 * ``sources.png``: the image each pixel came from (0..M-1), 254 for a small hole
   (the per-pixel median), 255 for the consensus;
-* ``report.json``: the inputs, the parameters, pixel counts, every hole with its
-  sub-holes and the image each was filled from, and the unresolved regions'
-  pixel boxes.
+* ``report.json``: the inputs, the parameters, pixel counts (``majority``: the
+  pixels the majority vote took instead of the two-at-a-time result), every hole
+  with its sub-holes and the image each was filled from, and the unresolved
+  regions' pixel boxes.
 """
 
 from __future__ import annotations
@@ -187,6 +188,7 @@ def _report(res: CleanResult, names: Sequence[str]) -> dict[str, Any]:
             "small_holes": int((res.source == -2).sum()),
             "holes": int((res.holes > 0).sum()),
             "unresolved": int(res.unresolved.sum()),
+            "majority": int(res.majority.sum()),
         },
         "holes": holes,
         "unresolved": [{"box": _box(r), "area": r.area} for r in res.unresolved_regions],

@@ -65,6 +65,19 @@ passers-by are seldom in the same place twice.
    grey levels); an image that continues its surroundings there saw it. Such a
    part keeps the cut's fill (each side from its sub-hole's image) and is
    flagged.
+11. **Majority vote** (``vote``, beyond the thesis; three or more images, two
+   at a time, with boundary separation). Two at a time, each pixel is decided by
+   two images at a stage; the per-pixel majority of all (the per-pixel median's
+   strength) is not used: a speck in one image is halved at each stage, and a
+   wrong choice at a short, noisy hole boundary is kept. So one consensus of all
+   the images is made too (eq 2-1: the nearest agreeing pair and every image
+   agreeing with one of them); where more than half of the images are in it and
+   its U differs from the chain's result by more than ``vote_tolerance`` in a
+   channel, each connected part takes whichever of the two is more continuous
+   across the part's boundary (mean d, eqs 2-5, 2-6, against the two's mean
+   outside it). A passer-by standing at one place in two of three images is a
+   majority there, but not continuous with his surroundings, so the chain's
+   background stays. ``vote = false`` is the thesis's method alone.
    With more than two images, a pixel unresolved at one stage stays so while the
    later stages fill it from the result so far (not where a later image fills it,
    nor where a later image agrees with the guess: an occluder seen alike twice is
@@ -169,6 +182,19 @@ class OcclusionParams(Params):
         doc="More than two images: two at a time, then the result against the next; "
         "false = one consensus of all (any two that agree).",
     )  # fmt: skip
+    vote: bool = param(
+        True, flag(), source="beyond the thesis (bench_occlusion.py, tuned on vtest)",
+        doc="Three or more images, two at a time, with boundary separation: where more "
+        "than half of the images agree and the chain's result differs, each part takes "
+        "whichever of the two is continuous across its boundary (eq 2-6); false = the "
+        "chain alone (the thesis).",
+    )  # fmt: skip
+    vote_tolerance: float = param(
+        5.0, number(0, 256, lo_open=True), unit="grey levels (8-bit)",
+        source="beyond the thesis (bench_occlusion.py, tuned on vtest)",
+        doc="The chain's result and the majority differ where a channel differs by more "
+        "than this.",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -252,6 +278,9 @@ class CleanResult:
     hole_list : tuple of Hole
     unresolved_regions : tuple of Region
         The connected parts of ``unresolved`` (image -1).
+    majority : (H, W) bool
+        Pixels taken from the majority of the images instead of the chain's
+        result (``vote``, module notes 11; their source is -1, consensus).
     """
 
     image: np.ndarray
@@ -260,6 +289,7 @@ class CleanResult:
     unresolved: np.ndarray
     hole_list: tuple[Hole, ...]
     unresolved_regions: tuple[Region, ...]
+    majority: np.ndarray
 
 
 # ---------------------------------------------------------------- inputs
@@ -298,8 +328,8 @@ def _stack(images: Sequence[np.ndarray]) -> tuple[np.ndarray, float]:
 
 
 # ---------------------------------------------------------------- eqs 2-1 .. 2-4
-def _consensus(f: np.ndarray, p: OcclusionParams) -> tuple[np.ndarray, np.ndarray]:
-    """U (eq 2-1; zeros in the holes) and its mask, from the pairs of images.
+def _consensus(f: np.ndarray, p: OcclusionParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """U (eq 2-1; zeros in the holes), its mask and the number of images in it.
 
     Of the agreeing pairs, the one nearest in RGB is taken; U is the per-channel
     median of it and every other image that agrees with one of its two (with two
@@ -335,13 +365,26 @@ def _consensus(f: np.ndarray, p: OcclusionParams) -> tuple[np.ndarray, np.ndarra
     member |= np.take_along_axis(agree, pi[None, None], 0)[0]
     member |= np.take_along_axis(agree, pj[None, None], 0)[0]
     member &= cons
-    vals = np.where(member[..., None], f, np.inf)
-    vals.sort(axis=0)
-    cnt = np.maximum(member.sum(axis=0), 1)[None, ..., None]
-    lo = np.take_along_axis(vals, np.broadcast_to((cnt - 1) // 2, (1, h, w, c)), 0)[0]
-    hi = np.take_along_axis(vals, np.broadcast_to(cnt // 2, (1, h, w, c)), 0)[0]
-    u = np.where(cons[..., None], 0.5 * (lo + hi), 0.0).astype(np.float32)
-    return u, cons
+    count = member.sum(axis=0)
+    mem = member[..., None]
+    if m <= 3:  # one or two members' mean, or the median of three, without a sort
+        lo = np.where(mem, f, np.inf).min(axis=0)
+        hi = np.where(mem, f, -np.inf).max(axis=0)
+        lo[~cons], hi[~cons] = 0.0, 0.0  # no member: a hole
+        mid = 0.5 * (lo + hi)
+        if m == 3:
+            a, b, d3 = f
+            med3 = np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), d3))
+            mid = np.where((count == 3)[..., None], med3, mid)
+    else:
+        vals = np.where(mem, f, np.inf)
+        vals.sort(axis=0)
+        cnt = np.maximum(count, 1)[None, ..., None]
+        lo = np.take_along_axis(vals, np.broadcast_to((cnt - 1) // 2, (1, h, w, c)), 0)[0]
+        hi = np.take_along_axis(vals, np.broadcast_to(cnt // 2, (1, h, w, c)), 0)[0]
+        mid = 0.5 * (lo + hi)
+    u = np.where(cons[..., None], mid, 0.0).astype(np.float32)
+    return u, cons, count
 
 
 # ---------------------------------------------------------------- boundaries
@@ -627,7 +670,7 @@ def _clean(f: np.ndarray, p: OcclusionParams, stage: int, names: np.ndarray) -> 
     """Steps 3 to 9 on the images ``f`` (M, H, W, C) at once; ``names`` maps a local
     image index to the one reported (the input's index, or PREVIOUS)."""
     m, h, w, _ = f.shape
-    u, cons = _consensus(f, p)
+    u, cons, _ = _consensus(f, p)
     out = u.copy()
     source = np.full((h, w), CONSENSUS, np.int16)
 
@@ -696,6 +739,35 @@ def _clean(f: np.ndarray, p: OcclusionParams, stage: int, names: np.ndarray) -> 
     return _Stage(out, source, hole_lab, unresolved, holes)
 
 
+def _vote(f: np.ndarray, out: np.ndarray, p: OcclusionParams) -> tuple[np.ndarray, np.ndarray]:
+    """The chain's result ``out`` with the majority's parts (module notes, 11).
+
+    Returns the image and the pixels taken from the majority: the connected parts
+    where more than half of the images agree (one consensus of all, eq 2-1) and
+    their U differs from ``out`` by more than ``vote_tolerance`` in a channel,
+    whose U is more continuous across the part's boundary than ``out`` (the mean
+    d of eq 2-5 over the part's internal boundary, against the mean of the two
+    outside it, where they are within the tolerance).
+    """
+    m = f.shape[0]
+    u, cons, count = _consensus(f, p)
+    major = cons & (2 * count > m)
+    cand = np.where(major[..., None], u, out)
+    differ = major & (np.abs(cand - out).max(axis=2) > p.vote_tolerance)
+    if not differ.any():
+        return out, differ
+    n, lab = cv2.connectedComponents(differ.astype(np.uint8), connectivity=8)
+    ys, xs, d = _boundary(np.stack([out, cand]), 0.5 * (out + cand), differ)
+    lb = lab[ys, xs]
+    nb = np.maximum(np.bincount(lb, minlength=n), 1)
+    chain_d = np.bincount(lb, d[:, 0], minlength=n) / nb
+    major_d = np.bincount(lb, d[:, 1], minlength=n) / nb
+    take = major_d < chain_d
+    take[0] = False
+    voted = take[lab]
+    return np.where(voted[..., None], cand, out), voted
+
+
 def remove_occlusions(
     images: Sequence[np.ndarray], *, params: OcclusionParams | None = None
 ) -> CleanResult:
@@ -708,7 +780,8 @@ def remove_occlusions(
         (normalised RGB is symmetric in them).
     params : OcclusionParams, optional
         Defaults: alpha 5 (percent), brightness 20 and unresolved 30 grey levels,
-        min_hole 0.01 %, keep 5 %, boundary separation on, images two at a time.
+        min_hole 0.01 %, keep 5 %, boundary separation on, images two at a time
+        with the majority vote (tolerance 5 grey levels).
 
     Returns
     -------
@@ -750,8 +823,13 @@ def remove_occlusions(
             holes = np.where(st.holes > 0, st.holes + off, holes).astype(np.int32)
             hole_list += [_renumber(hl, hl.id + off) for hl in st.hole_list]
             out = st.out
+    voted = np.zeros((h, w), bool)
+    if p.chain and p.vote and p.separation and m >= 3:
+        out, voted = _vote(f, out, p)
+        source[voted] = CONSENSUS
+        unresolved &= ~voted
     img = np.asarray(images[0])
     res = np.rint(out / np.float32(scale)).clip(0, np.iinfo(img.dtype).max).astype(img.dtype)
     res = res.reshape(img.shape)
     unres = tuple(_regions(unresolved, UNRESOLVED, float("nan"), (0, 0), m - 1))
-    return CleanResult(res, holes, source, unresolved, tuple(hole_list), unres)
+    return CleanResult(res, holes, source, unresolved, tuple(hole_list), unres, voted)

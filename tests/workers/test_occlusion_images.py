@@ -35,8 +35,10 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 # ---------------------------------------------------------------- parameters
 def test_params_round_trip_and_range_errors() -> None:
-    p = OcclusionParams(alpha=7.5, separation=False)
+    p = OcclusionParams(alpha=7.5, separation=False, vote=False, vote_tolerance=12.0)
     assert OcclusionParams.from_dict(p.to_dict()) == p
+    with pytest.raises(ParameterError, match="vote_tolerance"):
+        OcclusionParams(vote_tolerance=0)
     with pytest.raises(ParameterError, match=r"alpha = -1.*valid"):
         OcclusionParams(alpha=-1)
     with pytest.raises(ParameterError, match="min_hole"):
@@ -209,6 +211,27 @@ def test_two_at_a_time_removes_a_passer_by_seen_twice_at_one_place() -> None:
     assert np.abs(once.image[10:26, 15:23].astype(int) - bg[10:26, 15:23]).max() > 20
     assert {h.stage for h in chain.hole_list} == {1, 2}
     assert any(h.images == (PREVIOUS, 2) for h in chain.hole_list)
+    # images 0 and 2 are a majority there, but their man is not continuous with
+    # his surroundings while the chain's background is: the vote keeps the chain
+    assert not chain.majority[10:26, 15:23].any()
+
+
+def test_the_majority_mends_a_speck_the_chain_halves_twice() -> None:
+    """A speck in image 0 small enough for the small-hole filter: two at a time it
+    becomes the mean of 0 and 1, then of that and 2 (a quarter of it is left);
+    images 1 and 2 agree there, and their background continues its surroundings."""
+    bg = _background(40, 40, 8)
+    ims = [bg.copy() for _ in range(3)]
+    ims[0][20:22, 20:22] = (250, 250, 250)
+    voted = remove_occlusions(ims, params=OcclusionParams(min_hole=1.0))
+    chain = remove_occlusions(ims, params=OcclusionParams(min_hole=1.0, vote=False))
+    assert np.abs(chain.image.astype(int) - bg).max() > 20
+    assert not chain.majority.any()
+    assert np.abs(voted.image.astype(int) - bg).max() <= 3
+    assert voted.majority.sum() == 4 and voted.majority[20:22, 20:22].all()
+    assert np.all(voted.source[20:22, 20:22] == CONSENSUS)
+    # two images: no majority to take (one consensus is the method itself)
+    assert not remove_occlusions(ims[:2], params=OcclusionParams(min_hole=1.0)).majority.any()
 
 
 def test_planted_scene_separation_beats_herley_and_reports_every_never_seen_region() -> None:
