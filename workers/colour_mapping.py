@@ -29,8 +29,19 @@ the scanner; RiSCAN PRO did the mapping. Here:
    it most frontally and nearest, the largest ``|cos(incidence)| / depth`` when
    normals are given, else the nearest (smallest depth ``z_c``).
 
-Points no photo sees are reported by a mask (and keep no colour), so the caller
-can count them. Everything is numpy over chunks of points (two passes per photo:
+5. **Points no photo sees** (beyond the thesis). The colour model was trained
+   on fully coloured scans, so a point left black would be read as a colour
+   (its normalised RGB is the neutral grey). Where other points near it were
+   coloured, it takes their colour: the coloured points are averaged in cubic
+   cells of ``fill_cell`` metres (:func:`cell_colours`); an unseen point takes its
+   cell's mean, or, when its cell holds no coloured point, the mean of the
+   coloured cells around it, grown ring by ring up to ``fill_radius`` metres
+   (:func:`grow_cell_colours`). The ground below the photos' field of view and
+   the top of a facade above it are filled that way; a point farther than
+   ``fill_radius`` from any coloured point keeps 0. ``fill_radius = 0``: no fill.
+
+Points no photo sees are reported by a mask (``seen``; those the fill coloured
+by ``filled``), so the caller can count them. Everything is numpy over chunks of points (two passes per photo:
 the z-buffer, then the test and the samples). The passes are public too
 (:func:`add_to_zbuffer`, :func:`visible_points`, :func:`sample_photo`), so a
 driver can build each photo's z-buffer over all points once and colour the points
@@ -53,10 +64,17 @@ from .params import Params, integer, number, param
 
 __all__ = [
     "Camera",
+    "CellColours",
     "ColourParams",
     "ColourResult",
     "add_to_zbuffer",
+    "cell_colours",
+    "cell_keys",
+    "fill_rounds",
+    "grow_cell_colours",
+    "lookup_cell_colours",
     "map_colours",
+    "merge_cell_colours",
     "sample_photo",
     "visible_points",
     "zbuffer_near",
@@ -243,6 +261,24 @@ class ColourParams(Params):
         source="beyond the thesis (memory bound only)",
         doc="Points projected at once; the result does not depend on it.",
     )  # fmt: skip
+    fill_radius: float = param(
+        2.0, number(0.0, 1e4), unit="metres",
+        source="beyond the thesis (bench_colour_job.py, validation layouts 201-202)",
+        doc="A point no photo sees takes the mean colour of the coloured points of its "
+        "cell, or grown from the cells around, up to this far (cells of fill_cell); "
+        "0 = no fill (its colour stays 0).",
+    )  # fmt: skip
+    fill_cell: float = param(
+        0.5, number(0.0, 1e3, lo_open=True), unit="metres", source="beyond the thesis",
+        doc="Side of the cubic cells the fill averages the coloured points over.",
+    )  # fmt: skip
+    min_coverage: float = param(
+        0.95, number(0.0, 1.0), unit="fraction of the static points",
+        source="beyond the thesis (bench_colour_job.py, validation layouts 201-202)",
+        doc="The job (pipeline.engine.colour): with inputs without RGB and the packaged "
+        "model, the classifier uses the mapped colour only when at least this share of "
+        "the static points is coloured (by a photo or the fill); else the geometry model.",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -252,16 +288,20 @@ class ColourResult:
     Attributes
     ----------
     rgb : (n, C) float32
-        The sampled colour (the photos' unit, e.g. 0..255); 0 where not seen.
+        The sampled colour (the photos' unit, e.g. 0..255); where not seen, the
+        fill's colour (``filled``) or 0.
     seen : (n,) bool
         Some photo saw the point (visible, inside the image, in front).
     photo : (n,) int32
         The photo the colour came from, -1 where not seen.
+    filled : (n,) bool
+        Not seen, and coloured by the fill (module notes, 5).
     """
 
     rgb: np.ndarray
     seen: np.ndarray
     photo: np.ndarray
+    filled: np.ndarray
 
     @property
     def unseen(self) -> int:
@@ -455,4 +495,160 @@ def map_colours(
         best[g] = score[win]
         photo[g] = m
         rgb[g] = _bilinear(im, u[win], v[win])
-    return ColourResult(rgb=rgb, seen=photo >= 0, photo=photo)
+    seen = photo >= 0
+    filled = np.zeros(n, dtype=bool)
+    if p.fill_radius > 0 and seen.any() and not seen.all():
+        cells = cell_colours(a[seen], rgb[seen], p.fill_cell)
+        keys, col = grow_cell_colours(
+            cells, np.unique(cell_keys(a[~seen], p.fill_cell)), fill_rounds(p)
+        )
+        got, found = lookup_cell_colours(a[~seen], keys, col, p.fill_cell)
+        un = np.flatnonzero(~seen)
+        rgb[un[found]] = got[found]
+        filled[un[found]] = True
+    return ColourResult(rgb=rgb, seen=seen, photo=photo, filled=filled)
+
+
+# ---------------------------------------------------------------- the fill (module notes, 5)
+#: bits per axis of a cell key; cells -2^20 + 1 .. 2^20 - 2 on each axis are allowed
+_KEY_BITS = 21
+_KEY_LIM = 1 << (_KEY_BITS - 1)
+_NEIGHBOURS = np.array(
+    [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+     if dx or dy or dz], dtype=np.int64,
+)  # fmt: skip
+
+
+def _pack(c: np.ndarray) -> np.ndarray:
+    c = c + _KEY_LIM
+    return np.asarray((c[:, 0] << (2 * _KEY_BITS)) | (c[:, 1] << _KEY_BITS) | c[:, 2])
+
+
+def _unpack(k: np.ndarray) -> np.ndarray:
+    m = (1 << _KEY_BITS) - 1
+    k = np.asarray(k, dtype=np.int64)
+    return np.stack([k >> (2 * _KEY_BITS), (k >> _KEY_BITS) & m, k & m], axis=1) - _KEY_LIM
+
+
+def cell_keys(xyz: np.ndarray, cell: float) -> np.ndarray:
+    """The key (int64) of each point's cubic cell of side ``cell`` metres.
+
+    Raises
+    ------
+    ShapeError
+        The points span more than 2^21 - 2 cells on an axis.
+    """
+    c = np.floor(np.asarray(xyz, dtype=np.float64) / cell).astype(np.int64)
+    if c.size and (c.min() <= -_KEY_LIM or c.max() >= _KEY_LIM - 1):
+        raise ShapeError(
+            f"the points span cells {int(c.min())} .. {int(c.max())} of {cell} m on an axis; "
+            f"the colour fill's cells are limited to +-{_KEY_LIM - 2} (a larger fill_cell, "
+            "or coordinates nearer the origin)"
+        )
+    return _pack(c.reshape(-1, 3))
+
+
+@dataclass(frozen=True)
+class CellColours:
+    """The coloured points summed per cell (module notes, 5).
+
+    Attributes
+    ----------
+    keys : (k,) int64
+        The cells (:func:`cell_keys`), sorted, unique.
+    sums : (k, C) float64
+        The sum of the colours of each cell's coloured points.
+    counts : (k,) int64
+        How many coloured points each cell holds.
+    """
+
+    keys: np.ndarray
+    sums: np.ndarray
+    counts: np.ndarray
+
+
+def _sum_by_key(keys: np.ndarray, sums: np.ndarray, counts: np.ndarray) -> CellColours:
+    uk, inv = np.unique(keys, return_inverse=True)
+    s = np.stack(
+        [np.bincount(inv, weights=sums[:, j], minlength=uk.size) for j in range(sums.shape[1])],
+        axis=1,
+    )
+    return CellColours(uk, s, np.bincount(inv, weights=counts, minlength=uk.size).astype(np.int64))
+
+
+def cell_colours(xyz: np.ndarray, rgb: np.ndarray, cell: float) -> CellColours:
+    """The colours ``rgb`` (n, C) of the points ``xyz`` summed per cell of ``cell`` m."""
+    col = np.asarray(rgb, dtype=np.float64)
+    col = col.reshape(len(col), -1)
+    return _sum_by_key(cell_keys(xyz, cell), col, np.ones(len(col), dtype=np.int64))
+
+
+def merge_cell_colours(parts: Sequence[CellColours], channels: int = 3) -> CellColours:
+    """The cells of several parts of the points (tasks) as one: equal to
+    :func:`cell_colours` of all of them at once."""
+    parts = [q for q in parts if q.keys.size]
+    if not parts:
+        return CellColours(np.zeros(0, np.int64), np.zeros((0, channels)), np.zeros(0, np.int64))
+    return _sum_by_key(
+        np.concatenate([q.keys for q in parts]),
+        np.concatenate([q.sums for q in parts]),
+        np.concatenate([q.counts for q in parts]),
+    )
+
+
+def fill_rounds(params: ColourParams) -> int:
+    """How many rings of cells the fill grows: ``ceil(fill_radius / fill_cell)``."""
+    return math.ceil(params.fill_radius / params.fill_cell - 1e-9)
+
+
+def grow_cell_colours(
+    cells: CellColours, want: np.ndarray, rounds: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The colour of each coloured cell and of the cells ``want`` (keys) reached from
+    them in up to ``rounds`` rings (module notes, 5).
+
+    A coloured cell's colour is its points' mean. In each round, every wanted cell
+    without a colour that has a coloured cell among its 26 neighbours takes the
+    mean of theirs (those coloured in earlier rounds included).
+
+    Returns
+    -------
+    keys : (k,) int64, sorted
+    colours : (k, C) float64
+    """
+    keys = np.asarray(cells.keys, dtype=np.int64)
+    col = cells.sums / np.maximum(cells.counts, 1)[:, None]
+    todo = np.setdiff1d(np.asarray(want, dtype=np.int64), keys)
+    for _ in range(rounds):
+        if not todo.size or not keys.size:
+            break
+        nb = _pack((_unpack(todo)[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 3))
+        nb = nb.reshape(todo.size, len(_NEIGHBOURS))
+        pos = np.minimum(np.searchsorted(keys, nb), keys.size - 1)
+        hit = keys[pos] == nb
+        has = hit.any(axis=1)
+        if not has.any():
+            break
+        w = hit[has].astype(np.float64)
+        new = np.einsum("tn,tnc->tc", w, col[pos[has]]) / w.sum(axis=1, keepdims=True)
+        keys = np.concatenate([keys, todo[has]])
+        col = np.concatenate([col, new])
+        order = np.argsort(keys, kind="stable")
+        keys, col = keys[order], col[order]
+        todo = todo[~has]
+    return keys, col
+
+
+def lookup_cell_colours(
+    xyz: np.ndarray, keys: np.ndarray, colours: np.ndarray, cell: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The colour of each point's cell in the table (``keys`` sorted, from
+    :func:`grow_cell_colours`) and whether it has one (0 where not)."""
+    k = cell_keys(xyz, cell)
+    out = np.zeros((len(k), colours.shape[1] if colours.ndim == 2 else 3), dtype=np.float64)
+    if not keys.size or not k.size:
+        return out, np.zeros(len(k), dtype=bool)
+    pos = np.minimum(np.searchsorted(keys, k), keys.size - 1)
+    found = keys[pos] == k
+    out[found] = colours[pos[found]]
+    return out, found

@@ -95,6 +95,7 @@ small-hole opening) is OpenCV's on arrays; this module reads and writes no files
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import combinations
@@ -444,20 +445,59 @@ def _runs(lab: np.ndarray) -> list[tuple[int, int, int]]:
 
 def _merge_short(lab: np.ndarray, min_run: int) -> np.ndarray:
     """Relabel runs shorter than ``min_run`` with the value of their longer neighbour,
-    shortest first, until none is left (or one run)."""
-    lab = lab.copy()
+    shortest first, until none is left (or one run).
+
+    Of runs of one length, the one starting first (in index order) goes first; on a
+    tie of the neighbours' lengths, the previous one's value is taken. Each merge
+    joins the run to its neighbour (and to the run beyond, when that has the same
+    value); the runs are a cyclic linked list and a heap of (length, start), so a
+    contour of K pixels in R runs takes O(K + R log R).
+    """
+    lab = np.asarray(lab)
+    runs = _runs(lab)
+    r = len(runs)
+    if r == 1 or min(ln for _, ln, _ in runs) >= min_run:
+        return lab.copy()
     n = lab.size
-    while True:
-        runs = _runs(lab)
-        if len(runs) == 1:
-            return lab
-        i = min(range(len(runs)), key=lambda k: runs[k][1])
-        s, ln, _ = runs[i]
+    start = [s for s, _, _ in runs]
+    length = [ln for _, ln, _ in runs]
+    value = [v for _, _, v in runs]
+    prv = [(i - 1) % r for i in range(r)]
+    nxt = [(i + 1) % r for i in range(r)]
+    alive = [True] * r
+    heap = [(length[i], start[i], i) for i in range(r)]
+    heapq.heapify(heap)
+    left = r
+
+    def unlink(i: int) -> None:
+        nonlocal left
+        alive[i] = False
+        nxt[prv[i]], prv[nxt[i]] = nxt[i], prv[i]
+        left -= 1
+
+    while left > 1:
+        ln, st, i = heapq.heappop(heap)
+        if not alive[i] or ln != length[i] or st != start[i]:
+            continue  # a stale entry
         if ln >= min_run:
-            return lab
-        prev, nxt = runs[i - 1], runs[(i + 1) % len(runs)]
-        v = prev[2] if prev[1] >= nxt[1] else nxt[2]
-        lab[np.arange(s, s + ln) % n] = v
+            break
+        a, b = prv[i], nxt[i]
+        if length[a] >= length[b]:  # into the previous run (and the next if it is alike)
+            keep, gone = a, [i] + ([b] if b != a and value[b] == value[a] else [])
+        elif a != b and value[a] == value[b]:  # into the next, which joins the previous
+            keep, gone = a, [i, b]
+        else:  # into the next: it starts where this run started
+            keep, gone = b, [i]
+            start[b] = start[i]
+        for g in gone:
+            length[keep] += length[g]
+            unlink(g)
+        heapq.heappush(heap, (length[keep], start[keep], keep))
+    out = np.empty_like(lab)
+    for i in range(r):
+        if alive[i]:
+            out[np.arange(start[i], start[i] + length[i]) % n] = value[i]
+    return out
 
 
 def _contour_labels(dc: np.ndarray, order: np.ndarray, p: OcclusionParams) -> np.ndarray:

@@ -22,10 +22,31 @@ colour features and the colour model see the mapped colour:
    ``points/photo`` (int16, -1: no photo) for its own shards (one writer per
    shard).
 
+3. **the fill** (when the inputs have no RGB and ``fill_radius`` > 0): the
+   round-2 tasks also return their coloured points summed per cell of
+   ``fill_cell`` metres and the cells of their unseen points; the driver merges
+   them and grows the colours into the unseen cells
+   (:func:`workers.colour_mapping.grow_cell_colours`; memory: one row per
+   occupied cell), and one task per 4 shards gives each unseen static point its
+   cell's colour (``points/rgb`` only).
+
+4. **the classifier's choice**: the packaged colour model was trained on fully
+   coloured scans, and on the validation scenes with photos (seeds 201, 202: 87-93 %
+   of the static points coloured, filled ones included) it scores below the
+   geometry model (``benchmarks/README.md``, *colour mapping in the job*). So when
+   the inputs have no RGB, no ``[mcrf] model_file`` is given and fewer than
+   ``min_coverage`` of the static points are coloured, ``rgb`` is not put in the
+   store's fields: the blocks (super-voxels, features, the packaged model's
+   choice) run without colour, while ``points.laz`` still gets the mapped colour.
+   ``report.json`` says which (``colour_mapping.coverage``, ``classifier_colour``).
+
 The result equals :func:`workers.colour_mapping.map_colours` (without normals)
-on all static points at once. A point no photo sees keeps the input's RGB, or
-0 when the inputs have none; it is counted (``report.json`` ``colour_mapping.unseen``)
-and has ``photo`` -1 in ``points.laz``. The inputs' own RGB is kept aside in
+on all static points at once. A point no photo sees keeps the input's RGB, or,
+when the inputs have none, the fill's colour (the colour model was trained on
+coloured scans: a point left 0 would be read as neutral grey), or 0 farther
+than ``fill_radius`` from every coloured point; it is counted (``report.json``
+``colour_mapping.unseen``, the filled ones ``colour_mapping.filled``) and has
+``photo`` -1 in ``points.laz``. The inputs' own RGB is kept aside in
 ``points/rgb_input`` while ``points/rgb`` holds the mapped colour, and put back
 when a later run has the stage off; without input RGB the stage creates
 ``points/rgb`` (and adds ``rgb`` to the store's fields) and a run with it off
@@ -54,8 +75,15 @@ from pipeline.errors import ConfigError, InputError, JobError
 from pipeline.manifest import Manifest, ManifestPhoto
 from workers.colour_mapping import (
     Camera,
+    CellColours,
     ColourParams,
     add_to_zbuffer,
+    cell_colours,
+    cell_keys,
+    fill_rounds,
+    grow_cell_colours,
+    lookup_cell_colours,
+    merge_cell_colours,
     sample_photo,
     visible_points,
     zbuffer_near,
@@ -87,7 +115,9 @@ def colour_active(config: JobConfig, manifest: Manifest | None) -> tuple[bool, s
 
 
 def colour_will_give_rgb(config: JobConfig, manifest: Manifest | None) -> bool:
-    """The store will hold ``rgb`` after the stage (the classifier's model choice)."""
+    """The store may hold ``rgb`` after the stage (the checks before the ingest: the
+    colour model is checked; the stage may still leave the colour out of the
+    classifier's inputs, ``min_coverage``)."""
     return colour_active(config, manifest)[0]
 
 
@@ -229,11 +259,48 @@ def chunk_task(
     photo_all = np.full(n, -1, dtype=np.int16)
     photo_all[sidx] = photo
     store.write_ranges(lo, {"rgb": rgb, "photo": photo_all})
-    return {
+    out: dict[str, Any] = {
         "per_photo": per_photo,
         "unseen": int((photo == -1).sum()),
         "moving": int(n - len(sidx)),
     }
+    if _fills(p, input_rgb):  # the cells of round 3 (module notes, 3)
+        seen = photo >= 0
+        out["cells"] = cell_colours(pts[seen], rgb[sidx[seen]], p.fill_cell)
+        out["unseen_cells"] = np.unique(cell_keys(pts[~seen], p.fill_cell))
+    return out
+
+
+def _fills(p: ColourParams, input_rgb: bool) -> bool:
+    """Round 3 runs: a fill radius, and no input RGB for the unseen points to keep."""
+    return p.fill_radius > 0 and not input_rgb
+
+
+def fill_task(
+    store_path: str,
+    lo: int,
+    hi: int,
+    keys: np.ndarray,
+    colours: np.ndarray,
+    params: dict[str, Any],
+    use_moving: bool,
+) -> int:
+    """Round 3 (module notes): the unseen static points of rows ``lo:hi`` take their
+    cell's colour (``keys``, ``colours``: the grown cells); returns how many did."""
+    p = ColourParams.from_dict(params)
+    store = TileStore.open(store_path, mode="r+")
+    xyz, photo, rgb = store.read_ranges([("xyz", lo, hi), ("photo", lo, hi), ("rgb", lo, hi)])
+    todo = photo < 0
+    if use_moving:
+        todo &= store.read_range("moving", lo, hi) == 0
+    idx = np.flatnonzero(todo)
+    got, found = lookup_cell_colours(xyz[idx], keys, colours, p.fill_cell)
+    if not found.any():
+        return 0
+    rgb = np.array(rgb, copy=True)
+    rgb[idx[found]] = np.clip(np.rint(got[found]), 0, 65535).astype(np.uint16)
+    store.write_ranges(lo, {"rgb": rgb})
+    return int(found.sum())
 
 
 def _fingerprint(
@@ -325,8 +392,6 @@ def run_colour_mapping(
     cells = [f.result()["cells_hit"] for f in futs]
     store.create_point_field("rgb")
     store.create_point_field("photo")
-    if "rgb" not in store.fields:
-        store.set_attrs({"fields": [*store.fields[:1], "rgb", *store.fields[1:]]})
     shard = int(store.attrs["shard_points"])
     ranges = _shard_ranges(store.n_points, shard, _SHARDS_PER_TASK)
     futs = [
@@ -346,14 +411,54 @@ def run_colour_mapping(
     ]
     per_photo = np.zeros(len(cams), dtype=np.int64)
     unseen = moving = 0
+    parts: list[CellColours] = []
+    want: list[np.ndarray] = []
     for f in futs:
         r = f.result()
         per_photo += np.asarray(r["per_photo"], dtype=np.int64)
         unseen += r["unseen"]
         moving += r["moving"]
+        if "cells" in r:
+            parts.append(r["cells"])
+            want.append(r["unseen_cells"])
+    del futs
     store.remove_group("colour")  # the images and z-buffers are not needed any more
+    filled = 0
+    p = config.colour_mapping.photos
+    if _fills(p, input_rgb) and unseen:
+        keys, colours = grow_cell_colours(
+            merge_cell_colours(parts), np.unique(np.concatenate(want)), fill_rounds(p)
+        )
+        del parts, want
+        if keys.size:
+            [k_fut, c_fut] = client.scatter([keys, colours], broadcast=True, hash=False)
+            fills = [
+                client.submit(
+                    fill_task,
+                    path,
+                    lo,
+                    hi,
+                    k_fut,
+                    c_fut,
+                    params,
+                    use_moving,
+                    pure=False,
+                    key=f"colour-fill-{fp}-{lo}",
+                )
+                for lo, hi in ranges
+            ]
+            filled = sum(f.result() for f in fills)
     n = store.n_points
     coloured = int(per_photo.sum())
+    static = n - moving
+    coverage = (coloured + filled) / static if static else 1.0
+    # the classifier sees the colour (rgb in the store's fields) unless the packaged
+    # model would be chosen on too few coloured points (module notes, 4)
+    for_classifier = input_rgb or bool(config.mcrf.model_file) or coverage >= p.min_coverage
+    fields = [f for f in store.fields if f != "rgb"]
+    if for_classifier:
+        fields = [*fields[:1], "rgb", *fields[1:]]
+    store.set_attrs({"fields": fields})
     if coloured + unseen + moving != n:  # every point accounted for
         raise JobError(
             f"{store.path}: the colour mapping accounted for {coloured + unseen + moving} "
@@ -377,8 +482,18 @@ def run_colour_mapping(
         "coloured": coloured,
         "unseen": int(unseen),
         "unseen_share": round(unseen / max(n, 1), 6),
+        "filled": int(filled),
+        "coverage": round(coverage, 6),
+        "classifier_colour": for_classifier,
         "moving_not_coloured": int(moving),
-        "unseen_rgb": "the inputs' RGB" if input_rgb else "0 (the inputs have no RGB)",
+        "unseen_rgb": (
+            "the inputs' RGB"
+            if input_rgb
+            else f"the coloured points' mean within {p.fill_radius} m (cells of "
+            f"{p.fill_cell} m), else 0 (the inputs have no RGB)"
+            if p.fill_radius > 0
+            else "0 (the inputs have no RGB)"
+        ),
         "tasks": {"photos": len(cams), "chunks": len(ranges)},
         "seconds": round(time.perf_counter() - t0, 4),
     }
@@ -386,7 +501,14 @@ def run_colour_mapping(
     say(
         f"colour mapping: {summary['coloured']} of {n} points coloured from "
         f"{len(cams)} photos, {unseen} seen by no photo"
+        + (f" ({filled} of them filled from the coloured points near them)" if filled else "")
         + (f", {moving} moving points left out" if moving else "")
         + f" ({summary['seconds']:.2f} s)"
     )
+    if not for_classifier:
+        say(
+            f"colour mapping: {coverage:.1%} of the static points coloured (< min_coverage "
+            f"{p.min_coverage:.0%}): the classifier uses the geometry model (the colour is "
+            "in points.laz)"
+        )
     return summary

@@ -19,7 +19,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.config import JobConfig
-from pipeline.engine.graph import PACKAGED_MODEL, model_path
+from pipeline.engine.graph import PACKAGED_MODEL, PACKAGED_MODEL_GEOMETRY, model_path
 from pipeline.engine.store import TileStore
 from pipeline.errors import ConfigError, InputError
 from pipeline.job import run_job
@@ -143,14 +143,40 @@ def test_mapped_colours_through_the_job(scene, job) -> None:
     assert cm["unseen"] == int((~seen & ~moving).sum()) > 0
     assert cm["moving_not_coloured"] == int(moving.sum()) > 0
     assert cm["coloured"] + cm["unseen"] + cm["moving_not_coloured"] == len(s.xyz)
-    assert (rgb[~seen] == 0).all()  # the inputs have no RGB: unseen points are 0
+    # the inputs have no RGB: an unseen point takes the fill (the coloured points near
+    # it), or 0 farther than fill_radius; a moving point takes nothing
+    filled = ~seen & ~moving & (rgb > 0).any(axis=1)
+    assert cm["filled"] == int(filled.sum()) > 0
+    assert (rgb[moving] == 0).all()
+    ferr = np.abs(rgb[filled] - truth[filled]).max(axis=1)
+    black = truth[filled].max(axis=1)  # the error of leaving them 0
+    print(f"filled {filled.sum()} of {(~seen & ~moving).sum()} unseen; their error p50 "
+          f"{np.median(ferr):.1f} (0 would be {np.median(black):.1f})")  # fmt: skip
+    assert np.median(ferr) < 0.25 * np.median(black)
     assert rep["stages"]["colour_mapping"]["unseen"] == cm["unseen"]
+    # fewer than min_coverage (95 %) of the static points are coloured: the blocks run
+    # without the colour and the packaged geometry model classifies
+    assert cm["coverage"] == pytest.approx(
+        (cm["coloured"] + cm["filled"]) / (len(s.xyz) - cm["moving_not_coloured"]), abs=1e-6
+    )
+    assert cm["coverage"] < 0.95 and cm["classifier_colour"] is False
+    store = TileStore.open(d / "tiles.zarr")
+    assert "rgb" not in store.fields and store.has_point_field("rgb")
+    assert model_path(CFG, store.fields) == PACKAGED_MODEL_GEOMETRY
+    assert "skipped" in rep["stages"]["normalised_rgb"]
+    assert "rgb_input" not in [p.name for p in (d / "tiles.zarr" / "points").iterdir()]
+
+
+def test_with_min_coverage_0_the_colour_model_classifies(scene, tmp_path) -> None:
+    _s, inputs, man, _cams = scene
+    cfg = CFG.replace(**{"colour_mapping.min_coverage": 0.0})
+    rep = run_job(inputs, tmp_path, cfg, manifest=load_manifest(man), log=print)
+    assert rep["colour_mapping"]["classifier_colour"] is True
     # the colour stages ran on the mapped colour, with the packaged colour model
     assert "skipped" not in rep["stages"]["normalised_rgb"]
-    store = TileStore.open(d / "tiles.zarr")
+    store = TileStore.open(tmp_path / "tiles.zarr")
     assert "rgb" in store.fields
-    assert model_path(CFG, store.fields) == PACKAGED_MODEL
-    assert "rgb_input" not in [p.name for p in (d / "tiles.zarr" / "points").iterdir()]
+    assert model_path(cfg, store.fields) == PACKAGED_MODEL
 
 
 def test_rerun_reuses_then_off_restores(scene, job) -> None:

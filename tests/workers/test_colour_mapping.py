@@ -12,7 +12,12 @@ from workers.colour_mapping import (
     Camera,
     ColourParams,
     add_to_zbuffer,
+    cell_colours,
+    cell_keys,
+    grow_cell_colours,
+    lookup_cell_colours,
     map_colours,
+    merge_cell_colours,
     sample_photo,
     visible_points,
     zbuffer_near,
@@ -70,8 +75,10 @@ def test_bad_camera_values_give_clear_errors() -> None:
 
 
 def test_params_round_trip_and_range_errors() -> None:
-    p = ColourParams(zbuffer_cell=6, depth_tolerance=0.1)
+    p = ColourParams(zbuffer_cell=6, depth_tolerance=0.1, fill_radius=2.5, fill_cell=0.25)
     assert ColourParams.from_dict(p.to_dict()) == p
+    with pytest.raises(ParameterError, match=r"fill_cell = 0"):
+        ColourParams(fill_cell=0)
     with pytest.raises(ParameterError, match=r"zbuffer_cell = 0 is out of range"):
         ColourParams(zbuffer_cell=0)
 
@@ -93,6 +100,68 @@ def test_colour_of_visible_points_and_no_occluder_colour_behind_the_box() -> Non
     assert err.mean() < 0.5 and err.max() < 2.0  # grey levels of 0..255
     assert res.unseen == int((~res.seen).sum()) and res.unseen > 0
     assert set(np.unique(res.photo)) == {-1, 0}
+
+
+def test_the_fill_colours_hidden_wall_near_the_seen_wall_and_never_from_the_box() -> None:
+    """Behind the box (3 m in front of the wall) the wall is unseen, a band 2.5 m
+    wide: within fill_radius of the seen wall it takes the seen wall's colour,
+    farther it stays 0, and no hidden point takes the box's red (no coloured box
+    cell is that near)."""
+    cam = _camera()
+    photo = render_photo(cam, SCENE)
+    xyz, rgb, box = scene_points(SCENE, 0.03)
+    hidden = occluded_by_box(cam, SCENE, xyz) & ~box
+    res = map_colours(xyz, [photo], [cam], params=ColourParams(fill_radius=0.5))
+    off = map_colours(xyz, [photo], [cam], params=ColourParams(fill_radius=0.0))
+    assert not off.filled.any() and (off.rgb[~off.seen] == 0).all()
+    np.testing.assert_array_equal(res.photo, off.photo)  # the fill changes no mapped point
+    np.testing.assert_array_equal(res.rgb[res.seen], off.rgb[off.seen])
+    assert not (res.filled & res.seen).any()
+    f = res.filled & hidden
+    assert f.sum() > 500 and (hidden & ~res.filled).sum() > 500  # the middle stays 0
+    assert (res.rgb[hidden & ~res.filled] == 0).all()
+    assert not (res.rgb[f][:, 0] > 150).any()  # the box's red: none
+    # the wall's texture changes by up to 100 levels over half a metre: the fill is an
+    # estimate, far nearer the wall's colour than the 0 it replaces
+    err = np.abs(res.rgb[f] - rgb[f]).max(axis=1)
+    assert np.median(err) < 0.3 * np.median(rgb[f].max(axis=1))
+    # each filled point is within fill_radius (+ a cell's diagonal) of a seen point
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(xyz[res.seen]).query(xyz[f])
+    assert d.max() <= 0.5 + 0.5 * np.sqrt(3) + 1e-9
+    wide = map_colours(xyz, [photo], [cam])  # the default, 2 m: the whole band
+    assert wide.filled[hidden].all() and not (wide.rgb[hidden][:, 0] > 150).any()
+
+
+def test_cells_part_by_part_equal_all_at_once_and_grow_ring_by_ring() -> None:
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform(-3, 3, (500, 3))
+    col = rng.uniform(0, 255, (500, 3))
+    whole = cell_colours(xyz, col, 0.5)
+    parts = merge_cell_colours([cell_colours(xyz[i], col[i], 0.5)
+                                for i in np.array_split(np.arange(500), 4)])  # fmt: skip
+    np.testing.assert_array_equal(parts.keys, whole.keys)
+    np.testing.assert_array_equal(parts.counts, whole.counts)
+    np.testing.assert_allclose(parts.sums, whole.sums)
+    assert whole.counts.sum() == 500
+    # one coloured cell at x in [0, 1); wanted cells along +x: 1 ring a round
+    seed = cell_colours(np.array([[0.5, 0.5, 0.5], [0.2, 0.3, 0.1]]),
+                        np.array([[10.0, 20.0, 30.0], [30.0, 40.0, 50.0]]), 1.0)  # fmt: skip
+    line = np.array([[x + 0.5, 0.5, 0.5] for x in range(1, 5)])
+    keys, got = grow_cell_colours(seed, np.unique(cell_keys(line, 1.0)), rounds=2)
+    rgb, found = lookup_cell_colours(line, keys, got, 1.0)
+    assert found.tolist() == [True, True, False, False]
+    np.testing.assert_allclose(rgb[:2], [[20.0, 30.0, 40.0]] * 2)  # the seed cell's mean
+    assert (rgb[2:] == 0).all()
+    # two coloured neighbours: the mean of both
+    two = merge_cell_colours([seed, cell_colours(np.array([[2.5, 0.5, 0.5]]),
+                                                 np.array([[60.0, 70.0, 80.0]]), 1.0)])  # fmt: skip
+    keys, got = grow_cell_colours(two, cell_keys(line[:1], 1.0), rounds=1)
+    np.testing.assert_allclose(lookup_cell_colours(line[:1], keys, got, 1.0)[0],
+                               [[40.0, 50.0, 60.0]])  # fmt: skip
+    with pytest.raises(ShapeError, match="fill_cell"):
+        cell_keys(np.array([[1e6, 0.0, 0.0]]), 0.5)
 
 
 def test_the_nearest_photo_wins_and_hidden_points_take_the_other_photo() -> None:
@@ -185,7 +254,7 @@ def test_the_passes_shard_by_shard_equal_map_colours() -> None:
     cams = [_camera(), _camera(centre=(1.0, 2.0, 1.5), yaw=0.3)]
     photos = [render_photo(c, SCENE) for c in cams]
     xyz, _, _ = scene_points(SCENE, 0.1)
-    p = ColourParams(max_range=9.5)
+    p = ColourParams(max_range=9.5, fill_radius=0.0)
     ref = map_colours(xyz, photos, cams, params=p)
     parts = np.array_split(np.arange(len(xyz)), 3)
     best = np.full(len(xyz), -np.inf)

@@ -15,6 +15,8 @@ from workers.occlusion_images import (
     PREVIOUS,
     UNRESOLVED,
     OcclusionParams,
+    _merge_short,
+    _runs,
     remove_occlusions,
 )
 
@@ -270,6 +272,51 @@ def test_planted_scenes_with_two_photos_report_the_lenses_and_nothing_seen() -> 
             false += not s.never_seen[y : y + h, x : x + w].any()
     assert len(found) == 18 and np.mean(found) >= 0.9
     assert regions >= 16 and false == 0
+
+
+# ---------------------------------------------------------------- runs on a contour
+def _merge_short_reference(lab: np.ndarray, min_run: int) -> np.ndarray:
+    """The rule spelled out: relabel the shortest run (the first of equal ones) with
+    its longer neighbour's value (the previous one's on a tie), recount, repeat."""
+    lab = lab.copy()
+    n = lab.size
+    while True:
+        runs = _runs(lab)
+        if len(runs) == 1:
+            return lab
+        i = min(range(len(runs)), key=lambda k: runs[k][1])
+        s, ln, _ = runs[i]
+        if ln >= min_run:
+            return lab
+        prev, nxt = runs[i - 1], runs[(i + 1) % len(runs)]
+        lab[np.arange(s, s + ln) % n] = prev[2] if prev[1] >= nxt[1] else nxt[2]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    lab=st.lists(st.integers(0, 3), min_size=1, max_size=80),
+    blocks=st.integers(1, 6),
+    min_run=st.integers(1, 12),
+    as_bool=st.booleans(),
+)
+def test_merge_short_is_the_rule(lab: list[int], blocks: int, min_run: int, as_bool: bool) -> None:
+    a = np.repeat(np.array(lab), blocks)  # runs of several pixels too
+    a = (a % 2).astype(bool) if as_bool else a
+    got = _merge_short(a, min_run)
+    assert got.dtype == a.dtype
+    np.testing.assert_array_equal(got, _merge_short_reference(a, min_run))
+
+
+def test_merge_short_on_a_long_contour_is_fast() -> None:
+    """20 000 contour pixels of noise (10 000 runs): a heap, not a recount per merge
+    (the recount took 0.26 s at 2 000 pixels, 100 times longer at 20 000)."""
+    import time
+
+    a = np.random.default_rng(0).integers(0, 2, 20_000).astype(bool)
+    t = time.perf_counter()
+    got = _merge_short(a, 8)
+    assert time.perf_counter() - t < 1.0
+    assert all(ln >= 8 for _, ln, _ in _runs(got)) or len(_runs(got)) == 1
 
 
 # ---------------------------------------------------------------- properties
