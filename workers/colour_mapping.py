@@ -262,8 +262,8 @@ class ColourParams(Params):
         doc="Points projected at once; the result does not depend on it.",
     )  # fmt: skip
     fill_radius: float = param(
-        2.0, number(0.0, 1e4), unit="metres",
-        source="beyond the thesis (bench_colour_job.py, validation layouts 201-202)",
+        8.0, number(0.0, 1e4), unit="metres",
+        source="beyond the thesis (bench_colour_job.py, validation layouts 201-204)",
         doc="A point no photo sees takes the mean colour of the coloured points of its "
         "cell, or grown from the cells around, up to this far (cells of fill_cell); "
         "0 = no fill (its colour stays 0).",
@@ -273,8 +273,8 @@ class ColourParams(Params):
         doc="Side of the cubic cells the fill averages the coloured points over.",
     )  # fmt: skip
     min_coverage: float = param(
-        0.95, number(0.0, 1.0), unit="fraction of the static points",
-        source="beyond the thesis (bench_colour_job.py, validation layouts 201-202)",
+        0.98, number(0.0, 1.0), unit="fraction of the static points",
+        source="beyond the thesis (bench_colour_job.py, validation layouts 201-204)",
         doc="The job (pipeline.engine.colour): with inputs without RGB and the packaged "
         "model, the classifier uses the mapped colour only when at least this share of "
         "the static points is coloured (by a photo or the fill); else the geometry model.",

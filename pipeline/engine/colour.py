@@ -31,8 +31,8 @@ colour features and the colour model see the mapped colour:
    cell's colour (``points/rgb`` only).
 
 4. **the classifier's choice**: the packaged colour model was trained on fully
-   coloured scans, and on the validation scenes with photos (seeds 201, 202: 87-93 %
-   of the static points coloured, filled ones included) it scores below the
+   coloured scans, and on the validation scenes with photos (seeds 201-204: up to
+   95.6 % of the static points coloured, filled ones included) it scores below the
    geometry model (``benchmarks/README.md``, *colour mapping in the job*). So when
    the inputs have no RGB, no ``[mcrf] model_file`` is given and fewer than
    ``min_coverage`` of the static points are coloured, ``rgb`` is not put in the
@@ -455,10 +455,11 @@ def run_colour_mapping(
     # the classifier sees the colour (rgb in the store's fields) unless the packaged
     # model would be chosen on too few coloured points (module notes, 4)
     for_classifier = input_rgb or bool(config.mcrf.model_file) or coverage >= p.min_coverage
-    fields = [f for f in store.fields if f != "rgb"]
-    if for_classifier:
-        fields = [*fields[:1], "rgb", *fields[1:]]
-    store.set_attrs({"fields": fields})
+    fields = store.fields
+    if for_classifier and "rgb" not in fields:
+        store.set_attrs({"fields": [*fields[:1], "rgb", *fields[1:]]})
+    elif not for_classifier and "rgb" in fields:
+        store.set_attrs({"fields": [f for f in fields if f != "rgb"]})
     if coloured + unseen + moving != n:  # every point accounted for
         raise JobError(
             f"{store.path}: the colour mapping accounted for {coloured + unseen + moving} "

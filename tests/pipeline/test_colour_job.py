@@ -154,12 +154,12 @@ def test_mapped_colours_through_the_job(scene, job) -> None:
           f"{np.median(ferr):.1f} (0 would be {np.median(black):.1f})")  # fmt: skip
     assert np.median(ferr) < 0.25 * np.median(black)
     assert rep["stages"]["colour_mapping"]["unseen"] == cm["unseen"]
-    # fewer than min_coverage (95 %) of the static points are coloured: the blocks run
+    # fewer than min_coverage (98 %) of the static points are coloured: the blocks run
     # without the colour and the packaged geometry model classifies
     assert cm["coverage"] == pytest.approx(
         (cm["coloured"] + cm["filled"]) / (len(s.xyz) - cm["moving_not_coloured"]), abs=1e-6
     )
-    assert cm["coverage"] < 0.95 and cm["classifier_colour"] is False
+    assert cm["coverage"] < 0.98 and cm["classifier_colour"] is False
     store = TileStore.open(d / "tiles.zarr")
     assert "rgb" not in store.fields and store.has_point_field("rgb")
     assert model_path(CFG, store.fields) == PACKAGED_MODEL_GEOMETRY

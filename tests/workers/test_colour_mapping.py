@@ -130,7 +130,7 @@ def test_the_fill_colours_hidden_wall_near_the_seen_wall_and_never_from_the_box(
 
     d, _ = cKDTree(xyz[res.seen]).query(xyz[f])
     assert d.max() <= 0.5 + 0.5 * np.sqrt(3) + 1e-9
-    wide = map_colours(xyz, [photo], [cam])  # the default, 2 m: the whole band
+    wide = map_colours(xyz, [photo], [cam])  # the default, 8 m: the whole band
     assert wide.filled[hidden].all() and not (wide.rgb[hidden][:, 0] > 150).any()
 
 
