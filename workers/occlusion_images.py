@@ -50,20 +50,52 @@ passers-by are seldom in the same place twice.
    sub-hole. Minor holes, holes without a cut and Herley's method: unresolved
    when the chosen image's mean d exceeds ``unresolved``. Unresolved pixels are
    filled with the image of the smallest ``L_mp`` as a best guess, and flagged.
-   With more than two images, a pixel unresolved at one stage stays so unless a
-   later image fills it.
+10. **Never-seen parts inside a cut hole** (beyond the thesis's boundary runs).
+   Where two occluders overlap, the lens they share is occluded in both images
+   but meets the hole's contour at two points only, so no run shows it and the
+   cut passes through it. Each image's occluder is grown into the hole from the
+   contour pixels where that image is discontinuous (its d, median-filtered over
+   ``smooth`` pixels, above ``unresolved`` or above another image's), by OpenCV's
+   watershed of that image, against the contour pixels where it is continuous;
+   where every image's occluder covers a part (after a 3 x 3 opening, and
+   spanning at least ``min_run`` pixels), it is a candidate. The thesis's
+   boundary matching decides: the candidate is unresolved only where every
+   image is discontinuous along the candidate's own boundary against the
+   surroundings the cut filled (``L_mp / k``, eq 2-6, at least ``brightness``
+   grey levels); an image that continues its surroundings there saw it. Such a
+   part keeps the cut's fill (each side from its sub-hole's image) and is
+   flagged.
+11. **Majority vote** (``vote``, beyond the thesis; three or more images, two
+   at a time, with boundary separation). Two at a time, each pixel is decided by
+   two images at a stage; the per-pixel majority of all (the per-pixel median's
+   strength) is not used: a speck in one image is halved at each stage, and a
+   wrong choice at a short, noisy hole boundary is kept. So one consensus of all
+   the images is made too (eq 2-1: the nearest agreeing pair and every image
+   agreeing with one of them); where more than half of the images are in it and
+   its U differs from the chain's result by more than ``vote_tolerance`` in a
+   channel, each connected part takes whichever of the two is more continuous
+   across the part's boundary (mean d, eqs 2-5, 2-6, against the two's mean
+   outside it). A passer-by standing at one place in two of three images is a
+   majority there, but not continuous with his surroundings, so the chain's
+   background stays. ``vote = false`` is the thesis's method alone.
+   With more than two images, a pixel unresolved at one stage stays so while the
+   later stages fill it from the result so far (not where a later image fills it,
+   nor where a later image agrees with the guess: an occluder seen alike twice is
+   static).
 
 Static occluders (parked cars) agree across the images and stay, as in the
-thesis. A region occluded in every image whose occluders meet the hole's
-boundary only at points (a lens between two overlapping passers-by, seen in
-two images) cannot be told from the boundary and is not reported.
+thesis. A lens whose occluders look like the background along part of their
+edge (so that the watershed of one image runs past it) can still be missed:
+on the synthetic scenes of ``benchmarks/bench_occlusion.py`` with two photos,
+92 % of the never-seen regions are reported and nothing that was seen.
 
-The image work (connected components, contours, polygons, the small-hole
-opening) is OpenCV's on arrays; this module reads and writes no files.
+The image work (connected components, contours, polygons, watershed, the
+small-hole opening) is OpenCV's on arrays; this module reads and writes no files.
 """
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import combinations
@@ -151,6 +183,19 @@ class OcclusionParams(Params):
         doc="More than two images: two at a time, then the result against the next; "
         "false = one consensus of all (any two that agree).",
     )  # fmt: skip
+    vote: bool = param(
+        True, flag(), source="beyond the thesis (bench_occlusion.py, tuned on vtest)",
+        doc="Three or more images, two at a time, with boundary separation: where more "
+        "than half of the images agree and the chain's result differs, each part takes "
+        "whichever of the two is continuous across its boundary (eq 2-6); false = the "
+        "chain alone (the thesis).",
+    )  # fmt: skip
+    vote_tolerance: float = param(
+        5.0, number(0, 256, lo_open=True), unit="grey levels (8-bit)",
+        source="beyond the thesis (bench_occlusion.py, tuned on vtest)",
+        doc="The chain's result and the majority differ where a channel differs by more "
+        "than this.",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -234,6 +279,9 @@ class CleanResult:
     hole_list : tuple of Hole
     unresolved_regions : tuple of Region
         The connected parts of ``unresolved`` (image -1).
+    majority : (H, W) bool
+        Pixels taken from the majority of the images instead of the chain's
+        result (``vote``, module notes 11; their source is -1, consensus).
     """
 
     image: np.ndarray
@@ -242,6 +290,7 @@ class CleanResult:
     unresolved: np.ndarray
     hole_list: tuple[Hole, ...]
     unresolved_regions: tuple[Region, ...]
+    majority: np.ndarray
 
 
 # ---------------------------------------------------------------- inputs
@@ -280,8 +329,8 @@ def _stack(images: Sequence[np.ndarray]) -> tuple[np.ndarray, float]:
 
 
 # ---------------------------------------------------------------- eqs 2-1 .. 2-4
-def _consensus(f: np.ndarray, p: OcclusionParams) -> tuple[np.ndarray, np.ndarray]:
-    """U (eq 2-1; zeros in the holes) and its mask, from the pairs of images.
+def _consensus(f: np.ndarray, p: OcclusionParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """U (eq 2-1; zeros in the holes), its mask and the number of images in it.
 
     Of the agreeing pairs, the one nearest in RGB is taken; U is the per-channel
     median of it and every other image that agrees with one of its two (with two
@@ -317,13 +366,26 @@ def _consensus(f: np.ndarray, p: OcclusionParams) -> tuple[np.ndarray, np.ndarra
     member |= np.take_along_axis(agree, pi[None, None], 0)[0]
     member |= np.take_along_axis(agree, pj[None, None], 0)[0]
     member &= cons
-    vals = np.where(member[..., None], f, np.inf)
-    vals.sort(axis=0)
-    cnt = np.maximum(member.sum(axis=0), 1)[None, ..., None]
-    lo = np.take_along_axis(vals, np.broadcast_to((cnt - 1) // 2, (1, h, w, c)), 0)[0]
-    hi = np.take_along_axis(vals, np.broadcast_to(cnt // 2, (1, h, w, c)), 0)[0]
-    u = np.where(cons[..., None], 0.5 * (lo + hi), 0.0).astype(np.float32)
-    return u, cons
+    count = member.sum(axis=0)
+    mem = member[..., None]
+    if m <= 3:  # one or two members' mean, or the median of three, without a sort
+        lo = np.where(mem, f, np.inf).min(axis=0)
+        hi = np.where(mem, f, -np.inf).max(axis=0)
+        lo[~cons], hi[~cons] = 0.0, 0.0  # no member: a hole
+        mid = 0.5 * (lo + hi)
+        if m == 3:
+            a, b, d3 = f
+            med3 = np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), d3))
+            mid = np.where((count == 3)[..., None], med3, mid)
+    else:
+        vals = np.where(mem, f, np.inf)
+        vals.sort(axis=0)
+        cnt = np.maximum(count, 1)[None, ..., None]
+        lo = np.take_along_axis(vals, np.broadcast_to((cnt - 1) // 2, (1, h, w, c)), 0)[0]
+        hi = np.take_along_axis(vals, np.broadcast_to(cnt // 2, (1, h, w, c)), 0)[0]
+        mid = 0.5 * (lo + hi)
+    u = np.where(cons[..., None], mid, 0.0).astype(np.float32)
+    return u, cons, count
 
 
 # ---------------------------------------------------------------- boundaries
@@ -383,20 +445,59 @@ def _runs(lab: np.ndarray) -> list[tuple[int, int, int]]:
 
 def _merge_short(lab: np.ndarray, min_run: int) -> np.ndarray:
     """Relabel runs shorter than ``min_run`` with the value of their longer neighbour,
-    shortest first, until none is left (or one run)."""
-    lab = lab.copy()
+    shortest first, until none is left (or one run).
+
+    Of runs of one length, the one starting first (in index order) goes first; on a
+    tie of the neighbours' lengths, the previous one's value is taken. Each merge
+    joins the run to its neighbour (and to the run beyond, when that has the same
+    value); the runs are a cyclic linked list and a heap of (length, start), so a
+    contour of K pixels in R runs takes O(K + R log R).
+    """
+    lab = np.asarray(lab)
+    runs = _runs(lab)
+    r = len(runs)
+    if r == 1 or min(ln for _, ln, _ in runs) >= min_run:
+        return lab.copy()
     n = lab.size
-    while True:
-        runs = _runs(lab)
-        if len(runs) == 1:
-            return lab
-        i = min(range(len(runs)), key=lambda k: runs[k][1])
-        s, ln, _ = runs[i]
+    start = [s for s, _, _ in runs]
+    length = [ln for _, ln, _ in runs]
+    value = [v for _, _, v in runs]
+    prv = [(i - 1) % r for i in range(r)]
+    nxt = [(i + 1) % r for i in range(r)]
+    alive = [True] * r
+    heap = [(length[i], start[i], i) for i in range(r)]
+    heapq.heapify(heap)
+    left = r
+
+    def unlink(i: int) -> None:
+        nonlocal left
+        alive[i] = False
+        nxt[prv[i]], prv[nxt[i]] = nxt[i], prv[i]
+        left -= 1
+
+    while left > 1:
+        ln, st, i = heapq.heappop(heap)
+        if not alive[i] or ln != length[i] or st != start[i]:
+            continue  # a stale entry
         if ln >= min_run:
-            return lab
-        prev, nxt = runs[i - 1], runs[(i + 1) % len(runs)]
-        v = prev[2] if prev[1] >= nxt[1] else nxt[2]
-        lab[np.arange(s, s + ln) % n] = v
+            break
+        a, b = prv[i], nxt[i]
+        if length[a] >= length[b]:  # into the previous run (and the next if it is alike)
+            keep, gone = a, [i] + ([b] if b != a and value[b] == value[a] else [])
+        elif a != b and value[a] == value[b]:  # into the next, which joins the previous
+            keep, gone = a, [i, b]
+        else:  # into the next: it starts where this run started
+            keep, gone = b, [i]
+            start[b] = start[i]
+        for g in gone:
+            length[keep] += length[g]
+            unlink(g)
+        heapq.heappush(heap, (length[keep], start[keep], keep))
+    out = np.empty_like(lab)
+    for i in range(r):
+        if alive[i]:
+            out[np.arange(start[i], start[i] + length[i]) % n] = value[i]
+    return out
 
 
 def _contour_labels(dc: np.ndarray, order: np.ndarray, p: OcclusionParams) -> np.ndarray:
@@ -419,14 +520,95 @@ def _contour_labels(dc: np.ndarray, order: np.ndarray, p: OcclusionParams) -> np
 
 
 # ---------------------------------------------------------------- one major hole
+def _occluded(win: np.ndarray, sub: np.ndarray, cnt: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """Where one image shows an occluder inside the hole ``sub``: OpenCV's
+    watershed of its pixels (``win``, (h, w, C) grey levels) from the contour
+    ``cnt``, seeded per contour pixel by ``seed`` (:func:`_seeds`: 2 occluder,
+    1 background, 0 none); the watershed's own lines count as occluder."""
+    img = np.clip(np.rint(win), 0, 255).astype(np.uint8)
+    if img.shape[2] == 1:
+        img = np.repeat(img, 3, axis=2)
+    markers = np.where(sub, 0, 3).astype(np.int32)  # 3: outside the hole
+    markers[cnt[:, 1], cnt[:, 0]] = seed
+    cv2.watershed(np.ascontiguousarray(img), markers)
+    return sub & ((markers == 2) | (markers == -1))  # -1: the watershed's lines
+
+
+def _seeds(dc: np.ndarray, p: OcclusionParams) -> np.ndarray:
+    """The watershed seeds of each image along a contour (``dc``: (K, M) d): 2
+    (occluder) where its d, median-filtered over ``smooth`` pixels, exceeds
+    ``unresolved`` or another image's, 1 (background) elsewhere (runs shorter than
+    ``min_run`` merged into their neighbours), 0 where d is unknown."""
+    known = np.isfinite(dc).all(axis=1)
+    dk = dc[known]
+    if p.smooth > 1 and dk.shape[0] > p.smooth:
+        dk = ndimage.median_filter(dk, size=(p.smooth, 1), mode="wrap")
+    seeds = np.zeros(dc.shape, np.int64)
+    occ = (dk > p.unresolved) | (dk > dk.min(axis=1, keepdims=True))
+    for k in range(dc.shape[1]):
+        occ[:, k] = _merge_short(occ[:, k], p.min_run)
+    seeds[known] = np.where(occ, 2, 1)
+    return seeds
+
+
+def _never_seen(
+    f_box: np.ndarray,
+    fill: np.ndarray,
+    sub: np.ndarray,
+    cnt: np.ndarray,
+    dc: np.ndarray,
+    p: OcclusionParams,
+) -> np.ndarray:
+    """The parts of a cut hole that every image shows occluded (module notes, 10).
+
+    ``fill`` (h, w, C): the box as the cut fills it (U outside the hole). Each
+    image's occluder is grown from the contour pixels where that image is
+    discontinuous (:func:`_occluded`); where all of them meet (the lens between
+    two overlapping passers-by, which the contour touches at two points only) no
+    image may have seen the background. Strips where two occluders' edges meet
+    are dropped (a 3 x 3 opening, then parts spanning fewer than ``min_run``
+    pixels), and a part is kept only where every image is discontinuous along its
+    own boundary (``L_mp / k`` against the filled surroundings, eq 2-6, at least
+    ``brightness``): an image that continues its surroundings there saw it.
+    """
+    both = sub.copy()
+    seeds = _seeds(dc, p)
+    for k in range(f_box.shape[0]):
+        both &= _occluded(f_box[k], sub, cnt, seeds[:, k])
+        if not both.any():
+            return both
+    opened = cv2.morphologyEx(both.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
+    size = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT])
+    keep = size >= p.min_run
+    keep[0] = False
+    cand = keep[lab]
+    if not cand.any():
+        return cand
+    ys, xs, d = _boundary(f_box, fill, cand)
+    lb = lab[ys, xs]
+    nb = np.maximum(np.bincount(lb, minlength=n), 1)
+    mean_d = np.stack([np.bincount(lb, d[:, k], minlength=n) / nb for k in range(d.shape[1])])
+    keep &= mean_d.min(axis=0) >= p.brightness
+    return np.asarray(keep[lab])
+
+
 def _separate(
-    sub: np.ndarray, dmap: np.ndarray, origin: tuple[int, int], p: OcclusionParams
-) -> tuple[np.ndarray, dict[int, float]] | None:
-    """Cut one hole (``sub``: its mask in its box) into sub-holes.
+    sub: np.ndarray,
+    dmap: np.ndarray,
+    f_box: np.ndarray,
+    u_box: np.ndarray,
+    origin: tuple[int, int],
+    p: OcclusionParams,
+) -> tuple[np.ndarray, dict[int, float], np.ndarray] | None:
+    """Cut one hole (``sub``: its mask in its box; ``f_box``, ``u_box``: the images
+    and the consensus image U in the box) into sub-holes.
 
     Returns the image of each pixel of the box (-1 unresolved, -2 outside the
-    hole) and the mean d of each label along its runs, or None when the contour
-    says one image (no cut).
+    hole), the mean d of each label along its runs and the image an unresolved
+    pixel is filled from (-2: Herley's, the hole's smallest ``L_mp``; the cut's
+    image for a never-seen part of a cut sub-hole), or None when the contour says
+    one image (no cut).
     """
     x0, y0 = origin
     contours, _ = cv2.findContours(sub.astype(np.uint8), cv2.RETR_EXTERNAL,
@@ -448,8 +630,11 @@ def _separate(
         sel = (lab == v) & ok
         col = order[0] if v == UNRESOLVED else v
         means[v] = float(dc[sel, col].mean()) if sel.any() else float("nan")
+    guess = np.full(sub.shape, -2, np.int64)
     if len(runs) == 1:
-        return None if runs[0][2] != UNRESOLVED else (np.where(sub, UNRESOLVED, -2), means)
+        if runs[0][2] != UNRESOLVED:
+            return None
+        return np.where(sub, UNRESOLVED, -2), means, guess
     k = cnt.shape[0]
     assign = np.full(sub.shape, -2, np.int64)
     poly = np.zeros(sub.shape, np.uint8)
@@ -476,7 +661,12 @@ def _separate(
         if left.any():
             _, (iy, ix) = ndimage.distance_transform_edt(assign == -2, return_indices=True)
             assign[left] = assign[iy[left], ix[left]]
-    return assign, means
+    fill = np.where(sub[..., None], f_box[np.where(assign >= 0, assign, order[0]),
+                                        *np.indices(sub.shape)], u_box)  # fmt: skip
+    lens = _never_seen(f_box, fill, sub, cnt, dc, p) & (assign >= 0)
+    guess[lens] = assign[lens]  # filled as the cut says, but reported
+    assign[lens] = UNRESOLVED
+    return assign, means, guess
 
 
 # ---------------------------------------------------------------- regions
@@ -520,7 +710,7 @@ def _clean(f: np.ndarray, p: OcclusionParams, stage: int, names: np.ndarray) -> 
     """Steps 3 to 9 on the images ``f`` (M, H, W, C) at once; ``names`` maps a local
     image index to the one reported (the input's index, or PREVIOUS)."""
     m, h, w, _ = f.shape
-    u, cons = _consensus(f, p)
+    u, cons, _ = _consensus(f, p)
     out = u.copy()
     source = np.full((h, w), CONSENSUS, np.int16)
 
@@ -557,21 +747,26 @@ def _clean(f: np.ndarray, p: OcclusionParams, stage: int, names: np.ndarray) -> 
         sub = hole_lab[y0 : y0 + bh, x0 : x0 + bw] == hid
         major = ar > p.keep / 100.0 * largest
         best = int(np.argmin(mean_d[hid]))
-        sep = _separate(sub, dmap, (x0, y0), p) if (major and p.separation) else None
+        f_box = f[:, y0 : y0 + bh, x0 : x0 + bw]
+        u_box = u[y0 : y0 + bh, x0 : x0 + bw]
+        sep = _separate(sub, dmap, f_box, u_box, (x0, y0), p) if (major and p.separation) else None
         if sep is None:
             bad = bool(mean_d[hid, best] > p.unresolved)
             assign = np.where(sub, UNRESOLVED if bad else best, -2)
             means = {UNRESOLVED if bad else best: float(mean_d[hid, best])}
+            guess = np.full(sub.shape, -2, np.int64)
         else:
-            assign, means = sep
+            assign, means, guess = sep
+        fill = np.where(assign >= 0, assign, np.where(guess >= 0, guess, best))
         parts: list[Region] = []
         win = out[y0 : y0 + bh, x0 : x0 + bw]
         src = source[y0 : y0 + bh, x0 : x0 + bw]
         for v in sorted(set(np.unique(assign[sub]).tolist())):
             sel = assign == v
-            k = best if v == UNRESOLVED else v
-            win[sel] = f[k, y0 : y0 + bh, x0 : x0 + bw][sel]
-            src[sel] = k
+            for k in np.unique(fill[sel]):
+                at = sel & (fill == k)
+                win[at] = f_box[k][at]
+                src[at] = k
             if v == UNRESOLVED:
                 unresolved[y0 : y0 + bh, x0 : x0 + bw] |= sel
             shown = UNRESOLVED if v == UNRESOLVED else int(names[v])
@@ -582,6 +777,35 @@ def _clean(f: np.ndarray, p: OcclusionParams, stage: int, names: np.ndarray) -> 
                  int(names[best]), tuple(parts))
         )  # fmt: skip
     return _Stage(out, source, hole_lab, unresolved, holes)
+
+
+def _vote(f: np.ndarray, out: np.ndarray, p: OcclusionParams) -> tuple[np.ndarray, np.ndarray]:
+    """The chain's result ``out`` with the majority's parts (module notes, 11).
+
+    Returns the image and the pixels taken from the majority: the connected parts
+    where more than half of the images agree (one consensus of all, eq 2-1) and
+    their U differs from ``out`` by more than ``vote_tolerance`` in a channel,
+    whose U is more continuous across the part's boundary than ``out`` (the mean
+    d of eq 2-5 over the part's internal boundary, against the mean of the two
+    outside it, where they are within the tolerance).
+    """
+    m = f.shape[0]
+    u, cons, count = _consensus(f, p)
+    major = cons & (2 * count > m)
+    cand = np.where(major[..., None], u, out)
+    differ = major & (np.abs(cand - out).max(axis=2) > p.vote_tolerance)
+    if not differ.any():
+        return out, differ
+    n, lab = cv2.connectedComponents(differ.astype(np.uint8), connectivity=8)
+    ys, xs, d = _boundary(np.stack([out, cand]), 0.5 * (out + cand), differ)
+    lb = lab[ys, xs]
+    nb = np.maximum(np.bincount(lb, minlength=n), 1)
+    chain_d = np.bincount(lb, d[:, 0], minlength=n) / nb
+    major_d = np.bincount(lb, d[:, 1], minlength=n) / nb
+    take = major_d < chain_d
+    take[0] = False
+    voted = take[lab]
+    return np.where(voted[..., None], cand, out), voted
 
 
 def remove_occlusions(
@@ -596,7 +820,8 @@ def remove_occlusions(
         (normalised RGB is symmetric in them).
     params : OcclusionParams, optional
         Defaults: alpha 5 (percent), brightness 20 and unresolved 30 grey levels,
-        min_hole 0.01 %, keep 5 %, boundary separation on, images two at a time.
+        min_hole 0.01 %, keep 5 %, boundary separation on, images two at a time
+        with the majority vote (tolerance 5 grey levels).
 
     Returns
     -------
@@ -630,14 +855,21 @@ def remove_occlusions(
             source = np.where(new, k, np.where(kept, source, st.source)).astype(np.int16)
             if k == 1:
                 source[kept] = 0
-            # a region still unresolved stays so unless image k filled it
-            unresolved = (unresolved & ~new) | st.unresolved
+            # a region still unresolved stays so where it is still filled from the
+            # result so far (in a hole of this stage); where image k agrees with that
+            # guess, the occluder is seen alike twice: static, and it stays unreported
+            unresolved = (unresolved & kept) | st.unresolved
             off = len(hole_list)
             holes = np.where(st.holes > 0, st.holes + off, holes).astype(np.int32)
             hole_list += [_renumber(hl, hl.id + off) for hl in st.hole_list]
             out = st.out
+    voted = np.zeros((h, w), bool)
+    if p.chain and p.vote and p.separation and m >= 3:
+        out, voted = _vote(f, out, p)
+        source[voted] = CONSENSUS
+        unresolved &= ~voted
     img = np.asarray(images[0])
     res = np.rint(out / np.float32(scale)).clip(0, np.iinfo(img.dtype).max).astype(img.dtype)
     res = res.reshape(img.shape)
     unres = tuple(_regions(unresolved, UNRESOLVED, float("nan"), (0, 0), m - 1))
-    return CleanResult(res, holes, source, unresolved, tuple(hole_list), unres)
+    return CleanResult(res, holes, source, unresolved, tuple(hole_list), unres, voted)

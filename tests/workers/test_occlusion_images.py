@@ -15,6 +15,8 @@ from workers.occlusion_images import (
     PREVIOUS,
     UNRESOLVED,
     OcclusionParams,
+    _merge_short,
+    _runs,
     remove_occlusions,
 )
 
@@ -35,8 +37,10 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 # ---------------------------------------------------------------- parameters
 def test_params_round_trip_and_range_errors() -> None:
-    p = OcclusionParams(alpha=7.5, separation=False)
+    p = OcclusionParams(alpha=7.5, separation=False, vote=False, vote_tolerance=12.0)
     assert OcclusionParams.from_dict(p.to_dict()) == p
+    with pytest.raises(ParameterError, match="vote_tolerance"):
+        OcclusionParams(vote_tolerance=0)
     with pytest.raises(ParameterError, match=r"alpha = -1.*valid"):
         OcclusionParams(alpha=-1)
     with pytest.raises(ParameterError, match="min_hole"):
@@ -156,6 +160,45 @@ def test_a_region_occluded_in_every_image_is_reported() -> None:
     assert reg.box == (20, 10, 15, 20) and reg.area == 300 and reg.image == UNRESOLVED
 
 
+def _overlapping(h: int = 48, w: int = 56) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Two occluders, one in each image, overlapping diagonally: their common part
+    (rows 18..29, columns 20..27) was never seen and meets the hole's contour at
+    two corners only. Returns the images, the background and that lens."""
+    bg = _background(h, w, 6)
+    rng = np.random.default_rng(7)
+    a, b = bg.copy(), bg.copy()
+    a[8:30, 8:28] = np.clip(rng.normal((210, 50, 40), 6, (22, 20, 3)), 0, 255)
+    b[18:40, 20:40] = np.clip(rng.normal((40, 60, 200), 6, (22, 20, 3)), 0, 255)
+    lens = np.zeros((h, w), bool)
+    lens[18:30, 20:28] = True
+    return [a, b], bg, lens
+
+
+@pytest.mark.parametrize("params", [OcclusionParams(), EXACT])
+def test_the_lens_of_two_overlapping_occluders_is_reported(params: OcclusionParams) -> None:
+    ims, _bg, lens = _overlapping()
+    r = remove_occlusions(ims, params=params)
+    assert r.unresolved[lens].mean() >= 0.9
+    assert not r.unresolved[~lens].any()  # what one image saw is not reported
+    (reg,) = r.unresolved_regions
+    x, y, w, h = reg.box
+    assert abs(x - 20) <= 1 and abs(y - 18) <= 1 and abs(w - 8) <= 1 and abs(h - 12) <= 1
+    # reported, not refilled: each side keeps the image of its sub-hole
+    assert set(np.unique(r.source[lens]).tolist()) <= {0, 1}
+    (hole,) = r.hole_list
+    assert sorted(s.image for s in hole.sub_holes) == [UNRESOLVED, 0, 1]
+    # the parts seen once come from the image that saw them
+    assert np.all(r.source[10:16, 10:26] == 1) and np.all(r.source[32:38, 22:38] == 0)
+
+
+def test_a_lens_seen_by_a_third_image_is_filled_from_it_and_not_reported() -> None:
+    ims, bg, lens = _overlapping()
+    r = remove_occlusions([*ims, bg.copy()], params=EXACT)
+    assert not r.unresolved.any() and not r.unresolved_regions
+    assert np.abs(r.image[lens].astype(int) - bg[lens]).max() <= 3
+    assert np.all(r.source[lens] == 2)
+
+
 def test_two_at_a_time_removes_a_passer_by_seen_twice_at_one_place() -> None:
     """A man standing still in images 0 and 2 (the same pixels): the pairs (0, 1) and
     then (result, 2) remove him; one consensus of all keeps him (0 and 2 agree)."""
@@ -170,6 +213,27 @@ def test_two_at_a_time_removes_a_passer_by_seen_twice_at_one_place() -> None:
     assert np.abs(once.image[10:26, 15:23].astype(int) - bg[10:26, 15:23]).max() > 20
     assert {h.stage for h in chain.hole_list} == {1, 2}
     assert any(h.images == (PREVIOUS, 2) for h in chain.hole_list)
+    # images 0 and 2 are a majority there, but their man is not continuous with
+    # his surroundings while the chain's background is: the vote keeps the chain
+    assert not chain.majority[10:26, 15:23].any()
+
+
+def test_the_majority_mends_a_speck_the_chain_halves_twice() -> None:
+    """A speck in image 0 small enough for the small-hole filter: two at a time it
+    becomes the mean of 0 and 1, then of that and 2 (a quarter of it is left);
+    images 1 and 2 agree there, and their background continues its surroundings."""
+    bg = _background(40, 40, 8)
+    ims = [bg.copy() for _ in range(3)]
+    ims[0][20:22, 20:22] = (250, 250, 250)
+    voted = remove_occlusions(ims, params=OcclusionParams(min_hole=1.0))
+    chain = remove_occlusions(ims, params=OcclusionParams(min_hole=1.0, vote=False))
+    assert np.abs(chain.image.astype(int) - bg).max() > 20
+    assert not chain.majority.any()
+    assert np.abs(voted.image.astype(int) - bg).max() <= 3
+    assert voted.majority.sum() == 4 and voted.majority[20:22, 20:22].all()
+    assert np.all(voted.source[20:22, 20:22] == CONSENSUS)
+    # two images: no majority to take (one consensus is the method itself)
+    assert not remove_occlusions(ims[:2], params=OcclusionParams(min_hole=1.0)).majority.any()
 
 
 def test_planted_scene_separation_beats_herley_and_reports_every_never_seen_region() -> None:
@@ -190,6 +254,69 @@ def test_planted_scene_separation_beats_herley_and_reports_every_never_seen_regi
     for reg in sep.unresolved_regions:  # precision: nothing reported that was seen
         x, y, w, h = reg.box
         assert s.never_seen[y : y + h, x : x + w].any()
+
+
+def test_planted_scenes_with_two_photos_report_the_lenses_and_nothing_seen() -> None:
+    """Two photos: the lens of each overlapping pair and the occluder in both photos
+    are never seen; at least 90 % of them (half their pixels) are reported, and no
+    reported region holds only pixels that were seen."""
+    found, regions, false = [], 0, 0
+    for seed in range(6):
+        s = planted_photos(n_photos=2, single=3, overlap=2, touch=2, everywhere=1, seed=seed)
+        r = remove_occlusions(list(s.photos))
+        n, lab = cv2.connectedComponents(s.never_seen.astype(np.uint8))
+        found += [r.unresolved[lab == k].mean() >= 0.5 for k in range(1, n)]
+        for reg in r.unresolved_regions:
+            x, y, w, h = reg.box
+            regions += 1
+            false += not s.never_seen[y : y + h, x : x + w].any()
+    assert len(found) == 18 and np.mean(found) >= 0.9
+    assert regions >= 16 and false == 0
+
+
+# ---------------------------------------------------------------- runs on a contour
+def _merge_short_reference(lab: np.ndarray, min_run: int) -> np.ndarray:
+    """The rule spelled out: relabel the shortest run (the first of equal ones) with
+    its longer neighbour's value (the previous one's on a tie), recount, repeat."""
+    lab = lab.copy()
+    n = lab.size
+    while True:
+        runs = _runs(lab)
+        if len(runs) == 1:
+            return lab
+        i = min(range(len(runs)), key=lambda k: runs[k][1])
+        s, ln, _ = runs[i]
+        if ln >= min_run:
+            return lab
+        prev, nxt = runs[i - 1], runs[(i + 1) % len(runs)]
+        lab[np.arange(s, s + ln) % n] = prev[2] if prev[1] >= nxt[1] else nxt[2]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    lab=st.lists(st.integers(0, 3), min_size=1, max_size=80),
+    blocks=st.integers(1, 6),
+    min_run=st.integers(1, 12),
+    as_bool=st.booleans(),
+)
+def test_merge_short_is_the_rule(lab: list[int], blocks: int, min_run: int, as_bool: bool) -> None:
+    a = np.repeat(np.array(lab), blocks)  # runs of several pixels too
+    a = (a % 2).astype(bool) if as_bool else a
+    got = _merge_short(a, min_run)
+    assert got.dtype == a.dtype
+    np.testing.assert_array_equal(got, _merge_short_reference(a, min_run))
+
+
+def test_merge_short_on_a_long_contour_is_fast() -> None:
+    """20 000 contour pixels of noise (10 000 runs): a heap, not a recount per merge
+    (the recount took 0.26 s at 2 000 pixels, 100 times longer at 20 000)."""
+    import time
+
+    a = np.random.default_rng(0).integers(0, 2, 20_000).astype(bool)
+    t = time.perf_counter()
+    got = _merge_short(a, 8)
+    assert time.perf_counter() - t < 1.0
+    assert all(ln >= 8 for _, ln, _ in _runs(got)) or len(_runs(got)) == 1
 
 
 # ---------------------------------------------------------------- properties
