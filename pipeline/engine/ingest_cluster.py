@@ -11,8 +11,8 @@ rounds of tasks, the driver holding only per-division counts between them:
    store's CSR offsets and, for every piece, the first store row of its points in
    each division (earlier pieces first, so points keep their input order inside a
    division, exactly as the driver's own stable sort); the task reads the piece
-   again, puts its rows in store order and writes them, with their store rows, to
-   its own ``staging/<piece>/`` group of the store;
+   again, puts its rows in store order and writes them, with their store rows,
+   packed into one array of its own, ``staging/<piece>``, of the store;
 3. **shard** (one task per shard of the point arrays): gathers the rows of every
    piece that fall in its shard (a contiguous run of each piece's staging) and
    writes the shard whole, so that no two tasks ever write into one shard (the
@@ -245,14 +245,24 @@ def scatter_piece(
     rank = np.arange(n_all) - np.repeat(run, np.diff(np.r_[run, n_all]))
     dest = starts[k] + rank
     store = TileStore.open(store_path, mode="r+")
-    base = f"{STAGING}/{pi:06d}"
+    rows = np.empty(n_all, dtype=_row_dtype(fields))  # one packed array: one write, one read
+    rows["dest"] = dest
     for f in fields:
-        data = np.take(cols.pop(f), order, axis=0)
-        store.write_array(
-            f"{base}/{f}", data, chunks=(_STAGING_CHUNK, *data.shape[1:]), compressors=None
-        )
-    store.write_array(f"{base}/dest", dest, chunks=(_STAGING_CHUNK,), compressors=None)
+        rows[f] = np.take(cols.pop(f), order, axis=0)
+    raw = rows.view(np.uint8).reshape(n_all, rows.dtype.itemsize)
+    store.write_array(
+        f"{STAGING}/{pi:06d}", raw, chunks=(_STAGING_CHUNK, raw.shape[1]), compressors=None
+    )
     return np.searchsorted(dest, shard_edges).astype(np.int64)
+
+
+def _row_dtype(fields: Sequence[str]) -> np.dtype:
+    """A staging row: its store row (``dest``) and every field, packed."""
+    spec: list[tuple[Any, ...]] = [("dest", "<i8")]
+    for f in fields:
+        dtype, tail = POINT_FIELDS[f]
+        spec.append((f, np.dtype(dtype).newbyteorder("<"), tail) if tail else (f, dtype))
+    return np.dtype(spec)
 
 
 def write_shard(
@@ -269,18 +279,16 @@ def write_shard(
     n = row1 - row0
     buf = {f: np.empty((n, *POINT_FIELDS[f][1]), dtype=POINT_FIELDS[f][0]) for f in fields}
     seen = np.zeros(n, dtype=np.int64)
-    names = ["dest", *fields]
-    data = store.read_windows(
-        [(f"{STAGING}/{pi:06d}/{f}", slice(lo, hi)) for pi, lo, hi in runs for f in names]
-    )
-    for j, (pi, lo, hi) in enumerate(runs):
-        got = data[j * len(names) : (j + 1) * len(names)]
-        at = got[0] - row0
+    dt = _row_dtype(fields)
+    data = store.read_windows([(f"{STAGING}/{pi:06d}", slice(lo, hi)) for pi, lo, hi in runs])
+    for (pi, lo, hi), raw in zip(runs, data, strict=True):
+        rows = np.ascontiguousarray(raw).view(dt).reshape(-1)
+        at = rows["dest"] - row0
         if at.size and (at[0] < 0 or at[-1] >= n):
             raise StoreError(f"internal: staging run {pi} {lo}:{hi} leaves shard {s}")
         seen[at] += 1  # a run's rows are distinct (increasing)
-        for f, rows in zip(fields, got[1:], strict=True):
-            buf[f][at] = rows
+        for f in fields:
+            buf[f][at] = rows[f]
     if not np.all(seen == 1):
         bad = int(np.count_nonzero(seen != 1))
         raise StoreError(
