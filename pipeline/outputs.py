@@ -93,6 +93,7 @@ def merge_divisions(
 
 # -------------------------------------------------------------------- tables
 TABLE_GROUPS = {"sv_": "supervoxels", "patch_": "patches"}  # block table prefix -> store group
+_READ_BATCH = 32  # blocks' table parts read at once by merge_tables
 
 
 TABLE_CHUNK = 1 << 18  # rows of a chunk of the job-wide tables (and of the driver's buffer)
@@ -112,8 +113,8 @@ def merge_tables(
         store.remove_group(group)
     if not names:
         return {}
-    # one table at a time, block by block, written in whole chunks: the driver holds
-    # one block's table and one chunk, never a job-wide table (issue 16, driver memory)
+    # one table at a time, _READ_BATCH blocks at a time, written in whole chunks: the
+    # driver holds those blocks' parts and one chunk, never a job-wide table (issue 16)
     rows: dict[str, int] = {}
     arrays_of = {b: set(store.block_arrays(b)) for b in blocks}
     for n in names:
@@ -123,7 +124,8 @@ def merge_tables(
         have = [b for b in blocks if n in arrays_of[b]]
         if not have:
             continue
-        metas = [store.block_array_info(b, n) for b in have]  # (shape, dtype) of each
+        metas = [m for i in range(0, len(have), _READ_BATCH)  # (shape, dtype) of each
+                 for m in store.read_blocks_array(have[i : i + _READ_BATCH], n, data=False)]  # fmt: skip
         total = int(sum(int(shape[0]) for shape, _ in metas))
         if total == 0 and prefix == "sv_" and n != "sv_id":
             continue  # e.g. super-voxel features of a chain without super-voxels
@@ -139,8 +141,13 @@ def merge_tables(
         )
         buf: list[np.ndarray] = []
         n_buf = at = 0
+        batch: list[np.ndarray] = []
         for i, b in enumerate(have):
-            part = store.read_block(b, n)
+            if i % _READ_BATCH == 0:  # the next blocks' parts at once (few MB: a table's rows)
+                batch = store.read_blocks_array(have[i : i + _READ_BATCH], n)
+            part = batch[i % _READ_BATCH]
+            if part.shape[0] != metas[i][0][0]:
+                raise StoreError(f"{store.path}: block {b}'s {n} changed while it was merged")
             buf.append(part)
             n_buf += part.shape[0]
             last = i == len(have) - 1

@@ -1243,6 +1243,29 @@ class TileStore:
         a: Any = zarr.open_array(self._zarr(key), mode="r", zarr_format=3)
         return np.asarray(a[window])
 
+    def read_blocks_array(
+        self, blocks: Sequence[int], name: str, *, data: bool = True
+    ) -> list[Any]:
+        """The array ``name`` of each of ``blocks`` (opened and decoded concurrently,
+        one request after another being slow on an object store); with ``data =
+        False`` only each one's (shape, dtype), from its metadata."""
+        if not blocks:
+            return []
+
+        async def gather() -> list[Any]:
+            arrs = await asyncio.gather(
+                *[zarr.api.asynchronous.open_array(store=self._zarr(f"{block_key(b)}/{name}"),
+                                                   mode="r") for b in blocks]
+            )  # fmt: skip
+            if not data:
+                return [(tuple(int(v) for v in a.shape), a.dtype) for a in arrs]
+            return await asyncio.gather(
+                *[a.getitem(tuple(slice(None) for _ in a.shape)) for a in arrs]
+            )
+
+        out = zarr_sync(gather())
+        return out if not data else [np.asarray(r) for r in out]
+
     def read_windows(self, requests: Sequence[tuple[str, slice]]) -> list[np.ndarray]:
         """Rows ``window`` of several arrays ``key`` at once (opened and decoded
         concurrently): ``[(key, window), ...]`` -> the arrays in that order."""
