@@ -53,6 +53,12 @@ LAZY: dict[tuple[str, str], str] = {
     ("pipeline.engine.ingest", "pyproj"): "optional (only for inputs with a CRS)",
     ("pipeline.io.las", "pyproj"): "optional (only for inputs with a CRS)",
     ("pipeline.io.vpc", "pyproj"): "import time (~90 ms): only tiled outputs with a CRS",
+    # the store on a URL: fsspec/s3fs are the optional `s3` extra, botocore and aiohttp
+    # come with it; a local store never imports them
+    ("pipeline.engine.store", "fsspec"): "optional (the s3 extra): only a store on a URL",
+    ("pipeline.engine.store", "botocore"): "optional (the s3 extra): its errors named",
+    ("pipeline.engine.store", "aiohttp"): "optional (the s3 extra): its errors named",
+    ("pipeline.planes", "distributed"): "start-up time of the CLI (as pipeline.engine.graph)",
 }
 
 

@@ -88,7 +88,7 @@ from .igmm_sweep import indicator_sweep
 from .params import Params, choice, flag, integer, number, param
 from .plane_geometry import residual2, tls_planes
 
-__all__ = ["IgmmParams", "IgmmResult", "igmm"]
+__all__ = ["IgmmParams", "IgmmResult", "check_igmm_inputs", "finish_result", "igmm"]
 
 
 @dataclass(frozen=True)
@@ -252,9 +252,12 @@ class IgmmResult:
 
 
 # ---------------------------------------------------------------- the sampler
-def _check_inputs(
+def check_igmm_inputs(
     x: Any, weights: Any, scatter: Any
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The observations, weights and scatters of :func:`igmm` as float64 arrays,
+    checked (shapes, finiteness, weights > 0); shared with the region sampler
+    (:mod:`workers.igmm_regions`). Raises :class:`ShapeError` naming what is wrong."""
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 3:
         raise ShapeError(f"igmm: x has shape {x.shape}; it must be (N, 3) coordinates")
@@ -320,7 +323,7 @@ def igmm(
     IgmmResult
     """
     prm = params or IgmmParams()
-    x, w, S = _check_inputs(x, weights, scatter)
+    x, w, S = check_igmm_inputs(x, weights, scatter)
     if precision is None:
         om = np.ones(x.shape[0])
     else:
@@ -517,10 +520,12 @@ def igmm(
     _, map_sweep, lab = best
     if prm.split_gap > 0:
         lab = split_components(x, lab, float(prm.split_gap))
-    return _finish(x, lab, w, S, prm, loglik, ktrace, atrace, map_sweep, origin, state=best_state)
+    return finish_result(
+        x, lab, w, S, prm, loglik, ktrace, atrace, map_sweep, origin, state=best_state
+    )
 
 
-def _finish(
+def finish_result(
     x: np.ndarray,
     lab: np.ndarray,
     w: np.ndarray,

@@ -73,7 +73,7 @@ from scipy.spatial import cKDTree
 from scipy.special import gammaln
 
 from .errors import ParameterError, ShapeError
-from .igmm import IgmmParams, IgmmResult, _check_inputs, _finish, igmm
+from .igmm import IgmmParams, IgmmResult, check_igmm_inputs, finish_result, igmm
 from .igmm_moves import greedy_pairs, log_marginal, split_components, sum_moments, union_gain
 from .igmm_sampling import log_residual_density
 from .params import Params, integer, number, param
@@ -708,7 +708,7 @@ def merge_regions(
     ktrace = np.sum([r.n_clusters for r in results], axis=0).astype(np.int64)
     atrace = np.mean([r.alpha_trace for r in results], axis=0)
     map_sweep = int(np.median([r.map_sweep for r in results]))
-    res = _finish(
+    res = finish_result(
         xc, lab, w, scatter, params, loglik, ktrace, atrace, map_sweep, origin,
         state=(beta, wv, tau),
     )  # fmt: skip
@@ -754,7 +754,7 @@ def igmm_regions(
     -------
     RegionsRun
     """
-    x, w, S = _check_inputs(x, weights, scatter)
+    x, w, S = check_igmm_inputs(x, weights, scatter)
     N = x.shape[0]
     if precision is None:
         om = np.ones(N)

@@ -237,7 +237,7 @@ def test_demo_layout_flags_reach_the_simulator(tmp_path, capsys, monkeypatch):
 
     seen = {}
 
-    def fake_run_job(inputs, out, cfg, log=None, manifest=None):
+    def fake_run_job(inputs, out, cfg, log=None, manifest=None, **_kw):
         seen[out.name] = np.concatenate([laspy.read(p).xyz for p in inputs])
         return {"timings": {"total": 0.0}, "points_out": 0, "throughput_points_per_s": 0.0}
 

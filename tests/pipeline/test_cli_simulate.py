@@ -55,7 +55,7 @@ def test_simulate_refuses_a_folder_with_other_files_and_a_non_integer(tmp_path, 
 def test_demo_from_the_threshold_runs_on_a_city_and_reuses_it(tmp_path, capsys, monkeypatch):
     seen = []
 
-    def fake_run_job(inputs, out, cfg, log=None, manifest=None):
+    def fake_run_job(inputs, out, cfg, log=None, manifest=None, **_kw):
         seen.append((list(inputs), manifest))
         return {"timings": {"total": 0.0}, "points_out": 0, "throughput_points_per_s": 0.0}
 
