@@ -58,8 +58,6 @@ includes it.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -70,7 +68,7 @@ import numpy as np
 
 from pipeline.config import JobConfig
 from pipeline.engine.ingest import content_hash
-from pipeline.engine.store import TileStore
+from pipeline.engine.store import TileStore, key_digest
 from pipeline.errors import ConfigError, InputError, JobError
 from pipeline.manifest import Manifest, ManifestPhoto
 from workers.colour_mapping import (
@@ -176,11 +174,6 @@ def check_colour_mapping(config: JobConfig, manifest: Manifest | None) -> None:
         read_photo(ph, f"--manifest {manifest.path} photo {i + 1}: ")
 
 
-def _shard_ranges(n: int, shard: int, per: int) -> list[tuple[int, int]]:
-    step = shard * per
-    return [(lo, min(n, lo + step)) for lo in range(0, n, step)]
-
-
 def _key(m: int, what: str) -> str:
     return f"colour/photo_{m:05d}_{what}"
 
@@ -191,9 +184,8 @@ def zbuffer_task(
     """Round 1 (module notes): photo ``m``'s z-buffer of every static point."""
     p = ColourParams.from_dict(params)
     store = TileStore.open(store_path, mode="r+")
-    shard = int(store.attrs["shard_points"])
     zbuf = np.full(zbuffer_shape(cam, p), np.inf)
-    for lo, hi in _shard_ranges(store.n_points, shard, 1):
+    for lo, hi in store.shard_ranges(1):
         if use_moving:
             xyz, mv = store.read_ranges([("xyz", lo, hi), ("moving", lo, hi)])
             xyz = xyz[mv == 0]
@@ -315,7 +307,7 @@ def _fingerprint(
         ],
         "params": params,
     }
-    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return key_digest(key)
 
 
 def _restore(store: TileStore, input_rgb: bool) -> None:
@@ -392,8 +384,7 @@ def run_colour_mapping(
     cells = [f.result()["cells_hit"] for f in futs]
     store.create_point_field("rgb")
     store.create_point_field("photo")
-    shard = int(store.attrs["shard_points"])
-    ranges = _shard_ranges(store.n_points, shard, _SHARDS_PER_TASK)
+    ranges = store.shard_ranges(_SHARDS_PER_TASK)
     futs = [
         client.submit(
             chunk_task,

@@ -45,7 +45,15 @@ from pipeline.engine.ingest_cluster import (
 from pipeline.engine.store import POINT_FIELDS, StoreURL, TileStore, parse_store
 from pipeline.engine.tiling import Grid, make_grid
 from pipeline.errors import InputError, StoreError
-from pipeline.io.readers import AsciiSource, AsciiStats, LasSource, PointChunk, Source, open_source
+from pipeline.io.readers import (
+    AsciiSource,
+    AsciiStats,
+    LasSource,
+    PointChunk,
+    Source,
+    chunk_bounds,
+    open_source,
+)
 
 __all__ = [
     "IngestResult",
@@ -315,17 +323,6 @@ def _outside(
     )
 
 
-def _chunk_bounds(ch: PointChunk, s: Source) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of a chunk; from the raw integers of LAS records (contiguous, cheap)."""
-    if ch.record is not None:
-        sc, of = np.asarray(s.info.scales), np.asarray(s.info.offsets)
-        raw = [np.asarray(ch.record[d]) for d in ("X", "Y", "Z")]
-        lo = np.array([r.min() for r in raw], dtype=np.float64) * sc + of
-        hi = np.array([r.max() for r in raw], dtype=np.float64) * sc + of
-        return np.minimum(lo, hi), np.maximum(lo, hi)  # a negative scale flips them
-    return ch.xyz.min(axis=0), ch.xyz.max(axis=0)
-
-
 def _sorted_write(
     store: TileStore, loaded: dict[str, np.ndarray], order: np.ndarray, shard: int
 ) -> None:
@@ -388,7 +385,7 @@ def _load_all(
             out["source"][sl] = si
             out["index"][sl] = np.arange(ch.start, ch.start + n)
             ordinals(sl)
-            lo, hi = _chunk_bounds(ch, s)
+            lo, hi = chunk_bounds(ch, s)
             mins = np.minimum(mins, lo)
             maxs = np.maximum(maxs, hi)
             at += n
@@ -834,7 +831,7 @@ class _BucketSpill:
                     n = len(ch)
                     d = grid.division_ordinal(ch.xyz[:, 0], ch.xyz[:, 1])
                     counts += np.bincount(d, minlength=n_div)
-                    lo, hi = _chunk_bounds(ch, s)
+                    lo, hi = chunk_bounds(ch, s)
                     mins, maxs = np.minimum(mins, lo), np.maximum(maxs, hi)
                     cols: dict[str, np.ndarray] = {"div": d, "xyz": ch.xyz}
                     if "rgb" in self.fields:

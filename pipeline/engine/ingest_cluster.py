@@ -39,7 +39,7 @@ import numpy as np
 from pipeline.engine.store import POINT_FIELDS, TileStore
 from pipeline.engine.tiling import Grid
 from pipeline.errors import InputError, StoreError
-from pipeline.io.readers import LasSource
+from pipeline.io.readers import LasSource, chunk_bounds
 
 __all__ = ["Piece", "cluster_count", "cluster_scatter", "plan_pieces"]
 
@@ -79,14 +79,6 @@ def _chunk_step(piece: Piece, chunk: int) -> int:
     return max(1, min(int(chunk), piece.n))
 
 
-def _bounds(ch: Any, s: LasSource) -> tuple[np.ndarray, np.ndarray]:
-    sc, of = np.asarray(s.info.scales), np.asarray(s.info.offsets)
-    raw = [np.asarray(ch.record[d]) for d in ("X", "Y", "Z")]
-    lo = np.array([r.min() for r in raw], dtype=np.float64) * sc + of
-    hi = np.array([r.max() for r in raw], dtype=np.float64) * sc + of
-    return np.minimum(lo, hi), np.maximum(lo, hi)
-
-
 def _reachable(src: LasSource, want: int) -> None:
     """The input is at its path on this worker, with the size the driver saw."""
     try:
@@ -123,7 +115,7 @@ def count_piece(
     for ch in src.chunks(_chunk_step(piece, chunk), fields=(), first=piece.first, stop=piece.stop):
         ix, iy = g.division_cells(ch.xyz[:, 0], ch.xyz[:, 1])
         parts.append(iy * g.nx + ix)
-        a, b = _bounds(ch, src)
+        a, b = chunk_bounds(ch, src)
         lo, hi = np.minimum(lo, a), np.maximum(hi, b)
         n += len(ch)
     if n != piece.n:

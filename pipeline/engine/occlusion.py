@@ -33,8 +33,6 @@ classification 1, no patch).
 
 from __future__ import annotations
 
-import hashlib
-import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -43,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.config import JobConfig
-from pipeline.engine.store import TileStore
+from pipeline.engine.store import TileStore, key_digest
 from pipeline.errors import ConfigError
 from pipeline.manifest import Manifest
 from workers.errors import ShapeError
@@ -93,11 +91,6 @@ def _grid_from_dict(d: dict[str, Any]) -> ScanGrid:
     return ScanGrid(**{**d, "station": np.asarray(d["station"], dtype=np.float64)})
 
 
-def _shard_ranges(n: int, shard: int, per: int) -> list[tuple[int, int]]:
-    step = shard * per
-    return [(lo, min(n, lo + step)) for lo in range(0, n, step)]
-
-
 def _rows_in_box(store: TileStore, mins: np.ndarray, maxs: np.ndarray) -> list[tuple[int, int]]:
     """Row ranges of the store's divisions that meet the xy box (mins, maxs), merged."""
     grid = store.grid
@@ -138,7 +131,7 @@ def station_task(
     shard = int(store.attrs["shard_points"])
     want = np.asarray(scans, dtype=np.uint16)
     parts: dict[int, list[np.ndarray]] = {s: [] for s in scans}
-    rows = _shard_ranges(store.n_points, shard, 1)
+    rows = store.shard_ranges(1)
     if box is not None:  # only the shards that hold a division meeting the box
         runs = _rows_in_box(store, np.asarray(box[0]), np.asarray(box[1]))
         touched = {k for a, b in runs for k in range(a // shard, (b - 1) // shard + 1)}
@@ -229,7 +222,7 @@ def _fingerprint(store: TileStore, manifest: Manifest, params: dict[str, Any]) -
         "positions": manifest.positions().tolist(),
         "params": params,
     }
-    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return key_digest(key)
 
 
 def run_occlusion(
@@ -317,8 +310,7 @@ def run_occlusion(
         margin = far * wide * max(gr["d_el"], gr["d_az"]) + 1.0 + config.occlusion.scans.tolerance
         reach[g] = [(a - margin).tolist(), (b + margin).tolist()]
     store.create_point_field("moving")
-    shard = int(store.attrs["shard_points"])
-    ranges = _shard_ranges(store.n_points, shard, _SHARDS_PER_TASK)
+    ranges = store.shard_ranges(_SHARDS_PER_TASK)
     futs = [
         client.submit(
             chunk_task,

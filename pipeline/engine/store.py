@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -428,6 +429,26 @@ def probe_store(location: str | os.PathLike[str] | StoreURL) -> Path | StoreURL:
             "the store is not usable"
         )
     return loc
+
+
+def key_digest(key: Any) -> str:
+    """A stage's fingerprint: 16 hex digits of the SHA-256 of ``key`` as sorted JSON
+    (a re-run with the same key reuses the stage's result in the store)."""
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _write_block_arrays(g: zarr.Group, arrays: Mapping[str, np.ndarray]) -> None:
+    """A block's result arrays into its group ``g`` (local or remote store)."""
+    for name, a in arrays.items():
+        a = np.ascontiguousarray(a)
+        chunk = (max(1, min(a.shape[0], 1 << 18)), *a.shape[1:]) if a.ndim else ()
+        g.create_array(
+            name,
+            shape=a.shape,
+            dtype=a.dtype,
+            chunks=chunk if a.shape[0] else (1, *a.shape[1:]),
+            compressors=_compressor(),
+        )[...] = a
 
 
 class PointBlock(NamedTuple):
@@ -983,16 +1004,7 @@ class TileStore:
         bdir = self.path / key
         try:
             g = zarr.open_group(str(bdir), mode="w", zarr_format=3)
-            for name, a in arrays.items():
-                a = np.ascontiguousarray(a)
-                chunk = (max(1, min(a.shape[0], 1 << 18)), *a.shape[1:]) if a.ndim else ()
-                g.create_array(
-                    name,
-                    shape=a.shape,
-                    dtype=a.dtype,
-                    chunks=chunk if a.shape[0] else (1, *a.shape[1:]),
-                    compressors=_compressor(),
-                )[...] = a
+            _write_block_arrays(g, arrays)
             fsync_tree(bdir, skip={bdir / "zarr.json"})
             g.attrs.update(state)
             fsync_path(bdir / "zarr.json")
@@ -1012,16 +1024,7 @@ class TileStore:
         assert r is not None
         try:
             g = zarr.open_group(self._zarr(key), mode="w", zarr_format=3)
-            for name, a in arrays.items():
-                a = np.ascontiguousarray(a)
-                chunk = (max(1, min(a.shape[0], 1 << 18)), *a.shape[1:]) if a.ndim else ()
-                g.create_array(
-                    name,
-                    shape=a.shape,
-                    dtype=a.dtype,
-                    chunks=chunk if a.shape[0] else (1, *a.shape[1:]),
-                    compressors=_compressor(),
-                )[...] = a
+            _write_block_arrays(g, arrays)
             g.attrs.update(state)
         except _remote_errors() as exc:
             try:  # no half-written block
@@ -1242,6 +1245,14 @@ class TileStore:
         """A window ``array[window]`` of the array ``key`` (only its chunks decoded)."""
         a: Any = zarr.open_array(self._zarr(key), mode="r", zarr_format=3)
         return np.asarray(a[window])
+
+    def shard_ranges(self, per: int = 1) -> list[tuple[int, int]]:
+        """Row ranges of ``per`` whole shards of the point arrays each (the last may be
+        shorter): a task that writes a point field over one range is its shards'
+        only writer."""
+        step = int(self.attrs["shard_points"]) * max(int(per), 1)
+        n = self.n_points
+        return [(lo, min(n, lo + step)) for lo in range(0, n, step)]
 
     def read_blocks_array(
         self, blocks: Sequence[int], name: str, *, data: bool = True

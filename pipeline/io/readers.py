@@ -46,6 +46,7 @@ __all__ = [
     "PointChunk",
     "Source",
     "SourceInfo",
+    "chunk_bounds",
     "open_source",
 ]
 
@@ -143,6 +144,17 @@ class SourceInfo:
                 if k in self.extra
             },
         }
+
+
+def chunk_bounds(ch: PointChunk, s: Source) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of a chunk; from the raw integers of LAS records (contiguous, cheap)."""
+    if ch.record is not None:
+        sc, of = np.asarray(s.info.scales), np.asarray(s.info.offsets)
+        raw = [np.asarray(ch.record[d]) for d in ("X", "Y", "Z")]
+        lo = np.array([r.min() for r in raw], dtype=np.float64) * sc + of
+        hi = np.array([r.max() for r in raw], dtype=np.float64) * sc + of
+        return np.minimum(lo, hi), np.maximum(lo, hi)  # a negative scale flips them
+    return ch.xyz.min(axis=0), ch.xyz.max(axis=0)
 
 
 class Source(ABC):
