@@ -226,6 +226,14 @@ def _add_clean_images(sub: Any) -> None:
         "--all-at-once", action="store_true",
         help="one consensus of all images instead of two at a time",
     )  # fmt: skip
+    ci.add_argument(
+        "--no-vote", action="store_true",
+        help="no majority vote after the two-at-a-time chain (3+ images): the thesis's chain",
+    )  # fmt: skip
+    ci.add_argument(
+        "--vote-tolerance", type=float,
+        help="grey levels by which a majority must differ to be voted on (5)",
+    )  # fmt: skip
     ci.add_argument("--json", action="store_true", help="print the report")
 
 
@@ -235,7 +243,8 @@ def cmd_clean_images(args: argparse.Namespace) -> int:
     params = occlusion_params(
         alpha=args.alpha, brightness=args.brightness, min_hole=args.min_hole, keep=args.keep,
         unresolved=args.unresolved, separation=not args.no_separation,
-        chain=not args.all_at_once,
+        chain=not args.all_at_once, vote=False if args.no_vote else None,
+        vote_tolerance=args.vote_tolerance,
     )  # fmt: skip
     frames = parse_frames(args.frames) if args.frames is not None else None
     report = clean_images(args.inputs, args.out, params, frames=frames, log=_say)

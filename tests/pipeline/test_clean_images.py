@@ -179,3 +179,23 @@ def test_greyscale_footage_beats_mog2_and_herley_on_psnr(name: str, frames) -> N
     assert ours > psnr(mog.getBackgroundImage())
     if name == "shop":
         assert ours > psnr(remove_occlusions(ims, params=OcclusionParams(separation=False)).image)
+
+
+def test_vote_flags_reach_the_parameters(tmp_path: Path, capsys) -> None:
+    """``--no-vote`` gives the thesis's chain alone and ``--vote-tolerance`` the vote's
+    level: the clean image is the workers' with the same parameters; a bad level is
+    one line naming the key."""
+    s = planted_photos(n_photos=3, single=2, overlap=1, touch=1, everywhere=1, seed=2)
+    paths = [str(p) for p in _write(tmp_path, list(s.photos))]
+    for flags, params in (
+        (["--no-vote"], OcclusionParams(vote=False)),
+        (["--vote-tolerance", "12"], OcclusionParams(vote_tolerance=12.0)),
+    ):
+        out = tmp_path / flags[0].strip("-")
+        rc, err = _run(capsys, "clean-images", *paths, "--out", str(out), *flags)
+        assert rc == 0, err
+        clean = cv2.imread(str(out / "clean.png"), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(clean, remove_occlusions(list(s.photos), params=params).image)
+    rc, err = _run(capsys, "clean-images", *paths, "--out", str(tmp_path / "x"),
+                   "--vote-tolerance", "-1")  # fmt: skip
+    assert rc == 2 and "vote_tolerance" in err and err.count("\n") == 1
