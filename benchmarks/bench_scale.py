@@ -106,13 +106,19 @@ def _env() -> dict[str, str]:
 class Sampler:
     """Peak RSS (MB) of a process and of each of its descendants, every ``every`` s."""
 
-    def __init__(self, pid: int, every: float = 1.0) -> None:
+    def __init__(self, pid: int, every: float = 1.0, log: Path | None = None) -> None:
         import psutil
 
         self.root = psutil.Process(pid)
         self.every = every
         self.peaks: dict[int, float] = {}
         self.names: dict[int, str] = {}
+        # the driver's RSS over time and the times its log lines appeared: a job
+        # prints a line as each phase ends, so a sample belongs to the next line's phase
+        self.log = log
+        self._log_at = 0
+        self.driver: list[tuple[float, float]] = []
+        self.lines: list[tuple[float, str]] = []
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
@@ -138,22 +144,54 @@ class Sampler:
                 except psutil.Error:
                     continue
                 self.peaks[p.pid] = max(self.peaks.get(p.pid, 0.0), mb)
+                if p.pid == self.root.pid:
+                    self.driver.append((time.perf_counter(), mb))
+            self._read_log()
             self._stop.wait(self.every)
+
+    def _read_log(self) -> None:
+        if self.log is None:
+            return
+        try:
+            with open(self.log, "rb") as fh:
+                fh.seek(self._log_at)
+                data = fh.read()
+        except OSError:
+            return
+        end = data.rfind(b"\n") + 1
+        self._log_at += end
+        now = time.perf_counter()
+        for raw in data[:end].decode(errors="replace").splitlines():
+            words = raw.removeprefix("urbanmodel: ").split(":", 1)
+            if len(words) == 2 and words[0] and " " not in words[0].strip():
+                self.lines.append((now, words[0].strip()))
+
+    def phase_peaks(self) -> dict[str, float]:
+        """The driver's peak RSS (MB) per phase (the phase whose line came next)."""
+        out: dict[str, float] = {}
+        for t, mb in self.driver:
+            phase = next((name for at, name in self.lines if at >= t), "end")
+            out[phase] = round(max(out.get(phase, 0.0), mb), 1)
+        return out
 
     def stop(self) -> dict[str, Any]:
         self._stop.set()
         self._t.join(timeout=5)
+        self._read_log()
         by: dict[str, list[float]] = {}
         for pid, mb in self.peaks.items():
             by.setdefault(self.names.get(pid, "?"), []).append(round(mb, 1))
-        return {k: sorted(v, reverse=True) for k, v in by.items()}
+        out: dict[str, Any] = {k: sorted(v, reverse=True) for k, v in by.items()}
+        if self.log is not None:
+            out["driver_by_phase"] = self.phase_peaks()
+        return out
 
 
 def _run(cmd: list[str], log: Path, sample: bool = False) -> dict[str, Any]:
     with open(log, "w") as fh:
         t = time.perf_counter()
         p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=_env(), cwd=str(ROOT))
-        s = Sampler(p.pid) if sample else None
+        s = Sampler(p.pid, log=log) if sample else None
         _, status, ru = os.wait4(p.pid, 0)
         wall = time.perf_counter() - t
         peaks = s.stop() if s else {}
@@ -293,11 +331,21 @@ def main(argv: list[str] | None = None) -> int:
         verdict = "PASS" if drv < GOAL_MB and wk < GOAL_MB else "FAIL"
         print(f"{verdict}: {r['points']:,} points: driver {drv:.0f} MB, largest worker "
               f"{wk:.0f} MB (goal < {GOAL_MB:.0f} each)")  # fmt: skip
+        phases = pk.get("driver_by_phase") or {}
+        if phases:
+            print("  driver peak by phase (MB): "
+                  + ", ".join(f"{k} {v:.0f}" for k, v in phases.items()))  # fmt: skip
         if "ingest" in r and "driver" in r["ingest"]:
             ig = r["ingest"]
             print(f"ingest of {r['points']:,} points: driver {ig['driver']:.1f} s, cluster 1 "
                   f"worker {ig['cluster_1']:.1f} s, 2 workers {ig['cluster_2']:.1f} s "
                   f"(1 -> 2 workers: {ig['cluster_1'] / ig['cluster_2']:.2f}x)")  # fmt: skip
+    big = [r for r in ok if r["points"] >= 10_000_000]
+    if len(big) >= 2:  # flat: the driver's peak does not grow with the points
+        a, b = big[0], big[-1]
+        da, db = max(a["peaks_mb"].get("driver", [0.0])), max(b["peaks_mb"].get("driver", [0.0]))
+        print(f"driver {a['points']:,} -> {b['points']:,} points: {da:.0f} -> {db:.0f} MB "
+              f"({db / max(da, 1e-9):.2f}x for {b['points'] / a['points']:.1f}x the points)")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps({"code": code_version(), "rows": rows}, indent=1))
     return 0

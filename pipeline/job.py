@@ -67,10 +67,10 @@ from pipeline.outputs import (
     supervoxel_summary,
     write_patches,
     write_points,
-    write_surface_models,
     write_tiles,
 )
 from pipeline.planes import planes_summary, planes_task, read_planes, write_planes
+from pipeline.rasters import cluster_mapper, write_surface_models
 from pipeline.report.drawing import write_confusion_png
 from pipeline.report.evaluate import StreamingEvaluation
 from pipeline.report.observe import write_job_recording, write_region_recordings
@@ -467,9 +467,10 @@ def _run_locked(
         elif "label" in store.fields:
             codes = "label"
         if codes is not None:
+            # one task per tile of cells on the cluster (beside the planes task)
             report["rasters"] = write_surface_models(
                 store, codes, out, cell=o.raster_cell, dtm_codes=o.dtm_codes,
-                dsm_codes=o.dsm_codes, fill=o.raster_fill,
+                dsm_codes=o.dsm_codes, fill=o.raster_fill, mapper=cluster_mapper(c),
             )  # fmt: skip
         timings["rasters"] = time.perf_counter() - t
     patch_outputs: dict[str, str] = {}

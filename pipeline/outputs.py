@@ -32,19 +32,15 @@ from typing import Any
 import laspy
 import numpy as np
 
-from pipeline.classes import CLASSES, UNCLASSIFIED, code_colours
+from pipeline.classes import UNCLASSIFIED, code_colours
 from pipeline.engine.stages import Stage, output_fill
 from pipeline.engine.store import TileStore
 from pipeline.errors import InputError, StoreError
 from pipeline.io.atomic import atomic_write, fsync_dir, part_path, write_bytes
 from pipeline.io.las import input_record, output_header, set_dim, write_las
 from pipeline.io.ply import rectangle_triangles, write_mesh_ply
-from pipeline.io.png import write_png
 from pipeline.io.readers import Source
 from pipeline.io.vpc import VpcTile, point_schema, vpc_document, write_vpc
-from pipeline.report.drawing import elevation_map
-from workers.divisions import grouped_points
-from workers.surface_models import Raster, fill_holes, hillshade, surface_rasters
 
 __all__ = ["LazDim", "merge_divisions", "write_points", "write_tile_task", "write_tiles"]
 
@@ -267,133 +263,6 @@ def write_patches(
         "urbanmodel plane patches (thesis 5.4)",
     )
     return {"patches_json": js.name, "patches_ply": ply.name}
-
-
-def surface_rasters_by_block(
-    store: TileStore,
-    codes: str,
-    *,
-    cell: float,
-    ground_codes: Sequence[int],
-    surface_codes: Sequence[int],
-) -> tuple[Any, Any]:
-    """DTM and DSM of the store's points (``workers.surface_models.surface_rasters``
-    over the store's bounds), read block by block.
-
-    The DTM cell is the lowest ground point, the DSM cell the highest planar
-    point: min / max reductions, so each block updates the two rasters and the
-    result is that of ``surface_rasters`` on every point at once (NaN where a
-    cell has none). Memory is the rasters plus one block.
-
-    Parameters
-    ----------
-    store : TileStore
-    codes : {"classification", "label"}
-        Whose LAS codes: the blocks' per-point ``classification`` output (the
-        classifier's) or the store's ``label`` field (the inputs' classes).
-    cell : float, metres
-    ground_codes, surface_codes : sequence of int
-        Codes of the DTM's and the DSM's points.
-
-    Returns
-    -------
-    (dtm, dsm) : workers.surface_models.Raster
-    """
-    if codes not in ("classification", "label"):
-        raise ValueError(f"codes={codes!r}: 'classification' or 'label'")
-    b = store.attrs["bounds"]
-    bounds = (b["mins"][0], b["mins"][1], b["maxs"][0], b["maxs"][1])
-    # the grid (origin, shape) exactly as surface_rasters makes it from the bounds
-    empty, _ = surface_rasters(np.zeros((0, 3)), np.zeros(0, np.int64), cell=cell, bounds=bounds)
-    ny, nx = empty.shape
-    x0, y0 = empty.origin
-    low = np.full(nx * ny, np.inf)
-    high = np.full(nx * ny, -np.inf)
-    g_codes, s_codes = np.asarray(tuple(ground_codes)), np.asarray(tuple(surface_codes))
-    parts = (
-        store.iter_point_blocks(results=("classification",), fields=("xyz",))
-        if codes == "classification"
-        else store.iter_point_blocks(fields=("xyz", "label"))
-    )
-    for pb in parts:
-        c = pb.results["classification"] if codes == "classification" else pb.points["label"]
-        p, c = grouped_points(pb.points["xyz"], c, "surface_rasters", "codes")
-        ok = np.isfinite(p).all(axis=1)
-        col = np.floor((p[:, 0] - x0) / cell).astype(np.int64)
-        row = ny - 1 - np.floor((p[:, 1] - y0) / cell).astype(np.int64)
-        inside = ok & (col >= 0) & (col < nx) & (row >= 0) & (row < ny)
-        key = row * nx + col
-        m = inside & np.isin(c, g_codes)
-        np.minimum.at(low, key[m], p[m, 2])
-        m = inside & np.isin(c, s_codes)
-        np.maximum.at(high, key[m], p[m, 2])
-    out = []
-    for z in (low, high):
-        z[~np.isfinite(z)] = np.nan
-        out.append(Raster(z.reshape(ny, nx).astype(np.float32), (x0, y0), empty.cell))
-    return out[0], out[1]
-
-
-def _raster_title(name: str, codes: Sequence[int], cell: float) -> str:
-    """``DTM: lowest pathway/terrain point per 0.5 m cell`` (class names of the codes)."""
-    names = {c.las_code: c.name for c in CLASSES}
-    what = "/".join(names.get(int(c), f"code {int(c)}") for c in codes)
-    which = "lowest" if name == "dtm" else "highest"
-    return f"{name.upper()}: {which} {what} point per {cell:g} m cell"
-
-
-def write_surface_models(
-    store: TileStore,
-    codes: str,
-    out_dir: Path,
-    *,
-    cell: float,
-    dtm_codes: Sequence[int],
-    dsm_codes: Sequence[int],
-    fill: int,
-) -> dict[str, Any]:
-    """DTM and DSM of the job's points (``workers.surface_models``): ``rasters/dtm``
-    and ``rasters/dsm`` in the store (float32, NaN = no data; attrs origin, cell)
-    and their maps ``dtm.png``, ``dsm.png`` (coloured by height over the hillshade,
-    with a colour bar and a scale bar in metres, at least
-    ``pipeline.report.drawing.MIN_MAP_PIXELS`` on the long side). ``codes`` says whose LAS codes
-    choose the points: ``"classification"`` (the blocks' output) or ``"label"``
-    (the inputs'); the points are read block by block
-    (:func:`surface_rasters_by_block`)."""
-    dtm, dsm = surface_rasters_by_block(
-        store, codes, cell=cell, ground_codes=dtm_codes, surface_codes=dsm_codes
-    )
-    info: dict[str, Any] = {"cell_m": cell, "shape": list(dtm.shape)}
-    titles = {"dtm": dtm_codes, "dsm": dsm_codes}
-    for name, r in (("dtm", fill_holes(dtm, fill)), ("dsm", fill_holes(dsm, fill))):
-        store.write_array(
-            f"rasters/{name}", r.z, dtype="float32",
-            chunks=(min(r.z.shape[0], 1024), min(r.z.shape[1], 1024)),
-            attrs={"origin": list(r.origin), "cell": r.cell, "north_up": True},
-        )  # fmt: skip
-        png = out_dir / f"{name}.png"
-        title = _raster_title(name, titles[name], r.cell)
-        img = elevation_map(r.z, hillshade(r), cell=r.cell, title=title)
-        write_png(png, img, what=f"the {name.upper()} map")
-        info[name] = {
-            "file": png.name,
-            "cells_with_data": int(np.isfinite(r.z).sum()),
-            "z_range_m": [float(np.nanmin(r.z)), float(np.nanmax(r.z))]
-            if np.isfinite(r.z).any()
-            else None,
-        }
-    return info
-
-
-def read_raster(store: TileStore, name: str) -> Raster | None:
-    """The store's ``rasters/<name>`` (dtm, dsm) as a ``workers.surface_models.Raster``,
-    or None when the job wrote none."""
-    got = store.read_array(f"rasters/{name}")
-    if got is None:
-        return None
-    z, attrs = got
-    org = [float(v) for v in attrs["origin"]]
-    return Raster(z, (org[0], org[1]), float(attrs["cell"]))
 
 
 def _pair_counts(

@@ -129,14 +129,37 @@ def fill_holes(r: Raster, max_iterations: int = 3) -> Raster:
     return Raster(z.astype(np.float32), r.origin, r.cell)
 
 
+def _slope(z: np.ndarray, cell: float, axis: int) -> np.ndarray:
+    """dz / d(axis) per cell: the central difference where both neighbours have data,
+    the one-sided one where one has (as ``np.gradient`` at the edges), 0 where none.
+
+    Local (a 3x3 stencil), so a window of the raster with a ring of one cell gives
+    its cells' slopes exactly."""
+    n = z.shape[axis]
+    if n < 2:
+        return np.zeros_like(z)
+    d = np.diff(z, axis=axis) / cell
+    pad = np.full_like(np.take(d, [0], axis=axis), np.nan)
+    fwd = np.concatenate([d, pad], axis=axis)
+    bwd = np.concatenate([pad, d], axis=axis)
+    f_ok, b_ok = np.isfinite(fwd), np.isfinite(bwd)
+    out = np.where(f_ok & b_ok, (np.where(f_ok, fwd, 0.0) + np.where(b_ok, bwd, 0.0)) / 2.0, 0.0)
+    out = np.where(f_ok & ~b_ok, fwd, out)
+    return np.where(b_ok & ~f_ok, bwd, out)
+
+
 def hillshade(r: Raster, *, azimuth: float = 315.0, altitude: float = 45.0) -> np.ndarray:
-    """Shaded relief of a raster, uint8 (0 where the raster is NaN)."""
+    """Shaded relief of a raster, uint8 (0 where the raster is NaN).
+
+    Horn-style: slope and aspect from each cell's neighbours, a light from
+    ``azimuth`` degrees (clockwise from north), ``altitude`` degrees up. Next to a
+    NaN cell the slope is one-sided (a hole's edge is not a cliff), so the shade
+    of a cell depends only on its 3x3 neighbourhood."""
     z = r.z.astype(np.float64)
     nan = np.isnan(z)
-    zf = np.where(nan, np.nanmean(z) if (~nan).any() else 0.0, z)
     # rows run south, so -gy is the northward slope; a raster one cell wide is flat that way
-    gy = np.gradient(zf, r.cell, axis=0) if zf.shape[0] > 1 else np.zeros_like(zf)
-    gx = np.gradient(zf, r.cell, axis=1) if zf.shape[1] > 1 else np.zeros_like(zf)
+    gy = _slope(z, r.cell, 0)
+    gx = _slope(z, r.cell, 1)
     slope = np.arctan(np.hypot(gx, gy))
     aspect = np.arctan2(-gy, -gx)
     az = np.radians(360.0 - azimuth + 90.0)

@@ -1309,14 +1309,33 @@ class TileStore:
         dtype: Any,
         chunks: tuple[int, ...],
         compressors: Any = "auto",
+        fill_value: Any = None,
+        attrs: Mapping[str, Any] | None = None,
     ) -> zarr.Array:
         """A new array ``key`` (one of that key is replaced), to be filled by the
-        caller in parts (``arr[lo:hi] = rows``); its parent groups are created.
-        ``compressors``: zarr's (``"auto"``: its default; None: raw chunks)."""
+        caller in parts (``arr[lo:hi] = rows``, or by tasks with
+        :meth:`write_array_window`); its parent groups are created.
+        ``compressors``: zarr's (``"auto"``: its default; None: raw chunks);
+        ``fill_value``: what unwritten chunks read as (zarr's default: 0);
+        ``attrs``: its attributes."""
         g = zarr.open_group(self._zarr(), mode="r+", zarr_format=3)
         return g.create_array(
-            key, shape=shape, dtype=dtype, chunks=chunks, overwrite=True, compressors=compressors
-        )
+            key, shape=shape, dtype=dtype, chunks=chunks, overwrite=True, compressors=compressors,
+            fill_value=fill_value, attributes=None if attrs is None else dict(attrs),
+        )  # fmt: skip
+
+    def write_array_window(self, key: str, window: tuple[slice, ...], data: np.ndarray) -> None:
+        """``array[window] = data`` in the existing array ``key``: a task writing
+        whole chunks of it is their only writer."""
+        a: Any = zarr.open_array(self._zarr(key), mode="r+", zarr_format=3)
+        a[window] = data
+
+    def array_info(self, key: str) -> tuple[tuple[int, ...], dict[str, Any]] | None:
+        """The shape and attributes of the array ``key`` (its metadata only), or None."""
+        if not self._is_file(f"{key}/zarr.json"):
+            return None
+        a: Any = zarr.open_array(self._zarr(key), mode="r", zarr_format=3)
+        return tuple(int(n) for n in a.shape), dict(a.attrs)
 
     def write_array(
         self,

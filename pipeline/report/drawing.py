@@ -484,7 +484,7 @@ def elevation_map(
     -------
     (h, w, 3) uint8 BGR image.
     """
-    a = np.asarray(z, dtype=np.float64)
+    a = np.asarray(z)
     s = np.asarray(shade)
     if a.ndim != 2 or a.size == 0 or s.shape != a.shape:
         raise InputError(f"elevation_map: z {a.shape} and shade {s.shape} must be one (H, W)")
@@ -497,10 +497,15 @@ def elevation_map(
         lo, hi = float(z_range[0]), float(z_range[1])
     if not hi > lo:
         lo, hi = lo - 0.5, lo + 0.5
-    t = np.clip((np.where(ok, a, lo) - lo) / (hi - lo), 0.0, 1.0)
-    colour = cv2.applyColorMap(np.rint(t * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
-    light = 0.45 + 0.55 * (s.astype(np.float64) / 255.0)  # the relief darkens, never hides
-    rgb = np.clip(colour * light[..., None], 0, 255).astype(np.uint8)
+    rgb = np.empty((*a.shape, 3), np.uint8)
+    for r0 in range(0, a.shape[0], 256):  # by bands of rows: the map's memory is its pixels
+        band = slice(r0, r0 + 256)
+        t = np.clip(
+            (np.where(ok[band], a[band].astype(np.float64), lo) - lo) / (hi - lo), 0.0, 1.0
+        )
+        colour = cv2.applyColorMap(np.rint(t * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+        light = 0.45 + 0.55 * (s[band].astype(np.float64) / 255.0)  # darkens, never hides
+        rgb[band] = np.clip(colour * light[..., None], 0, 255).astype(np.uint8)
     rgb[~ok] = (225, 225, 225)
     k = max(1, int(np.ceil(min_pixels / max(a.shape))))
     rgb = np.repeat(np.repeat(rgb, k, axis=0), k, axis=1)

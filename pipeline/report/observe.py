@@ -54,12 +54,13 @@ from pipeline.errors import StoreError
 from pipeline.io.atomic import atomic_path
 from pipeline.io.ply import rectangle_triangles
 from pipeline.model.classifier import load_model
-from pipeline.outputs import read_patches, read_raster
+from pipeline.outputs import read_patches
 from pipeline.planes import read_planes
+from pipeline.rasters import read_raster
 from pipeline.report.blueprint import job_blueprint
 from pipeline.report.drawing import height_colours, id_colours
 from pipeline.report.recording import FAILED_STATES, Recording
-from workers.surface_models import Raster, hillshade
+from workers.surface_models import hillshade
 
 __all__ = [
     "Region",
@@ -497,19 +498,6 @@ def _check_space(path: Path, store: TileStore, points: int) -> None:
         )
 
 
-def _crop(r: Raster, bounds: tuple[float, float, float, float]) -> Raster | None:
-    """The cells of a north-up raster inside ``bounds`` (None when there are none)."""
-    h, w = r.shape
-    c0 = max(0, int(np.floor((bounds[0] - r.origin[0]) / r.cell)))
-    c1 = min(w, int(np.ceil((bounds[2] - r.origin[0]) / r.cell)))
-    j0 = max(0, int(np.floor((bounds[1] - r.origin[1]) / r.cell)))  # rows from the south
-    j1 = min(h, int(np.ceil((bounds[3] - r.origin[1]) / r.cell)))
-    if c1 <= c0 or j1 <= j0:
-        return None
-    z = r.z[h - j1 : h - j0, c0:c1]
-    return Raster(z, (r.origin[0] + c0 * r.cell, r.origin[1] + j0 * r.cell), r.cell)
-
-
 def _log_rasters(
     rec: Recording, store: TileStore, base: float, region: Region | None = None
 ) -> dict[str, Any]:
@@ -518,16 +506,16 @@ def _log_rasters(
     its cells alone."""
     out: dict[str, Any] = {}
     for name in ("dtm", "dsm"):
-        r = read_raster(store, name)
-        if r is not None and region is not None:
-            r = _crop(r, region.bounds)
-        if r is None or min(r.shape) < 2:  # a single row or column of cells: no image
+        info = store.array_info(f"rasters/{name}")
+        # every step-th cell: at most MAX_RASTER_PIXELS on the long side, read by bands
+        r = read_raster(
+            store, name, bounds=None if region is None else region.bounds,
+            max_pixels=MAX_RASTER_PIXELS,
+        )  # fmt: skip
+        if info is None or r is None or min(r.shape) < 2:  # one row or column: no image
             continue
-        step = _raster_step(r.shape)
-        if step > 1:  # every step-th cell: at most MAX_RASTER_PIXELS on the long side
-            z = r.z[::step, ::step]
-            top = r.origin[1] + r.shape[0] * r.cell  # the north edge stays
-            r = Raster(z, (r.origin[0], top - z.shape[0] * r.cell * step), r.cell * step)
+        step = round(r.cell / float(info[1]["cell"]))
+        if step > 1:
             out[f"{name}_step"] = step
         lo = float(np.nanmin(r.z)) if np.isfinite(r.z).any() else base
         got = rec.log_elevation(f"rasters/{name}", r.z, base=min(base, np.floor(lo)))

@@ -22,12 +22,11 @@ from pipeline.job import evaluate_job, run_job
 from pipeline.model.classifier import load_model
 from pipeline.model.classmaps import load_class_map
 from pipeline.outputs import (
-    read_raster,
     supervoxel_summary,
     write_patches,
     write_points,
-    write_surface_models,
 )
+from pipeline.rasters import read_raster, write_surface_models
 from pipeline.report.evaluate import StreamingEvaluation, evaluation
 from pipeline.report.observe import sample_store, write_job_recording
 from workers.surface_models import fill_holes, surface_rasters
@@ -206,10 +205,10 @@ def test_output_phase_memory_is_bounded_by_a_block_not_the_scan(fake_store, monk
     The DTM/DSM maps are drawn by a stub here: a map is at least 800 px on its long
     side (2-8 MB of pixels, bounded by the raster's cells, not by the points;
     tests/pipeline/report/test_drawing.py tests it)."""
-    import pipeline.outputs as outputs_mod
+    import pipeline.rasters as rasters_mod
 
     monkeypatch.setattr(
-        outputs_mod, "elevation_map", lambda z, *a, **k: np.zeros((*z.shape, 3), np.uint8)
+        rasters_mod, "elevation_map", lambda z, *a, **k: np.zeros((*z.shape, 3), np.uint8)
     )
     store, _, tmp = fake_store
     out = tmp / "out_memory"

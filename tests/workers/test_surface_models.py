@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from workers.errors import ParameterError, ShapeError
 from workers.surface_models import Raster, fill_holes, hillshade, surface_rasters
@@ -59,3 +61,43 @@ def test_bad_inputs():
         surface_rasters(np.zeros((2, 3)), np.zeros(1, int), cell=1.0)
     with pytest.raises(ShapeError, match="xyz"):
         surface_rasters(np.zeros((2, 2)), np.zeros(2, int), cell=1.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    shape=st.tuples(st.integers(1, 12), st.integers(1, 12)),
+    holes=st.floats(0.0, 0.6),
+)
+def test_hillshade_is_local_a_window_with_a_ring_gives_its_cells(seed, shape, holes):
+    """The shade of a cell depends on its 3x3 neighbourhood only: any window of the
+    raster, shaded with a ring of one cell around it, gives the whole raster's shade
+    (what lets pipeline.rasters shade a city tile by tile)."""
+    rng = np.random.default_rng(seed)
+    z = rng.normal(0, 3, shape).astype(np.float32)
+    z[rng.random(shape) < holes] = np.nan
+    whole = hillshade(Raster(z, (0, 0), 0.5))
+    r0, c0 = rng.integers(0, shape[0]), rng.integers(0, shape[1])
+    r1, c1 = rng.integers(r0 + 1, shape[0] + 1), rng.integers(c0 + 1, shape[1] + 1)
+    R0, C0 = max(0, r0 - 1), max(0, c0 - 1)
+    win = hillshade(Raster(z[R0 : r1 + 1, C0 : c1 + 1], (0, 0), 0.5))
+    np.testing.assert_array_equal(win[r0 - R0 : r1 - R0, c0 - C0 : c1 - C0], whole[r0:r1, c0:c1])
+
+
+def test_hillshade_without_holes_is_hornes_central_differences():
+    """On a raster with no NaN the slopes are numpy's gradient (central inside,
+    one-sided at the edges); next to a hole the slope is one-sided, not a cliff."""
+    rng = np.random.default_rng(0)
+    z = rng.normal(0, 2, (9, 11)).astype(np.float32)
+    gy, gx = np.gradient(z.astype(np.float64), 0.5)
+    slope = np.arctan(np.hypot(gx, gy))
+    aspect = np.arctan2(-gy, -gx)
+    az, alt = np.radians(360.0 - 315.0 + 90.0), np.radians(45.0)
+    ref = np.sin(alt) * np.cos(slope) + np.cos(alt) * np.sin(slope) * np.cos(az - aspect)
+    got = hillshade(Raster(z, (0, 0), 0.5)).astype(int)
+    assert np.abs(got - np.clip(255.0 * ref, 0, 255).astype(int)).max() <= 1
+    # a flat raster with a hole stays flat around it
+    flat = np.zeros((5, 5), np.float32)
+    flat[2, 2] = np.nan
+    s = hillshade(Raster(flat, (0, 0), 1.0))
+    assert s[2, 2] == 0 and np.all(np.delete(s.ravel(), 12) == s[0, 0])
