@@ -587,6 +587,85 @@ def write_tile_task(records: str, tile: str, header: str, laz: bool) -> dict[str
         }
 
 
+def encode_tile_task(records: bytes, header: bytes, laz: bool) -> tuple[bytes, dict[str, Any]]:
+    """A Dask task for workers that cannot see the job's output folder: the tile
+    file's bytes from one block's point records (as :func:`write_tile_task`, but
+    the records come in and the file goes back through Dask), and its count and
+    bounds."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="urbanmodel-tile-") as tmp:
+        hpath = Path(tmp) / "header.las"
+        hpath.write_bytes(header)
+        rpath = Path(tmp) / "block.rec"
+        rpath.write_bytes(records)
+        tile = Path(tmp) / "tile.laz"
+        info = write_tile_task(str(rpath), str(tile), str(hpath), laz)
+        return tile.read_bytes(), info
+
+
+def _sees(path: str) -> bool:
+    return os.path.isfile(path)
+
+
+def workers_see(client: Any, path: Path) -> bool:
+    """Whether every worker of ``client``'s cluster sees the file ``path`` (the
+    job's output folder is shared with them), asked of each worker."""
+    try:
+        got = client.run(_sees, str(path))
+    except Exception:  # a worker that cannot answer does not see it
+        return False
+    return bool(got) and all(bool(v) for v in got.values())
+
+
+def _tiles_through_dask(
+    client: Any,
+    ids: Sequence[int],
+    parts: Path,
+    staging: Path,
+    names: Sequence[str],
+    header: Path,
+    laz: bool,
+) -> list[dict[str, Any]]:
+    """The tiles encoded on workers that do not share the output folder: each
+    block's records go to a task and its file comes back, a few blocks in flight
+    at a time (the driver holds those, not the job's points)."""
+    from distributed import as_completed
+
+    hdr = client.scatter(header.read_bytes(), broadcast=True)
+    in_flight = 2 * max(1, len(client.scheduler_info().get("workers", {})))
+    got: list[dict[str, Any] | None] = [None] * len(ids)
+    pending = iter(range(len(ids)))
+    futs: dict[Any, int] = {}
+
+    def submit() -> Any:
+        i = next(pending, None)
+        if i is None:
+            return None
+        rec = parts / f"{ids[i]}.rec"
+        fut = client.submit(encode_tile_task, rec.read_bytes(), hdr, laz, pure=False)
+        rec.unlink()
+        futs[fut] = i
+        return fut
+
+    first = [f for f in (submit() for _ in range(in_flight)) if f is not None]
+    queue = as_completed(first)
+    try:
+        for fut in queue:
+            i = futs.pop(fut)
+            data, info = fut.result()
+            write_bytes(staging / f"{names[i]}.laz", data)  # NAME.part, fsync, rename
+            got[i] = info
+            del data
+            nxt = submit()
+            if nxt is not None:
+                queue.add(nxt)
+    except BaseException:
+        client.cancel(list(futs))
+        raise
+    return [g for g in got if g is not None]
+
+
 def write_tiles(
     out_dir: str | os.PathLike[str],
     store: TileStore,
@@ -608,7 +687,10 @@ def write_tiles(
     results spilled per input window, then each window assembled while its
     source is read again, here cut by block into one record file per block).
     The tile files are then written and compressed by Dask tasks
-    (:func:`write_tile_task`, one per block). Every point is in exactly one tile.
+    (:func:`write_tile_task`, one per block) when every worker sees the output
+    folder; otherwise (workers on other machines) each block's records go to a
+    task and its compressed file comes back (:func:`encode_tile_task`, a few in
+    flight at a time). Every point is in exactly one tile.
 
     Nothing is half-written: the tiles are made in ``tiles.staging/``, which
     replaces ``tiles/`` once every tile is in; ``points.vpc`` is renamed into
@@ -652,15 +734,18 @@ def write_tiles(
             files.close()
         ids = sorted(files.keys)
         names = [tile_name(b, n_blocks) for b in ids]
-        futs = client.map(
-            write_tile_task,
-            [str(parts / f"{b}.rec") for b in ids],
-            [str(staging / f"{n}.laz") for n in names],
-            header=str(header),
-            laz=laz,
-            pure=False,
-        )
-        got = client.gather(futs)
+        if workers_see(client, header):  # the output folder is shared: workers write
+            futs = client.map(
+                write_tile_task,
+                [str(parts / f"{b}.rec") for b in ids],
+                [str(staging / f"{n}.laz") for n in names],
+                header=str(header),
+                laz=laz,
+                pure=False,
+            )
+            got = client.gather(futs)
+        else:  # workers on other machines: records and files travel through Dask
+            got = _tiles_through_dask(client, ids, parts, staging, names, header, laz)
         total = sum(int(g["count"]) for g in got)
         if total != written[0]:
             raise StoreError(

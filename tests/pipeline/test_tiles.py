@@ -278,3 +278,37 @@ def test_points_vpc_is_valid_stac_for_pystac_and_the_schemas(tmp_path, rng, dask
         for s in checks:
             jsonschema.Draft7Validator(s, registry=reg).validate(f)
         jsonschema.Draft7Validator(core, registry=reg).validate({**f, "stac_version": "1.1.0"})
+
+
+def test_workers_that_cannot_see_the_folder_get_the_records_through_dask(
+    tmp_path, rng, dask_client, monkeypatch
+):
+    """Workers on other machines (no shared --out): the records travel to the tasks and
+    the compressed tiles back; the folder is byte for byte the shared one's."""
+    import pipeline.outputs as outputs_mod
+
+    _, sources, store = _fake_job(tmp_path, rng)
+    blocks = range(store.grid.n_blocks)
+    shared, apart = tmp_path / "shared", tmp_path / "apart"
+    for d in (shared, apart):
+        d.mkdir()
+    assert outputs_mod.workers_see(dask_client, store.path / "zarr.json")
+    assert not outputs_mod.workers_see(dask_client, tmp_path / "nothing-here")
+    a = write_tiles(shared, store, sources, [FAKE], blocks, dask_client, window=1000)
+    calls = []
+    real = outputs_mod._tiles_through_dask
+
+    def spy(client, ids, *args):
+        calls.append(len(ids))
+        return real(client, ids, *args)
+
+    monkeypatch.setattr(outputs_mod, "workers_see", lambda client, path: False)
+    monkeypatch.setattr(outputs_mod, "_tiles_through_dask", spy)
+    b = write_tiles(apart, store, sources, [FAKE], blocks, dask_client, window=1000)
+    assert a == b and calls == [a["tiles"]] and a["tiles"] > 4  # more than in flight
+    names = sorted(p.name for p in (shared / "tiles").iterdir())
+    assert names == sorted(p.name for p in (apart / "tiles").iterdir())
+    for n in names:
+        assert (shared / "tiles" / n).read_bytes() == (apart / "tiles" / n).read_bytes(), n
+    assert (shared / "points.vpc").read_bytes() == (apart / "points.vpc").read_bytes()
+    assert sorted(q.name for q in apart.iterdir()) == ["points.vpc", "tiles"]
