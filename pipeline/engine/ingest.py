@@ -19,6 +19,8 @@ Every input point is stored exactly once, with its source file and index in it.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import hashlib
 import itertools
 import json
@@ -719,38 +721,78 @@ def _positions(d: np.ndarray, cursor: np.ndarray, n_div: int) -> np.ndarray:
 
 
 class _ShardWriter:
-    """Appends rows in store order and writes them in whole shards."""
+    """Writes runs of rows in store order, field by field, in whole shards.
+
+    A run (a bucket's rows) is handed over as, for every field, a function giving
+    its rows ``i:j`` in store order (:meth:`write_run`); they are gathered and
+    written one shard at a time, and the tail short of a shard is carried to the
+    next run. The writer holds at most a shard of every field (the tail) and one
+    shard of one field at a time, never a copy of the run.
+    """
 
     def __init__(self, store: TileStore, fields: Sequence[str], shard: int) -> None:
         self.store = store
         self.fields = list(fields)
         self.shard = shard
-        self.buf: dict[str, list[np.ndarray]] = {f: [] for f in fields}
-        self.n_buf = 0
-        self.at = 0
+        self.tail: dict[str, np.ndarray] = {}  # rows at..at+n_tail of every field
+        self.n_tail = 0
+        self.at = 0  # rows before are written (a multiple of the shard)
 
-    def append(self, cols: dict[str, np.ndarray]) -> None:
-        n = next(iter(cols.values())).shape[0]
-        for f in self.fields:
-            self.buf[f].append(cols[f])
-        self.n_buf += n
-        while self.n_buf >= self.shard:
-            self._flush(self.shard)
+    def write_run(self, n: int, rows_of: Any) -> None:
+        """Append ``n`` rows; ``rows_of(field)`` returns ``get(i, j)`` -> rows ``i:j``.
 
-    def _flush(self, n: int) -> None:
-        out: dict[str, np.ndarray] = {}
+        ``rows_of`` is called once per field, in turn, so a caller may load one
+        field at a time.
+        """
+        if n == 0:
+            return
+        c, sh = self.n_tail, self.shard
+        full = (c + n) // sh * sh  # rows of tail + run that fill whole shards
         for f in self.fields:
-            data = np.concatenate(self.buf[f]) if len(self.buf[f]) > 1 else self.buf[f][0]
-            out[f] = data[:n]
-            self.buf[f] = [data[n:]] if data.shape[0] > n else []
-        self.store.write_ranges(self.at, out)
-        self.at += n
-        self.n_buf -= n
+            get = rows_of(f)
+            for lo in range(0, full, sh):
+                if lo == 0 and c:
+                    rows = np.concatenate([self.tail.pop(f), get(0, sh - c)])
+                else:
+                    rows = get(lo - c, lo + sh - c)
+                self.store.write_ranges(self.at + lo, {f: rows})
+                del rows
+            rest = np.array(get(max(full - c, 0), n))  # a copy: the caller's data goes
+            old = self.tail.pop(f, None)
+            self.tail[f] = rest if old is None else np.concatenate([old, rest])
+            del get, rest, old
+        self.at += full
+        self.n_tail = c + n - full
 
     def close(self) -> int:
-        if self.n_buf:
-            self._flush(self.n_buf)
+        if self.n_tail:
+            self.store.write_ranges(self.at, {f: self.tail.pop(f) for f in self.fields})
+            self.at += self.n_tail
+            self.n_tail = 0
         return self.at
+
+
+_RESPILL_ROWS = 1 << 20  # rows of a bucket re-spilled at a time
+
+
+@functools.cache
+def _malloc_trim() -> Any:
+    try:
+        return ctypes.CDLL(None).malloc_trim  # glibc
+    except (AttributeError, OSError):
+        return None
+
+
+def _trim_heap() -> None:
+    """Give the freed pages of the malloc heaps back to the OS (glibc; elsewhere a no-op).
+
+    The zarr codec threads encode a shard's inner chunks in malloc arenas of their
+    own; without this their freed buffers stay resident and the spill's RSS creeps
+    up bucket by bucket, with the number of buckets (the scan's size).
+    """
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
 
 
 class _BucketSpill:
@@ -865,9 +907,11 @@ class _BucketSpill:
     # -- write
     def write(self, store: TileStore, offsets: np.ndarray, shard: int) -> None:
         writer = _ShardWriter(store, self.fields, shard)
+        _trim_heap()  # the read pass's chunks
         for k in range(len(self.edges) - 1):
             lo_d, hi_d = int(self.edges[k]), int(self.edges[k + 1])
             self._emit(f"b{k:05d}", lo_d, hi_d, offsets, writer)
+            _trim_heap()
         written = writer.close()
         shutil.rmtree(self.root, ignore_errors=True)
         if written != self._n:
@@ -882,19 +926,29 @@ class _BucketSpill:
         names = ["div", *self.fields]
         if n_rows <= self.budget_rows:
             div = self._load(bucket, "div")
+            if hi_d - lo_d <= 1 << 16:  # the same stable order, by a radix sort
+                div = (div - lo_d).astype(np.uint16)
             order = np.argsort(div, kind="stable")  # input order kept inside a division
-            writer.append({f: np.take(self._load(bucket, f), order, axis=0) for f in self.fields})
+            del div
+
+            def sorted_rows(f: str) -> Any:
+                data = self._load(bucket, f)
+                return lambda i, j: np.take(data, order[i:j], axis=0)
+
+            writer.write_run(n_rows, sorted_rows)
+            del order
         elif hi_d - lo_d == 1:  # one division larger than the budget: already in order
-            for r0 in range(0, n_rows, self.budget_rows):
-                writer.append(
-                    {f: self._load(bucket, f, r0, self.budget_rows) for f in self.fields}
-                )
+
+            def file_rows(f: str) -> Any:
+                return lambda i, j: self._load(bucket, f, i, j - i)
+
+            writer.write_run(n_rows, file_rows)
         else:  # split by the division counts, re-spill, recurse
             cum = offsets[lo_d : hi_d + 1] - offsets[lo_d]
             step = max(1, self.budget_rows // 2)
             cuts = np.searchsorted(cum, np.arange(step, n_rows, step), side="left")
             sub = np.unique(np.r_[0, np.clip(cuts, 1, hi_d - lo_d - 1), hi_d - lo_d]) + lo_d
-            piece = max(1, self.budget_rows // 2)
+            piece = max(1, min(self.budget_rows // 2, _RESPILL_ROWS))
             try:
                 for r0 in range(0, n_rows, piece):
                     cols = {nm: self._load(bucket, nm, r0, piece) for nm in names}

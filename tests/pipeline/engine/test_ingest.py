@@ -218,6 +218,40 @@ def test_spill_splits_big_buckets_and_streams_a_huge_division(tmp_path, rng):
         )
 
 
+def test_spill_writes_one_shard_of_one_field_at_a_time(tmp_path, rng, monkeypatch):
+    """The spill's writer never holds a bucket's copy: every write is one field's
+    whole shard (or the last, short one), each shard of each field written once,
+    across buckets that end mid-shard; the store is the in-memory sort's."""
+    xyz = np.round(rng.uniform(0, 100, (30_000, 3)), 3)
+    xyz[:9_000, :2] = np.round(rng.uniform(20, 22, (9_000, 2)), 3)  # buckets of unequal size
+    p = write_las(tmp_path / "a.las", rng.permutation(xyz))
+    shard, calls = 4096, []
+    real = TileStore.write_ranges
+
+    def spy(self, start, data):
+        calls.append((start, {k: v.shape[0] for k, v in data.items()}))
+        return real(self, start, data)
+
+    monkeypatch.setattr(TileStore, "write_ranges", spy)
+    cfg = _cfg(divisions=50, block=8, chunk=10_000, shard=shard, memory_mb=0)
+    spill = ingest([p], tmp_path / "spill.zarr", cfg).store
+    monkeypatch.undo()
+    n = spill.n_points
+    written = {f: [] for f in spill.fields}
+    for start, rows in calls[:-1]:
+        assert len(rows) == 1 and start % shard == 0 and list(rows.values()) == [shard]
+        (f,) = rows
+        written[f].append(start)
+    start, rows = calls[-1]  # the short last shard, every field at once
+    assert start == n // shard * shard and set(rows) == set(spill.fields)
+    assert set(rows.values()) == {n - start}
+    for f in spill.fields:
+        assert sorted(written[f]) == list(range(0, start, shard)), f
+    mem = ingest([p], tmp_path / "mem.zarr", cfg.replace(**{"ingest.memory_mb": 768})).store
+    for f in spill.fields:
+        np.testing.assert_array_equal(spill.read_range(f, 0, n), mem.read_range(f, 0, n))
+
+
 @pytest.mark.parametrize("memory_mb", [0, 768], ids=["spill-to-disk", "in-memory"])
 def test_wrong_header_bounds_are_corrected(tmp_path, rng, memory_mb):
     """A LAS header whose bounds are too small: the grid is rebuilt from the points."""
