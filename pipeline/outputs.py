@@ -24,6 +24,7 @@ import itertools
 import json
 import os
 import shutil
+import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -592,8 +593,6 @@ def encode_tile_task(records: bytes, header: bytes, laz: bool) -> tuple[bytes, d
     file's bytes from one block's point records (as :func:`write_tile_task`, but
     the records come in and the file goes back through Dask), and its count and
     bounds."""
-    import tempfile
-
     with tempfile.TemporaryDirectory(prefix="urbanmodel-tile-") as tmp:
         hpath = Path(tmp) / "header.las"
         hpath.write_bytes(header)

@@ -59,6 +59,7 @@ LAZY: dict[tuple[str, str], str] = {
     ("pipeline.engine.store", "botocore"): "optional (the s3 extra): its errors named",
     ("pipeline.engine.store", "aiohttp"): "optional (the s3 extra): its errors named",
     ("pipeline.planes", "distributed"): "start-up time of the CLI (as pipeline.engine.graph)",
+    ("pipeline.outputs", "distributed"): "start-up time of the CLI (as pipeline.engine.graph)",
 }
 
 
