@@ -63,7 +63,6 @@ from pipeline.outputs import (
     merge_divisions,
     merge_tables,
     patches_summary,
-    read_patches,
     supervoxel_summary,
     write_patches,
     write_points,
@@ -476,10 +475,13 @@ def _run_locked(
     patch_outputs: dict[str, str] = {}
     if "ransac" in gres.stages:
         t = time.perf_counter()
-        patches = read_patches(store)
-        if patches is not None:
-            patch_outputs = write_patches(patches, out)
-            report["patches"] = patches_summary(patches, None)
+        if store.has_group("patches"):  # the table by pieces (a city's patches)
+            patch_outputs = write_patches(store, out)
+            cols = ("count", "rms", "area", "class", "tau", "level")
+            have = set(store.group_arrays("patches") or [])
+            summary_cols = store.read_group("patches", tuple(c for c in cols if c in have))
+            assert summary_cols is not None
+            report["patches"] = patches_summary(summary_cols, None)
         timings["patches"] = time.perf_counter() - t
 
     if planes_fut is not None:

@@ -39,7 +39,7 @@ from pipeline.engine.store import TileStore
 from pipeline.errors import InputError, StoreError
 from pipeline.io.atomic import atomic_write, fsync_dir, part_path, write_bytes
 from pipeline.io.las import input_record, output_header, set_dim, write_las
-from pipeline.io.ply import rectangle_triangles, write_mesh_ply
+from pipeline.io.ply import rectangle_triangles, write_mesh_ply_pieces
 from pipeline.io.readers import Source
 from pipeline.io.vpc import VpcTile, point_schema, vpc_document, write_vpc
 
@@ -202,68 +202,121 @@ def patches_summary(patches: dict[str, np.ndarray], points_planar: int | None) -
     return out
 
 
+def _patch_pieces(
+    patches: dict[str, np.ndarray] | TileStore, chunk: int
+) -> tuple[int, Iterator[dict[str, np.ndarray]]]:
+    """The patches' count and their table ``chunk`` rows at a time, each piece with
+    its rows' hull vertices (``hull``) and their counts (``hull_count``): from the
+    arrays, or read from the store's ``patches/`` piece by piece."""
+    if isinstance(patches, dict):
+        tab = patches
+        n = int(tab["id"].size)
+
+        def from_dict() -> Iterator[dict[str, np.ndarray]]:
+            hptr = np.r_[0, np.cumsum(tab["hull_count"])].astype(np.int64)
+            for lo in range(0, n, chunk):
+                hi = min(n, lo + chunk)
+                piece = {k: v[lo:hi] for k, v in tab.items() if k != "hull"}
+                piece["hull"] = tab["hull"][int(hptr[lo]) : int(hptr[hi])]
+                yield piece
+
+        return n, from_dict()
+    store = patches
+    names = [c for c in (store.group_arrays("patches") or []) if c != "hull"]
+    shape = store.array_shape("patches/id")
+    n = 0 if shape is None else int(shape[0])
+
+    def from_store() -> Iterator[dict[str, np.ndarray]]:
+        h0 = 0
+        for _, piece in iter_table(store, "patches", names, rows=chunk):
+            h1 = h0 + int(piece["hull_count"].sum())
+            piece["hull"] = store.read_windows([("patches/hull", slice(h0, h1))])[0]
+            h0 = h1
+            yield piece
+
+    return n, from_store()
+
+
 def write_patches(
-    patches: dict[str, np.ndarray], out_dir: Path, *, chunk: int = 8192
+    patches: dict[str, np.ndarray] | TileStore, out_dir: Path, *, chunk: int = 8192
 ) -> dict[str, str]:
     """``patches.json`` (one record per patch) and ``patches.ply`` (a mesh of the patch
-    rectangles, two triangles each, coloured by class) in ``out_dir``.
+    rectangles, two triangles each, coloured by class) in ``out_dir``, from the
+    patches' arrays or from a store's ``patches/`` table.
 
-    The JSON is encoded ``chunk`` patches at a time (the bytes of one
-    ``json.dumps`` of every record): a patch's Python record costs about 3 kB,
-    so a 20 M point scan's 150 k patches built at once held 0.4 GB in the driver.
+    Both are written ``chunk`` patches at a time, in one pass over the table (the
+    store's read by pieces): a patch's Python record costs about 3 kB and its
+    table row about 0.7 kB, so a city's hundreds of thousands of patches are never
+    held at once.
     """
-    n = int(patches["id"].size)
-    hptr = np.r_[0, np.cumsum(patches["hull_count"])].astype(np.int64)
+    chunk = max(1, int(chunk))
+    n, pieces = _patch_pieces(patches, chunk)
     js = out_dir / "patches.json"
-    with atomic_write(js, "w") as fh:  # NAME.part, fsync, rename
-        fh.write('{"patches": [')
-        for lo in range(0, n, max(1, int(chunk))):
-            hi = min(n, lo + max(1, int(chunk)))
-            sl = slice(lo, hi)
-            # columns to Python lists once per chunk (a per-patch loop of numpy scalar
-            # reads was 60 us a patch)
-            cols = {
-                "id": patches["id"][sl].tolist(), "division": patches["division"][sl].tolist(),
-                "class": patches["class"][sl].tolist(),
-                "normal": np.round(patches["normal"][sl], 7).tolist(),
-                "offset": np.round(patches["offset"][sl], 5).tolist(),
-                "count": patches["count"][sl].tolist(),
-                "centroid": np.round(patches["centroid"][sl], 4).tolist(),
-                "rms": np.round(patches["rms"][sl], 5).tolist(),
-                "area": np.round(patches["area"][sl], 5).tolist(),
-                "hypotheses": patches["hypotheses"][sl].tolist(),
-                # the inlier threshold and the support's quadtree level (workers.patch_support)
-                **(
-                    {"tau": np.round(patches["tau"][sl], 5).tolist(),
-                     "level": patches["level"][sl].tolist()}
-                    if "tau" in patches else {}
-                ),
-                "rectangle": np.round(patches["rectangle"][sl], 4).tolist(),
-            }  # fmt: skip
-            h0 = int(hptr[lo])
-            hull = np.round(patches["hull"][h0 : int(hptr[hi])], 4).tolist()
-            records = [
-                {
-                    **{k: v[i - lo] for k, v in cols.items()},
-                    "hull": hull[int(hptr[i]) - h0 : int(hptr[i + 1]) - h0],
-                }
-                for i in range(lo, hi)
-            ]
-            if lo:
-                fh.write(", ")
-            fh.write(", ".join(json.dumps(r) for r in records))
-        fh.write("]}\n")
-    # 4 corners per patch, 2 triangles
-    col = np.repeat(code_colours(patches["class"]), 4, axis=0)
     ply = out_dir / "patches.ply"
-    write_mesh_ply(
-        ply,
-        patches["rectangle"].reshape(-1, 3),
-        col,
-        rectangle_triangles(n),
-        "urbanmodel plane patches (thesis 5.4)",
-    )
+    with tempfile.TemporaryDirectory(prefix="urbanmodel-patches-") as tmp:
+        vfile = Path(tmp) / "vertices.bin"  # the mesh's vertices, until the faces' count
+        with atomic_write(js, "w") as fh, open(vfile, "wb") as vf:  # NAME.part, rename
+            fh.write('{"patches": [')
+            lo = 0
+            for piece in pieces:
+                hi = lo + int(piece["id"].size)
+                _write_patch_records(fh, piece, first=lo == 0)
+                # 4 corners per patch, 2 triangles
+                np.save(vf, piece["rectangle"].reshape(-1, 3))
+                np.save(vf, np.repeat(code_colours(piece["class"]), 4, axis=0))
+                lo = hi
+            fh.write("]}\n")
+        if lo != n:
+            raise StoreError(f"patches: {lo} read of the table's {n} rows")
+
+        def vertex_pieces() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+            with open(vfile, "rb") as vf:
+                for _ in range(-(-n // chunk)):
+                    yield np.load(vf), np.load(vf)
+
+        def face_pieces() -> Iterator[np.ndarray]:
+            for a in range(0, n, chunk):
+                yield rectangle_triangles(min(n, a + chunk) - a) + 4 * a
+
+        write_mesh_ply_pieces(
+            ply, 4 * n, vertex_pieces(), 2 * n, face_pieces(),
+            "urbanmodel plane patches (thesis 5.4)",
+        )  # fmt: skip
     return {"patches_json": js.name, "patches_ply": ply.name}
+
+
+def _write_patch_records(fh: Any, piece: dict[str, np.ndarray], *, first: bool) -> None:
+    """One piece of ``patches.json``'s records (its columns to Python lists once: a
+    per-patch loop of numpy scalar reads was 60 us a patch)."""
+    m = int(piece["id"].size)
+    if m == 0:
+        return
+    cols = {
+        "id": piece["id"].tolist(), "division": piece["division"].tolist(),
+        "class": piece["class"].tolist(),
+        "normal": np.round(piece["normal"], 7).tolist(),
+        "offset": np.round(piece["offset"], 5).tolist(),
+        "count": piece["count"].tolist(),
+        "centroid": np.round(piece["centroid"], 4).tolist(),
+        "rms": np.round(piece["rms"], 5).tolist(),
+        "area": np.round(piece["area"], 5).tolist(),
+        "hypotheses": piece["hypotheses"].tolist(),
+        # the inlier threshold and the support's quadtree level (workers.patch_support)
+        **(
+            {"tau": np.round(piece["tau"], 5).tolist(), "level": piece["level"].tolist()}
+            if "tau" in piece else {}
+        ),
+        "rectangle": np.round(piece["rectangle"], 4).tolist(),
+    }  # fmt: skip
+    hptr = np.r_[0, np.cumsum(piece["hull_count"])].astype(np.int64).tolist()
+    hull = np.round(piece["hull"], 4).tolist()
+    records = [
+        {**{k: v[i] for k, v in cols.items()}, "hull": hull[hptr[i] : hptr[i + 1]]}
+        for i in range(m)
+    ]
+    if not first:
+        fh.write(", ")
+    fh.write(", ".join(json.dumps(r) for r in records))
 
 
 def _pair_counts(
@@ -280,51 +333,130 @@ def _pair_counts(
     return a[first], b[first], np.add.reduceat(w, first)
 
 
+def iter_table(
+    store: TileStore, group: str, names: Sequence[str], rows: int | None = None
+) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """The columns ``names`` of the job-wide table ``group`` (e.g. ``supervoxels``),
+    ``rows`` rows at a time (default :data:`TABLE_CHUNK`, a chunk): ``(first row,
+    {name: rows})``. Memory is one piece, not the table (whose rows grow with the
+    city)."""
+    rows = TABLE_CHUNK if rows is None else max(1, int(rows))
+    shape = store.array_shape(f"{group}/{names[0]}")
+    n = 0 if shape is None else int(shape[0])
+    for lo in range(0, n, rows):
+        hi = min(n, lo + rows)
+        parts = store.read_windows([(f"{group}/{c}", slice(lo, hi)) for c in names])
+        yield lo, dict(zip(names, parts, strict=True))
+
+
+def streamed_median(store: TileStore, key: str, rows: int | None = None) -> float | None:
+    """``np.median`` of the 1-D array ``key`` read ``rows`` at a time (None when empty).
+
+    Exact, in three passes: the range, a histogram of 65,536 bins, then the values
+    of the one or two bins that hold the middle ranks; memory is one piece plus
+    those values."""
+    group, name = key.rsplit("/", 1)
+    lo, hi, n = np.inf, -np.inf, 0
+    for _, t in iter_table(store, group, (name,), rows):
+        v = t[name]
+        if v.size:
+            lo, hi, n = min(lo, float(v.min())), max(hi, float(v.max())), n + int(v.size)
+    if n == 0:
+        return None
+    if not np.isfinite(lo) or not np.isfinite(hi) or lo == hi:
+        whole = store.read_array(key)
+        return float(np.median(whole[0])) if whole is not None and not lo == hi else float(lo)
+    bins = 1 << 16
+
+    def bin_of(v: np.ndarray) -> np.ndarray:
+        return np.clip(((v - lo) / (hi - lo) * bins).astype(np.int64), 0, bins - 1)
+
+    hist = np.zeros(bins, np.int64)
+    for _, t in iter_table(store, group, (name,), rows):
+        hist += np.bincount(bin_of(t[name]), minlength=bins)
+    ranks = ((n - 1) // 2, n // 2)
+    cum = np.cumsum(hist)
+    which = sorted({int(np.searchsorted(cum, r, side="right")) for r in ranks})
+    before = int(cum[which[0] - 1]) if which[0] > 0 else 0  # values below the first bin
+    vals = []
+    for _, t in iter_table(store, group, (name,), rows):
+        v = t[name]
+        vals.append(v[np.isin(bin_of(v), which)])
+    mid = np.sort(np.concatenate(vals))
+    got = [mid[r - before] for r in ranks]
+    return float(np.mean(np.asarray(got, dtype=np.result_type(mid.dtype, np.float64))))
+
+
+_PAIRS_PER_BUCKET = 500_000  # super-voxels of a purity bucket (its pairs' memory)
+
+
 def supervoxel_summary(store: TileStore) -> dict[str, Any]:
     """Counts, sizes and (with ground-truth labels) class purity of the super-voxels.
 
     Purity is over the points' primary super-voxels: the share of points whose
     label is the majority label of their primary super-voxel (each point counted
     once). Points labelled 0 (never classified) count like any other label.
+
+    Streamed: the table's columns are read by pieces, and the (super-voxel, label)
+    counts go through files bucketed by super-voxel id, so memory is a piece and a
+    bucket, whatever the city's number of super-voxels.
     """
-    t = store.read_group("supervoxels", ("radius", "count"))
-    if t is None:
+    shape = store.array_shape("supervoxels/radius")
+    if shape is None or store.array_shape("supervoxels/count") is None:
         return {}
-    radius, count = t["radius"], t["count"]
+    n_sv = int(shape[0])
     n_points = store.n_points
+    r_sum = c_sum = 0.0
+    for _, t in iter_table(store, "supervoxels", ("radius", "count")):
+        r_sum += float(t["radius"].sum())
+        c_sum += float(t["count"].sum())
+    median = streamed_median(store, "supervoxels/radius")
     out: dict[str, Any] = {
-        "supervoxels": int(radius.shape[0]),
+        "supervoxels": n_sv,
         "points": int(n_points),
-        "reduction": float(radius.shape[0] / max(n_points, 1)),
-        "radius_mean_m": float(radius.mean()) if radius.size else 0.0,
-        "radius_median_m": float(np.median(radius)) if radius.size else 0.0,
-        "members_mean": float(count.mean()) if count.size else 0.0,
+        "reduction": float(n_sv / max(n_points, 1)),
+        "radius_mean_m": r_sum / n_sv if n_sv else 0.0,
+        "radius_median_m": median if median is not None else 0.0,
+        "members_mean": c_sum / n_sv if n_sv else 0.0,
     }
     if "label" not in store.fields or not store.has_point_results("supervoxel"):
         return out
     # block by block: each block's (super-voxel, label) pair counts; a super-voxel's
     # points may lie in several blocks (halos), so the pairs are summed over blocks
-    # at the end. Memory is one block plus the distinct pairs (about one per
-    # super-voxel: a table of the super-voxels' size, not the points').
-    pairs_sv, pairs_lab, pairs_n = [], [], []
+    # at the end, bucket by bucket (super-voxel id modulo the buckets): memory is one
+    # block plus one bucket's pairs (about one per super-voxel of the bucket)
+    buckets = max(1, -(-n_sv // _PAIRS_PER_BUCKET))
+    dt = np.dtype([("sv", "<i8"), ("lab", "<i8"), ("n", "<i8")])
     uncovered = 0
-    for pb in store.iter_point_blocks(results=("supervoxel",), fields=("label",)):
-        sv = pb.results["supervoxel"].astype(np.int64)
-        covered = sv >= 0
-        uncovered += int((~covered).sum())
-        if covered.any():
-            u_sv, u_lab, n = _pair_counts(sv[covered], pb.points["label"][covered])
-            pairs_sv.append(u_sv)
-            pairs_lab.append(u_lab)
-            pairs_n.append(n)
+    total = best = 0
+    with tempfile.TemporaryDirectory(prefix="urbanmodel-purity-") as tmp:
+        files = _RunFiles(lambda k: Path(tmp) / f"{k:05d}.bin")
+        try:
+            for pb in store.iter_point_blocks(results=("supervoxel",), fields=("label",)):
+                sv = pb.results["supervoxel"].astype(np.int64)
+                covered = sv >= 0
+                uncovered += int((~covered).sum())
+                if not covered.any():
+                    continue
+                u_sv, u_lab, n = _pair_counts(sv[covered], pb.points["label"][covered])
+                rec = np.empty(u_sv.size, dt)
+                rec["sv"], rec["lab"], rec["n"] = u_sv, u_lab, n
+                k = u_sv % buckets
+                order = np.argsort(k, kind="stable")
+                files.write(k[order], rec[order], int)
+        finally:
+            files.close()
+        for k in sorted(files.keys):
+            rec = np.fromfile(Path(tmp) / f"{k:05d}.bin", dtype=dt)
+            u_sv, _, n = _pair_counts(rec["sv"], rec["lab"], rec["n"])
+            del rec
+            # the pairs are sorted by super-voxel: the largest label count of each
+            first = np.flatnonzero(np.r_[True, u_sv[1:] != u_sv[:-1]])
+            best += int(np.maximum.reduceat(n, first).sum())
+            total += int(n.sum())
     out["uncovered_points"] = uncovered
-    if pairs_n:
-        u_sv, _, n = _pair_counts(
-            np.concatenate(pairs_sv), np.concatenate(pairs_lab), np.concatenate(pairs_n)
-        )
-        # the pairs are sorted by super-voxel: the largest label count of each
-        first = np.flatnonzero(np.r_[True, u_sv[1:] != u_sv[:-1]])
-        out["purity"] = float(np.maximum.reduceat(n, first).sum() / n.sum())
+    if total:
+        out["purity"] = float(best / total)
     return out
 
 

@@ -7,13 +7,68 @@ faces of those meshes (also logged to the recording).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.io.atomic import atomic_write
 
-__all__ = ["fan_triangles", "rectangle_triangles", "write_mesh_ply"]
+__all__ = ["fan_triangles", "rectangle_triangles", "write_mesh_ply", "write_mesh_ply_pieces"]
+
+
+_VERTEX = np.dtype(
+    [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+)
+_FACE = np.dtype([("k", "u1"), ("i", "<i4", (3,))])
+
+
+def _vertex_bytes(xyz: np.ndarray, rgb: np.ndarray) -> bytes:
+    vert = np.zeros(len(xyz), dtype=_VERTEX)
+    vert["x"], vert["y"], vert["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    vert["red"], vert["green"], vert["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    return vert.tobytes()
+
+
+def _face_bytes(triangles: np.ndarray) -> bytes:
+    face = np.zeros(len(triangles), dtype=_FACE)
+    face["k"] = 3
+    face["i"] = triangles
+    return face.tobytes()
+
+
+def write_mesh_ply_pieces(
+    path: Path,
+    n_vertices: int,
+    vertices: Iterable[tuple[np.ndarray, np.ndarray]],
+    n_faces: int,
+    faces: Iterable[np.ndarray],
+    comment: str,
+) -> None:
+    """:func:`write_mesh_ply` from pieces: ``vertices`` yields ``(xyz, rgb)`` pieces
+    (``n_vertices`` in all), then ``faces`` yields triangle pieces (``n_faces``), so
+    memory is a piece. The counts are checked; the file is written under a
+    temporary name and renamed (none is left when a count is wrong)."""
+    header = (
+        f"ply\nformat binary_little_endian 1.0\ncomment {comment}\n"
+        f"element vertex {int(n_vertices)}\nproperty double x\nproperty double y\n"
+        "property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+        f"element face {int(n_faces)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    with atomic_write(path) as fh:  # NAME.part, fsync, rename
+        fh.write(header.encode("ascii"))
+        nv = nf = 0
+        for xyz, rgb in vertices:
+            fh.write(_vertex_bytes(xyz, rgb))
+            nv += len(xyz)
+        for tri in faces:
+            fh.write(_face_bytes(tri))
+            nf += len(tri)
+        if (nv, nf) != (int(n_vertices), int(n_faces)):
+            raise ValueError(
+                f"{path}: {nv} vertices and {nf} faces written, the header says "
+                f"{n_vertices} and {n_faces}"
+            )
 
 
 def write_mesh_ply(
@@ -21,27 +76,7 @@ def write_mesh_ply(
 ) -> None:
     """A binary little-endian PLY mesh (double-precision vertices: UTM coordinates,
     uchar colours, triangles), written under a temporary name and renamed."""
-    n, f = len(xyz), len(triangles)
-    vert = np.zeros(
-        n,
-        dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
-               ("red", "u1"), ("green", "u1"), ("blue", "u1")],
-    )  # fmt: skip
-    vert["x"], vert["y"], vert["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    vert["red"], vert["green"], vert["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    face = np.zeros(f, dtype=[("k", "u1"), ("i", "<i4", (3,))])
-    face["k"] = 3
-    face["i"] = triangles
-    header = (
-        f"ply\nformat binary_little_endian 1.0\ncomment {comment}\n"
-        f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-        f"element face {f}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    with atomic_write(path) as fh:  # NAME.part, fsync, rename
-        fh.write(header.encode("ascii"))
-        fh.write(vert.tobytes())
-        fh.write(face.tobytes())
+    write_mesh_ply_pieces(path, len(xyz), [(xyz, rgb)], len(triangles), [triangles], comment)
 
 
 def rectangle_triangles(n: int) -> np.ndarray:

@@ -54,7 +54,7 @@ from pipeline.errors import StoreError
 from pipeline.io.atomic import atomic_path
 from pipeline.io.ply import rectangle_triangles
 from pipeline.model.classifier import load_model
-from pipeline.outputs import read_patches
+from pipeline.outputs import iter_table
 from pipeline.planes import read_planes
 from pipeline.rasters import read_raster
 from pipeline.report.blueprint import job_blueprint
@@ -159,34 +159,51 @@ def supervoxel_region(
     arrays = store.group_arrays("supervoxels")
     if budget <= 0 or arrays is None or "seed" not in arrays:
         return None
-    t = store.read_group("supervoxels", ("seed",))
-    assert t is not None  # the group exists: it has arrays
-    seed = t["seed"].reshape(-1, 3)
-    if seed.shape[0] == 0:
-        return None
-    t = store.read_group("supervoxels", ("id", "radius"))
-    assert t is not None
-    ids, radius = t["id"], t["radius"]
+    # by pieces of the table (its rows grow with the city): the chosen rows are the
+    # budget nearest the centre (Chebyshev distance, ties by row), kept as they come
     if region:
         x0, y0, x1, y1 = region
-        inside = (seed[:, 0] >= x0) & (seed[:, 0] <= x1) & (seed[:, 1] >= y0) & (seed[:, 1] <= y1)
-        pick = np.flatnonzero(inside)
-        if pick.size > budget:  # nearest the region's centre first
-            c = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
-            d = np.abs(seed[pick, :2] - c).max(axis=1)
-            pick = pick[np.argsort(d, kind="stable")[:budget]]
-    else:
-        c = (seed[:, :2].min(axis=0) + seed[:, :2].max(axis=0)) / 2
-        d = np.abs(seed[:, :2] - c).max(axis=1)
-        pick = np.argsort(d, kind="stable")[:budget]
-    if pick.size == 0:
+        c = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    else:  # the centre of every seed's box: a first pass
+        s_lo, s_hi = np.full(2, np.inf), np.full(2, -np.inf)
+        for _, t in iter_table(store, "supervoxels", ("seed",)):
+            sd = t["seed"].reshape(-1, 3)
+            if sd.shape[0]:
+                s_lo = np.minimum(s_lo, sd[:, :2].min(axis=0))
+                s_hi = np.maximum(s_hi, sd[:, :2].max(axis=0))
+        if not np.isfinite(s_lo).all():
+            return None
+        c = (s_lo + s_hi) / 2
+    best_d = np.zeros(0)
+    best_row = np.zeros(0, np.int64)
+    kept: dict[str, np.ndarray] = {}
+    for r0, t in iter_table(store, "supervoxels", ("seed", "id", "radius")):
+        sd = t["seed"].reshape(-1, 3)
+        if not kept:  # empty columns of the table's dtypes
+            kept = {"seed": sd[:0], "radius": t["radius"][:0], "id": t["id"][:0]}
+        rows = np.arange(sd.shape[0])
+        if region:
+            rows = rows[(sd[:, 0] >= x0) & (sd[:, 0] <= x1) & (sd[:, 1] >= y0) & (sd[:, 1] <= y1)]
+        d = np.abs(sd[rows, :2] - c).max(axis=1)
+        all_d = np.r_[best_d, d]
+        all_row = np.r_[best_row, r0 + rows]
+        merged = {
+            "seed": np.concatenate([kept["seed"], sd[rows]]),
+            "radius": np.concatenate([kept["radius"], t["radius"][rows]]),
+            "id": np.concatenate([kept["id"], t["id"][rows]]),
+        }
+        keep = np.lexsort((all_row, all_d))[:budget]
+        best_d, best_row = all_d[keep], all_row[keep]
+        kept = {k: v[keep] for k, v in merged.items()}
+    if best_row.size == 0:
         return None
-    pick.sort()
-    lo = seed[pick, :2].min(axis=0)
-    hi = seed[pick, :2].max(axis=0)
+    order = np.argsort(best_row, kind="stable")  # in table order
+    seed_p, radius_p, ids_p = (kept[k][order] for k in ("seed", "radius", "id"))
+    lo = seed_p[:, :2].min(axis=0)
+    hi = seed_p[:, :2].max(axis=0)
     grid = store.grid
     off = store.offsets()
-    chosen = set(ids[pick].tolist())
+    chosen = set(ids_p.tolist())
     xyz_l, sv_l = [], []
     for b in grid.blocks_touching((float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))):
         b = int(b)
@@ -196,13 +213,13 @@ def supervoxel_region(
         f, last = grid.block_divisions(b)
         xyz = store.read_range("xyz", int(off[f]), int(off[last]))
         sv = store.read_block(b, "supervoxel")
-        keep = np.isin(sv, list(chosen))
-        xyz_l.append(xyz[keep])
-        sv_l.append(sv[keep])
+        member = np.isin(sv, list(chosen))
+        xyz_l.append(xyz[member])
+        sv_l.append(sv[member])
     return {
-        "seed": seed[pick],
-        "radius": radius[pick],
-        "id": ids[pick],
+        "seed": seed_p,
+        "radius": radius_p,
+        "id": ids_p,
         "member_xyz": np.concatenate(xyz_l) if xyz_l else np.zeros((0, 3)),
         "member_sv": np.concatenate(sv_l) if sv_l else np.zeros(0, np.int64),
     }
@@ -407,7 +424,12 @@ def write_job_recording(
                 rgb=id_colours(reg["member_sv"]),
             )
         if "ransac" in gres.stages and not failed:
-            pt = read_patches(store)
+            # the columns drawn, not the hulls: a city's patches (the sample is drawn after)
+            pt = (
+                store.read_group("patches", ("id", "rectangle", "class", "centroid"))
+                if store.has_group("patches")
+                else None
+            )
             pl = read_planes(store) if pt is not None else None
             if pt is not None and pl is not None and pl["patch_id"].size != pt["id"].size:
                 pl = None

@@ -10,6 +10,8 @@ import laspy
 import numpy as np
 import pytest
 from conftest import write_las
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import pipeline.job as job_mod
 import pipeline.outputs as outputs
@@ -323,7 +325,7 @@ def json_round_trip(d):
     return json.loads(json.dumps(d))
 
 
-def test_patches_json_written_in_chunks_is_the_one_document(tmp_path, rng):
+def test_patches_json_written_in_chunks_is_the_one_document(tmp_path, rng, fake_store):
     """``patches.json`` encoded a chunk of patches at a time has the bytes of one
     ``json.dumps`` of every record (the encoding before it was chunked)."""
     n = 11
@@ -357,9 +359,24 @@ def test_patches_json_written_in_chunks_is_the_one_document(tmp_path, rng):
         d.mkdir()
         write_patches(patches, d, chunk=chunk)
         assert (d / "patches.json").read_text() == json.dumps(whole) + "\n"
+        # the same table read from a store by pieces: the same two files, byte for byte
+        store = fake_store[0]
+        try:
+            for k, v in patches.items():
+                store.write_array(f"patches/{k}", v, chunks=(5, *v.shape[1:]))
+            s = tmp_path / f"store{chunk}"
+            s.mkdir()
+            write_patches(store, s, chunk=chunk)
+        finally:
+            store.remove_group("patches")
+        for f in ("patches.json", "patches.ply"):
+            assert (s / f).read_bytes() == (d / f).read_bytes(), (chunk, f)
+        assert sorted(q.name for q in s.iterdir()) == ["patches.json", "patches.ply"]
     empty = {k: v[:0] for k, v in patches.items()}
     write_patches(empty, tmp_path)
     assert json.loads((tmp_path / "patches.json").read_text()) == {"patches": []}
+    ply = (tmp_path / "patches.ply").read_bytes()
+    assert b"element vertex 0\n" in ply and b"element face 0\n" in ply
 
 
 @pytest.mark.parametrize("chunk", [1, 7, 1 << 18])
@@ -393,3 +410,61 @@ def test_merged_tables_are_streamed_in_whole_chunks_and_equal_the_concatenation(
     np.testing.assert_array_equal(
         store.read_group("patches")["hull"], np.concatenate(want["patch_hull"])
     )
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    values=st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=0, max_size=300),
+    rows=st.integers(1, 50),
+    ties=st.booleans(),
+)
+def test_streamed_median_is_numpys(fake_store, values, rows, ties):
+    store = fake_store[0]
+    v = np.round(np.asarray(values, dtype=np.float64), 0 if ties else 6)
+    try:
+        store.write_array("scratch/v", v, chunks=(max(1, v.size),))
+        got = outputs.streamed_median(store, "scratch/v", rows=rows)
+    finally:
+        store.remove_group("scratch")
+    assert got == (float(np.median(v)) if v.size else None)
+
+
+def test_streamed_tables_give_the_whole_tables_results(fake_store, monkeypatch):
+    """Purity through buckets of a few super-voxels, the table read by small pieces, and
+    the recording's super-voxels chosen piece by piece: the whole-array results."""
+    from pipeline.report.observe import supervoxel_region
+
+    store, whole, _ = fake_store
+    n_sv = store.array_shape("supervoxels/id")[0]
+    seed = np.c_[np.random.default_rng(5).uniform(0, 60, (n_sv, 2)), np.zeros(n_sv)]
+    store.write_array("supervoxels/seed", seed + [500_000, 0, 0], chunks=(64, 3))
+    try:
+        _streamed_tables_check(store, whole, monkeypatch, supervoxel_region)
+    finally:
+        store._remove("supervoxels/seed")  # the module's other tests' table
+
+
+def _streamed_tables_check(store, whole, monkeypatch, supervoxel_region):
+    want = supervoxel_summary(store)
+    region_want = {
+        r: supervoxel_region(store, r, 40) for r in ((), (500_010.0, 10.0, 500_030.0, 25.0))
+    }
+    uncovered, purity = _whole_purity(whole["supervoxel"], whole["truth"].astype(np.int64))
+    assert want["purity"] == purity and want["uncovered_points"] == uncovered
+    monkeypatch.setattr(outputs, "_PAIRS_PER_BUCKET", 7)
+    monkeypatch.setattr(outputs, "TABLE_CHUNK", 13)
+    assert supervoxel_summary(store) == want
+    t = store.read_group("supervoxels", ("id", "radius"))
+    assert want["radius_median_m"] == float(np.median(t["radius"]))
+    for r, w in region_want.items():
+        got = supervoxel_region(store, r, 40)
+        assert w is not None and got is not None and sorted(got) == sorted(w)
+        for k in w:
+            np.testing.assert_array_equal(got[k], w[k])
+            assert got[k].dtype == w[k].dtype
+        # the whole-table choice: the 40 seeds nearest the centre, in table order
+        seed = store.read_group("supervoxels", ("seed",))["seed"].reshape(-1, 3)
+        if not r:
+            c = (seed[:, :2].min(axis=0) + seed[:, :2].max(axis=0)) / 2
+            pick = np.sort(np.argsort(np.abs(seed[:, :2] - c).max(axis=1), kind="stable")[:40])
+            np.testing.assert_array_equal(got["seed"], seed[pick])
