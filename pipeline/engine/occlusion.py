@@ -311,17 +311,18 @@ def run_occlusion(
         reach[g] = [(a - margin).tolist(), (b + margin).tolist()]
     store.create_point_field("moving")
     ranges = store.shard_ranges(_SHARDS_PER_TASK)
+    # every chunk task's station tables, sent once: as arguments of each task they were
+    # one copy per task in the driver's scheduler (86 MB at 100 M points, 400 stations)
+    shared = client.scatter(
+        [stid.tolist(), grids, with_images, params, reach], broadcast=True, hash=False
+    )
     futs = [
         client.submit(
             chunk_task,
             p,
             lo,
             hi,
-            stid.tolist(),
-            grids,
-            with_images,
-            params,
-            reach,
+            *shared,
             pure=False,
             key=f"occlusion-chunk-{fp}-{lo}",
         )
