@@ -1296,10 +1296,8 @@ class TileStore:
 
     def array_shape(self, key: str) -> tuple[int, ...] | None:
         """The shape of the array ``key`` (its metadata only), or None when there is none."""
-        if not self._is_file(f"{key}/zarr.json"):
-            return None
-        a: Any = zarr.open_array(self._zarr(key), mode="r", zarr_format=3)
-        return tuple(int(n) for n in a.shape)
+        info = self.array_info(key)
+        return None if info is None else info[0]
 
     def create_array(
         self,
